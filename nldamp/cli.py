@@ -8,7 +8,9 @@ import math
 import sys
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -17,6 +19,11 @@ from nldamp.control.force_loop import ForceLaw
 from nldamp.control.metrics import METRIC_NAMES, ForceMetrics
 from nldamp.errors import NldampError
 from nldamp.sim.scenario import Scenario, SimResult, simulate
+from nldamp.types import Clock
+
+if TYPE_CHECKING:
+    from nldamp.hal.can.config import CanConfig
+    from nldamp.sim.session import Session
 
 
 def _number(kind: str, low: float | None = None, strict: bool = True) -> Callable[[str], float]:
@@ -168,13 +175,66 @@ def _add_scenario_args(p: argparse.ArgumentParser, controllers: list[str], defau
                    help="σ of the nonlinear damping (> 0), one value or x,y,φ")
 
 
+def _int_list(kind: str) -> Callable[[str], list[int]]:
+    """argparse type: comma-separated integers (decimal or 0x hex)."""
+
+    def parse(text: str) -> list[int]:
+        try:
+            return [int(p, 0) for p in text.split(",")]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{kind} must be integers separated by commas, got {text!r}") from None
+
+    return parse
+
+
+def _one_int(kind: str) -> Callable[[str], int]:
+    many = _int_list(kind)
+
+    def parse(text: str) -> int:
+        values = many(text)
+        if len(values) != 1:
+            raise argparse.ArgumentTypeError(f"{kind} is one integer, got {text!r}")
+        return values[0]
+
+    return parse
+
+
+def _can_config(args: argparse.Namespace, period: float, lockstep: bool) -> CanConfig:
+    from nldamp.hal.can.config import EXAMPLE_SCALE, AtiConfig, CanConfig
+
+    timeout = args.response_timeout if args.response_timeout is not None else (1.0 if lockstep else None)
+    return CanConfig.make(args.nodes, EXAMPLE_SCALE, period=period, sensor=AtiConfig(base=args.ati_base),
+                          response_timeout=timeout)
+
+
+def _open_session(args: argparse.Namespace, scenario: Scenario) -> Session:
+    from nldamp.runtime.clock import LockstepClock, RealTimeClock
+    from nldamp.sim.scenario import periods
+    from nldamp.sim.session import backend_session, sim_session
+
+    law = _law(args.controller, args)
+    if args.backend == "sim":
+        return sim_session(scenario, law, args.rate, lockstep=args.lockstep, ideal=args.ideal, seed=args.seed)
+    from nldamp.hal import registry
+
+    if not args.channel:
+        raise NldampError("--backend can needs --channel (the arm's bus, e.g. can0 or vcan0)")
+    period, _ = periods(scenario, args.rate)
+    clock: Clock = LockstepClock() if args.lockstep else RealTimeClock()
+    robot, sensor = registry.get("can").open(
+        config=_can_config(args, period, args.lockstep), clock=clock, interface=args.interface,
+        channel=args.channel, sensor_channel=args.sensor_channel, bitrate=args.bitrate,
+        allow_overload=args.allow_overload)
+    return backend_session(scenario, law, robot, sensor, clock, args.rate, ideal=args.ideal)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from nldamp.runtime.clock import configure_realtime
-    from nldamp.sim.session import sim_session
 
     scenario = Scenario(duration=args.duration, force=args.force, gap=args.gap, tilt=args.tilt)
-    session = sim_session(scenario, _law(args.controller, args), args.rate, lockstep=args.lockstep,
-                          ideal=args.ideal, seed=args.seed)
+    if args.backend == "sim" and (args.channel or args.sensor_channel):
+        raise NldampError("--channel and --sensor-channel belong to --backend can")
+    session = _open_session(args, scenario)
     notes = configure_realtime(cpu=args.cpu) if args.rt else []
     for note in notes:
         print(f"realtime: {note}", file=sys.stderr)
@@ -184,21 +244,92 @@ def cmd_run(args: argparse.Namespace) -> int:
         session.close()
     report = session.loop.report
     payload = {**report.summary(), "metrics": metrics.to_dict()}
+    bus = getattr(session.loop.robot, "master", None)
+    if bus is not None:
+        payload["bus"] = bus.stats.to_dict()
     if args.json:
         print(json.dumps(payload, indent=2))
         return 0 if not report.faults else 1
     s = report.summary()
+    sensor = "ideal sensor" if args.ideal else "real sensor + Kalman filter"
     print(f"backend {args.backend}, {'lockstep' if args.lockstep else 'real time'} at {args.rate:g} Hz, "
-          f"controller {args.controller}{', ideal sensor' if args.ideal else ', real sensor + Kalman filter'}")
+          f"controller {args.controller}, {sensor}")
     print(f"cycles {s['cycles']}, overruns {s['overruns']}, F/T samples missing {report.ft_missing}, "
           f"rejected {report.ft_rejected}")
     for key in ("period_error_us", "compute_us"):
         v = s[key]
         print(f"{key:>16}: p50 {v['p50']:.1f}  p99 {v['p99']:.1f}  max {v['max']:.1f}")
+    if bus is not None:
+        print("bus: " + ", ".join(f"{k} {v}" for k, v in bus.stats.to_dict().items()))
     print(_table({args.controller: metrics}))
     for f in report.faults:
         print(f"FAULT {f.code} at t = {f.t:.4f} s: {f.message}")
     return 0 if not report.faults else 1
+
+
+def cmd_can_sim(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    import can
+
+    from nldamp.runtime.clock import RealTimeClock
+    from nldamp.sim.can_devices import SimAtiSensor, SimCanDevices, SyncClock, scenario_devices
+    from nldamp.sim.sensor import SensorModel
+    from nldamp.sim.session import REAL_SENSOR
+
+    scenario = Scenario(gap=args.gap, tilt=args.tilt)
+    period = 1.0 / args.rate
+    model = SensorModel() if args.ideal else replace(REAL_SENSOR, seed=args.seed)
+    channels = [args.channel or "vcan0"] + ([args.sensor_channel] if args.sensor_channel else [])
+    try:
+        buses = [can.Bus(interface=args.interface, channel=ch) for ch in channels]
+    except (can.CanError, OSError, ValueError) as exc:
+        raise NldampError(f"cannot open CAN interface {args.interface} channel {args.channel}: {exc}") from exc
+    clock: Clock = SyncClock() if args.lockstep else RealTimeClock()
+    devices = [scenario_devices(buses[0], scenario, nodes=args.nodes, period=period, sensor_model=model,
+                                ati_base=None if args.sensor_channel else args.ati_base, clock=clock)]
+    if args.sensor_channel:
+        arm = devices[0].arm
+        assert arm is not None
+        devices.append(SimCanDevices(buses[1], sensor=SimAtiSensor(arm.world, args.ati_base), clock=clock))
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    threads = [threading.Thread(target=d.run, args=(stop, 0.01), name=f"can-sim-{i}") for i, d in enumerate(devices)]
+    for d in devices:
+        d.start()
+    for t in threads:
+        t.start()
+    names = " and ".join(b.channel_info for b in buses)
+    print(f"can-sim: {len(args.nodes)} CiA 402 drives (nodes {args.nodes}) and an ATI sensor at base "
+          f"{args.ati_base:#04x} on {names}, {'lockstep (time moves with SYNC)' if args.lockstep else 'real time'}"
+          f", period {period * 1e3:g} ms: ready", flush=True)
+    try:
+        while not stop.wait(0.1):
+            if args.duration is not None and clock.now() >= args.duration:
+                stop.set()
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(timeout=5.0)
+        for b in buses:
+            b.shutdown()
+    stats = {f"bus{i}": d.stats.__dict__ for i, d in enumerate(devices)}
+    print(json.dumps(stats), flush=True)
+    return 0
+
+
+def _add_can_args(p: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
+    p.add_argument("--interface", default="socketcan",
+                   help="python-can interface (default socketcan; virtual for in-process experiments)")
+    p.add_argument("--channel", default=None, help="the arm's bus, e.g. can0 or vcan0 (can-sim default vcan0)")
+    p.add_argument("--sensor-channel", default=None, metavar="CHANNEL",
+                   help="put the F/T sensor on its own bus (default: on the arm's)")
+    p.add_argument("--nodes", type=_int_list("node ids"), default=[1, 2, 3], metavar="N,N,N",
+                   help="CANopen node id of each joint's drive, in joint order (default 1,2,3)")
+    p.add_argument("--ati-base", type=_one_int("ATI base ID"), default=0x68,
+                   metavar="ID", help="the ATI sensor's base ID (CAN IDs base<<4 | opcode; default 0x68)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -225,9 +356,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run the paper's scenario through the ControlLoop — the loop that drives a robot — "
                     "on a backend, in real time (default) or lockstep, and print loop statistics, the "
                     "force metrics and any fault. Exit status 1 if a fault stopped the arm.")
-    run.add_argument("--backend", choices=["sim"], default="sim",
-                     help="device backend (default sim, the in-process simulator; more backends arrive with "
-                          "their issues)")
+    run.add_argument("--backend", choices=["sim", "can"], default="sim",
+                     help="device backend: sim (default), the in-process simulator; can, CiA 402 drives and an "
+                          "ATI sensor on SocketCAN (e.g. served by `nldamp can-sim`)")
     _add_scenario_args(run, list(PRESETS), "nonlinear_damping")
     run.add_argument("--rate", type=_number("rate [Hz]", 0.0), default=1000.0, metavar="HZ",
                      help="control rate [Hz] (default 1000)")
@@ -242,8 +373,41 @@ def build_parser() -> argparse.ArgumentParser:
                      help="ask for SCHED_FIFO, mlockall (and --cpu affinity); refusals are reported")
     run.add_argument("--cpu", type=int, default=None, help="with --rt: pin the control thread to this CPU")
     run.add_argument("--json", action="store_true",
-                     help='print {"cycles", "overruns", "period_error_us", "compute_us", "metrics", "faults"}')
+                     help='print {"cycles", "overruns", "period_error_us", "compute_us", "metrics", "faults"} '
+                          '(and "bus", the frame counters, with --backend can)')
+    can_opts = run.add_argument_group("--backend can")
+    _add_can_args(can_opts)
+    can_opts.add_argument("--bitrate", type=_number("bitrate [bit/s]", 0.0), default=1_000_000, metavar="BIT/S",
+                          help="nominal bit rate of the bus(es), for the bus plan (default 1000000)")
+    can_opts.add_argument("--response-timeout", type=_number("response timeout [s]", 0.0), default=None,
+                          metavar="S", help="how long a cycle waits for TPDOs and F/T answers after SYNC (default: "
+                                            "half a period; 1 s with --lockstep)")
+    can_opts.add_argument("--allow-overload", action="store_true",
+                          help="run even if the bus plan's load is above 90 %%")
     run.set_defaults(func=cmd_run)
+
+    cs = sub.add_parser(
+        "can-sim", help="serve simulated CiA 402 drives and an ATI sensor on a CAN bus",
+        description="The paper's arm as CAN devices in their own process: one CiA 402 drive per joint "
+                    "(NMT, SDO, CST state machine, PDOs on SYNC, heartbeat, EMCY) and an ATI Net CAN OEM "
+                    "sensor, answering any master — `nldamp run --backend can`, canopen, can-utils. The plant "
+                    "advances one period on every SYNC. Runs until SIGTERM/SIGINT (or --duration), then "
+                    "prints its frame counters as JSON.")
+    _add_can_args(cs)
+    cs.add_argument("--rate", type=_number("rate [Hz]", 0.0), default=500.0, metavar="HZ",
+                    help="the SYNC rate the drives ship with (the master writes its own, 0x1006; default 500)")
+    cs.add_argument("--lockstep", action="store_true",
+                    help="device time moves with SYNC only (heartbeats and timeouts in SYNC periods): "
+                         "pair with `nldamp run --lockstep` for a deterministic run on any machine")
+    cs.add_argument("--ideal", action="store_true", help="exact sensor (default: noise, bias, one sample late)")
+    cs.add_argument("--seed", type=int, default=0, help="seed of the simulated sensor noise")
+    cs.add_argument("--gap", type=_number("gap [m]", 0.0), default=0.05, metavar="M",
+                    help="initial distance from tool tip to surface [m] (default 0.05)")
+    cs.add_argument("--tilt", type=_number("tilt [rad]"), default=0.1, metavar="RAD",
+                    help="initial tool angle minus the surface normal angle [rad] (default 0.1)")
+    cs.add_argument("--duration", type=_number("duration [s]", 0.0), default=None, metavar="S",
+                    help="stop after this much device time [s]")
+    cs.set_defaults(func=cmd_can_sim)
     return parser
 
 

@@ -34,3 +34,18 @@ class FrameError(BackendError):
     Counted and dropped by the backend, never decoded into a value or a command. The message names
     the frame, the expected and the actual DLC or value.
     """
+
+
+class DeviceFault(BackendError):
+    """A device reported a failure or stopped answering (drive EMCY or fault state, lost
+    heartbeat, bus-off): latched by the backend until an explicit reset (enable()).
+
+    kind: a short machine-readable name ("emcy", "heartbeat_lost", "bus_off", …); joint: the
+    joint index (0-based) or None for the whole bus; values: what was seen.
+    """
+
+    def __init__(self, message: str, kind: str, joint: int | None = None, **values: object) -> None:
+        super().__init__(message)
+        self.kind = kind
+        self.joint = joint
+        self.values = values

@@ -50,6 +50,7 @@ class ControlOutput:
     rho: Vec       #: nonlinear damping ρ per axis
     p_e: Vec       #: measured tool pose
     damped: bool   #: the singularity-robust inverse was active
+    alpha: Vec | None = None   #: the joint acceleration α the torque commands (q̈ = α on the model)
     f_rate: Vec | None = None  #: Ḟ_s as the F/T filter estimated it, when the caller had it
 
 
@@ -97,11 +98,11 @@ class ForceController:
         f_meas, f_ref = _task_vector("f_meas", f_meas, self._n), _task_vector("f_ref", f_ref, self._n)
         t = terms if terms is not None else self.model.terms(q, qd)
         fl = force_loop_step(self.law, self._p_r, self._v_r, f_ref, f_meas, self.period)
-        tau, _, damped = inner_loops((t.pose, t.jacobian, t.jdot_qdot, t.mass, t.coriolis, t.gravity),
+        tau, alpha, damped = inner_loops((t.pose, t.jacobian, t.jdot_qdot, t.mass, t.coriolis, t.gravity),
                                      np.asarray(qd, dtype=float), fl.p_r, fl.v_r, fl.a_r, self.inner.kp,
                                      self.inner.kd, f_meas, self.inverse.threshold, self.inverse.lambda_max)
         self._p_r, self._v_r = fl.p_next, fl.v_next
-        return ControlOutput(tau, fl.p_r, fl.v_r, fl.a_r, fl.rho, t.pose, damped, f_rate)
+        return ControlOutput(tau, fl.p_r, fl.v_r, fl.a_r, fl.rho, t.pose, damped, alpha, f_rate)
 
 
 def _task_vector(name: str, value: Vec, n: int) -> Vec:

@@ -76,7 +76,14 @@ class _Device:
 
 
 class Robot(_Device, ABC):
-    """An arm of ``n_joints`` torque-controlled joints."""
+    """An arm of ``n_joints`` torque-controlled joints.
+
+    ``actuation_delay``: whole control periods between a :meth:`write` and the period over which
+    that torque acts, beyond the zero-order hold (0: it acts from the write on; 1: a CiA 402 CST
+    drive, which applies an RPDO at the next SYNC). The loop predicts the state that far ahead.
+    """
+
+    actuation_delay: int = 0
 
     def __init__(self, n_joints: int, clock: Clock, max_age: float = math.inf) -> None:
         super().__init__(clock, max_age)
@@ -116,11 +123,16 @@ class Robot(_Device, ABC):
             raise ConfigError(f"torque must be {self._n} finite values [N m], got {tau!r}")
         self._write(t)
 
-    def enable(self) -> None:
-        """Power the joints (drives to operation enabled); idempotent."""
+    def enable(self, hold: ArrayLike | None = None) -> None:
+        """Power the joints (drives to operation enabled) holding the torques ``hold`` [N m]
+        (default zero; the loop passes gravity compensation so that releasing the brakes does not
+        drop the arm) until the first :meth:`write`; idempotent."""
         self._check_open("enable")
         if not self._enabled:
-            self._enable()
+            h = np.zeros(self._n) if hold is None else np.asarray(hold, dtype=float)
+            if h.shape != (self._n,) or not np.all(np.isfinite(h)):
+                raise ConfigError(f"holding torque must be {self._n} finite values [N m], got {hold!r}")
+            self._enable(h)
             self._enabled = True
 
     def disable(self) -> None:
@@ -139,7 +151,7 @@ class Robot(_Device, ABC):
     def _write(self, tau: Vec) -> None: ...
 
     @abstractmethod
-    def _enable(self) -> None: ...
+    def _enable(self, hold: Vec) -> None: ...
 
     @abstractmethod
     def _disable(self) -> None: ...

@@ -21,6 +21,7 @@ GROUP = "nldamp.backends"
 #: name → "module:attribute"; imported only when asked for
 BUILTIN: dict[str, str] = {
     "sim": "nldamp.hal.sim:SimBackend",
+    "can": "nldamp.hal.can.backend:CanBackend",
 }
 
 

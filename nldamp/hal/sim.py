@@ -10,8 +10,10 @@ Disabling the robot engages the simulated brakes.
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import Any, Protocol
 
+from nldamp._validate import whole
 from nldamp.errors import ConfigError
 from nldamp.hal.base import ForceSensor, Robot
 from nldamp.model.base import Vec
@@ -39,9 +41,16 @@ class SimulatedWorld(Protocol):
 
 
 class SimRobot(Robot):
-    def __init__(self, world: SimulatedWorld, clock: Clock, max_age: float = math.inf) -> None:
+    """``actuation_delay`` > 0 makes the simulated joints act like CiA 402 CST drives: a torque
+    written in one cycle acts that many cycles later (the world gets each write's torque that
+    many writes on; the hold torque of enable() fills the gap)."""
+
+    def __init__(self, world: SimulatedWorld, clock: Clock, max_age: float = math.inf,
+                 actuation_delay: int = 0) -> None:
         super().__init__(world.n_joints, clock, max_age)
         self.world = world
+        self.actuation_delay = whole("actuation_delay", actuation_delay)
+        self._queue: deque[Vec] = deque()
 
     def _read(self) -> JointState:
         self.world.advance_to(self.clock.now())
@@ -51,10 +60,13 @@ class SimRobot(Robot):
     # the world integrates lazily: bring it up to now under the old torque or brake state first
     def _write(self, tau: Vec) -> None:
         self.world.advance_to(self.clock.now())
-        self.world.set_torque(tau)
+        self._queue.append(tau.copy())
+        self.world.set_torque(self._queue.popleft())
 
-    def _enable(self) -> None:
+    def _enable(self, hold: Vec) -> None:
         self.world.advance_to(self.clock.now())
+        self.world.set_torque(hold)
+        self._queue = deque([hold.copy()] * self.actuation_delay)
         self.world.brake(False)
 
     def _disable(self) -> None:
@@ -77,7 +89,8 @@ class SimForceSensor(ForceSensor):
 
 
 class SimBackend:
-    """``open(world=…, clock=…, max_age=…)`` → (SimRobot, SimForceSensor) sharing the world."""
+    """``open(world=…, clock=…, max_age=…, actuation_delay=0)`` → (SimRobot, SimForceSensor)
+    sharing the world."""
 
     @classmethod
     def open(cls, **options: Any) -> tuple[SimRobot, SimForceSensor]:
@@ -87,4 +100,5 @@ class SimBackend:
                               "SimBackend.open(world=SimWorld(...), clock=...)")
         world, clock = options["world"], options["clock"]
         max_age = options.get("max_age", math.inf)
-        return SimRobot(world, clock, max_age), SimForceSensor(world, clock, max_age)
+        delay = options.get("actuation_delay", 0)
+        return SimRobot(world, clock, max_age, delay), SimForceSensor(world, clock, max_age)

@@ -194,6 +194,7 @@ class ControlLoop:
         self._streak = 0
         self._saturated = 0
         self._tau = np.zeros(n)
+        self._alpha = np.zeros(n)  #: α commanded last cycle, for the state prediction over an actuation delay
         self._stop: SafeStop | None = None
         self._ramp: RateLimiter | None = None
         self._cycle = 0
@@ -226,9 +227,16 @@ class ControlLoop:
             self.warm_up(q)
             if self.config.tare_samples:
                 self.tare(q, self.config.tare_samples)
-        self.robot.enable()
+            self._enable_holding(q)
+        else:
+            self.robot.enable()
         self.state = LoopState.RUNNING
         self._ramp = None
+
+    def _enable_holding(self, q: Vec) -> None:
+        """Enable the drives holding gravity at joint angles q: no drop when the brakes open."""
+        g = self.controller.model.terms(q, np.zeros_like(q)).gravity
+        self.robot.enable(hold=np.clip(g, -self.limits.tau_max, self.limits.tau_max))
 
     def tare(self, q: Vec, samples: int) -> None:
         """Average ``samples`` fresh F/T samples, one per period, into the chain's bias (at rest,
@@ -263,7 +271,10 @@ class ControlLoop:
         self._stop = None
         self._missing = self._streak = self._saturated = 0
         self._rejects.clear()
-        self.robot.enable()
+        if self._last_js is not None:
+            self._enable_holding(self._last_js.q)
+        else:
+            self.robot.enable()
         self.state = LoopState.RUNNING
         self._ramp = None
 
@@ -420,8 +431,19 @@ class ControlLoop:
         if self._ramp is None:  # activation: bumpless reference, F_r ramps from the measured force
             self.controller.reset(js.q, js.qd)
             self._ramp = RateLimiter(task.value, self.config.force_ramp)
+            self._alpha = np.zeros_like(js.q)
         f_ref = self._ramp.step(f_target, self.config.period)
-        out = self.controller.step(js.q, js.qd, task.value, f_ref, terms, f_rate=task.rate)
+        q, qd = js.q, js.qd
+        if self.robot.actuation_delay:
+            # the torque written now acts one period later: control the state it will meet there,
+            # predicted under the acceleration commanded last period (q̈ = α on the model)
+            T = self.config.period * self.robot.actuation_delay
+            q = q + T * qd + 0.5 * T * T * self._alpha
+            qd = qd + T * self._alpha
+            terms = self.controller.model.terms(q, qd)
+        out = self.controller.step(q, qd, task.value, f_ref, terms, f_rate=task.rate)
+        if out.alpha is not None:
+            self._alpha = out.alpha
         if out.damped:
             self.report.damped_cycles += 1
         j = saturated(self.limits, out.tau)

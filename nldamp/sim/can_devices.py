@@ -137,12 +137,14 @@ from nldamp.hal.can.codec import (
     encode_emcy,
     encode_heartbeat,
     from_message,
+    interpolation_period,
     permille_to_torque,
     rad_per_s_to_counts_per_s,
     rad_to_counts,
     to_message,
 )
 from nldamp.hal.can.codec import ati_wrench_to_gauges as _wrench_to_gauges
+from nldamp.hal.can.config import EXAMPLE_SCALE
 from nldamp.hal.ft import SensorMounting, ToolLoad
 from nldamp.runtime.clock import RealTimeClock
 from nldamp.sim.plant import Plant
@@ -286,17 +288,6 @@ def _mapping_record(od: cod.ObjectDictionary, name: str, index: int, mapping: Se
 def _map_value(entry: PdoEntry) -> int:
     index, sub, bits = entry
     return index << 16 | sub << 8 | bits
-
-
-def interpolation_period(period: float) -> tuple[int, int]:
-    """0x60C2 (value U8, index INT8) for ``period`` [s]: period = value · 10^index, the largest
-    index that represents it exactly (1 ms → (1, −3), 500 µs → (5, −4))."""
-    for exponent in range(0, -7, -1):
-        value = period / 10.0**exponent
-        if 1 <= round(value) <= 255 and abs(value - round(value)) < 1e-6 * max(1.0, value):
-            return round(value), exponent
-    raise ConfigError(f"period {period!r} s is not a whole number of µs up to 255 s: cannot be written as "
-                      f"0x60C2 value · 10^index")
 
 
 def drive_object_dictionary(node: int, rated_torque_mnm: int, period: float,
@@ -1261,6 +1252,22 @@ class _Injected:
         return True
 
 
+class SyncClock:
+    """Device time that moves with SYNC only, one communication cycle period per SYNC: in a
+    lockstep run across processes the devices' heartbeats and timeouts then count SYNC periods,
+    as the master's lockstep clock does, whatever the machine's speed. (Without SYNC time stands
+    still: a master that dies is noticed only by a real-time run.)"""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def now(self) -> float:
+        return self.t
+
+    def sleep_until(self, deadline: float) -> None:
+        raise ConfigError("SyncClock moves with SYNC only: the devices never sleep on it")
+
+
 @dataclass
 class DeviceStats:
     """Counters of :class:`SimCanDevices` (what arrived and what became of it)."""
@@ -1289,11 +1296,6 @@ class _Port(Protocol):
     def send_tpdo(self, node: int, number: int, frame: Frame, seq: int) -> None: ...
 
     def heartbeat_allowed(self, node: int) -> bool: ...
-
-
-#: an example joint scale: 300 N m at 1000 ‰ (a 3 N m motor behind a 100:1 gear), a 17-bit
-#: encoder — 0.48 µrad per count and 0.3 N m per ‰ at the joint. An example only: use the robot's.
-EXAMPLE_SCALE = JointScale(rated_torque=300.0, counts_per_rev=2**17, gear_ratio=100.0)
 
 
 def scenario_devices(bus: can.BusABC, scenario: Scenario | None = None, *, nodes: Sequence[int] = (1, 2, 3),
@@ -1516,6 +1518,8 @@ class SimCanDevices:
             self._seq += 1
             self._faults = [f for f in self._faults if f.remaining is None or f.remaining > 0]  # spent ones
             self._release_late_at_sync()
+            if isinstance(self.clock, SyncClock):
+                self.clock.t += arm.period
             arm.on_sync(self._seq)  # time passes for the world whatever the NMT states
             return
         taken = False

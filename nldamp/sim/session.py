@@ -1,14 +1,15 @@
-"""A control session on the simulator: the world, the in-process backend's devices, the F/T
-chain, controller, supervisor, clock and loop, wired for ``nldamp run --backend sim``.
+"""The paper scenario as a control session: F/T chain, controller, supervisor, clock and loop on a
+backend's devices — the in-process simulator's (:func:`sim_session`, ``nldamp run --backend sim``)
+or any other's (:func:`backend_session`, e.g. CAN devices served by ``nldamp can-sim``).
 
 The same :class:`~nldamp.runtime.loop.ControlLoop` runs whatever the backend; this is where the
-simulator's side is assembled (the runtime itself never imports the simulator). Other backends
-plug their own devices into :func:`make_loop`.
+scenario's side is assembled (the runtime itself never imports the simulator).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -17,6 +18,7 @@ from nldamp.control.controller import ForceController
 from nldamp.control.force_loop import ForceLaw
 from nldamp.control.metrics import ForceMetrics
 from nldamp.control.position import PositionGains
+from nldamp.errors import BackendError
 from nldamp.hal import registry
 from nldamp.hal.base import ForceSensor, Robot
 from nldamp.hal.ft import ChainParams, KalmanParams, PassThrough, TaskFilter, WrenchChain, WrenchKalman
@@ -57,18 +59,68 @@ def make_loop(robot: Robot, sensor: ForceSensor, model: ArmModel, law: ForceLaw,
                        config)
 
 
+def paper_loop(scenario: Scenario, law: ForceLaw, robot: Robot, sensor: ForceSensor, clock: Clock,
+               rate_hz: float, ideal: bool = False, force_ramp: float | None = None,
+               observer: Callable[[np.void], None] | None = None) -> ControlLoop:
+    """The loop of the paper scenario on any backend's devices.
+
+    ideal: no filter, F_r stepped, no tare — the settings of ``nldamp simulate --rate``; else the
+    Kalman filter, F_r ramped and the sensor tared at start.
+    """
+    period, _ = periods(scenario, rate_hz)
+    ramp = force_ramp if force_ramp is not None else (math.inf if ideal else LoopConfig.force_ramp)
+    config = LoopConfig(rate_hz=1.0 / period, force_ramp=ramp, tare_samples=0 if ideal else 100)
+    filt: TaskFilter = PassThrough(3) if ideal else WrenchKalman(KalmanParams(period=period))
+    loop = make_loop(robot, sensor, scenario.arm, law, scenario_inner_gains(scenario, config.rate_hz).gains, clock,
+                     config, paper_limits(scenario.arm.n_joints), filt)
+    loop.observer = observer
+    return loop
+
+
+class MeasuredTrace:
+    """A loop observer keeping each cycle's time and measured task wrench (f_raw; a cycle without
+    a new sample holds the last one) — the force response where no plant trace exists."""
+
+    def __init__(self) -> None:
+        self.t: list[float] = []
+        self.w: list[np.ndarray] = []
+
+    def __call__(self, row: np.void) -> None:
+        w = row["f_raw"]
+        if np.all(np.isfinite(w)):
+            self.t.append(float(row["t"]))
+            self.w.append(np.array(w))
+
+    def metrics(self, scenario: Scenario, t0: float) -> ForceMetrics:
+        if not self.t:
+            raise BackendError("no F/T sample was recorded: nothing to measure")
+        t = np.array(self.t)
+        keep = t >= t0 - 1e-12
+        return trace_metrics(scenario, t[keep] - t0, np.array(self.w)[keep])
+
+
 @dataclass
-class SimSession:
+class Session:
+    """The paper scenario on a backend: run it, get the force metrics.
+
+    With a world (the in-process simulator) the metrics are the plant's, at the plant rate; else
+    those of the force the sensor measured, at the control rate (:class:`MeasuredTrace`).
+    """
+
     scenario: Scenario
-    world: SimWorld
     loop: ControlLoop
     clock: Clock
+    world: SimWorld | None = None
+    trace: MeasuredTrace | None = None
 
     def run(self) -> ForceMetrics:
-        """Run the scenario's duration through the loop; metrics of the plant trace from the
-        loop's first cycle on (a tare before it takes time with the drives off)."""
+        """Run the scenario's duration through the loop; metrics from the loop's first cycle on
+        (a tare before it takes time with the drives off)."""
         self.loop.run(self.scenario.f_ref, duration=self.scenario.duration)
         t0 = self.loop.t_active
+        if self.world is None:
+            assert self.trace is not None
+            return self.trace.metrics(self.scenario, t0)
         self.world.advance_to(t0 + self.scenario.duration)  # the last period's plant steps
         t, _, w = self.world.trace()
         keep = t >= t0 - 1e-12
@@ -79,8 +131,16 @@ class SimSession:
         self.loop.sensor.close()
 
 
+def backend_session(scenario: Scenario, law: ForceLaw, robot: Robot, sensor: ForceSensor, clock: Clock,
+                    rate_hz: float, ideal: bool = False) -> Session:
+    """The paper scenario on a backend's devices, measured by its sensor."""
+    trace = MeasuredTrace()
+    loop = paper_loop(scenario, law, robot, sensor, clock, rate_hz, ideal, observer=trace)
+    return Session(scenario, loop, clock, trace=trace)
+
+
 def sim_session(scenario: Scenario, law: ForceLaw, rate_hz: float, lockstep: bool = True,
-                ideal: bool = False, force_ramp: float | None = None, seed: int = 0) -> SimSession:
+                ideal: bool = False, force_ramp: float | None = None, seed: int = 0) -> Session:
     """The paper scenario through the in-process backend.
 
     ideal: the sensor reads the contact wrench exactly, no filter, F_r stepped — the settings of
@@ -95,9 +155,5 @@ def sim_session(scenario: Scenario, law: ForceLaw, rate_hz: float, lockstep: boo
     world = SimWorld(plant, sensor=sensor_model)
     # stale after more than 3 periods (3.5: clear of rounding at exactly 3)
     robot, sensor = registry.get("sim").open(world=world, clock=clock, max_age=3.5 * period)
-    ramp = force_ramp if force_ramp is not None else (math.inf if ideal else LoopConfig.force_ramp)
-    config = LoopConfig(rate_hz=1.0 / period, force_ramp=ramp, tare_samples=0 if ideal else 100)
-    filt: TaskFilter = PassThrough(3) if ideal else WrenchKalman(KalmanParams(period=period))
-    loop = make_loop(robot, sensor, scenario.arm, law, scenario_inner_gains(scenario, config.rate_hz).gains, clock,
-                     config, paper_limits(scenario.arm.n_joints), filt)
-    return SimSession(scenario, world, loop, clock)
+    loop = paper_loop(scenario, law, robot, sensor, clock, rate_hz, ideal, force_ramp)
+    return Session(scenario, loop, clock, world=world)

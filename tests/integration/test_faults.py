@@ -15,12 +15,12 @@ from nldamp.runtime.clock import LockstepClock
 from nldamp.runtime.loop import LoopConfig, LoopState
 from nldamp.runtime.safety import FaultCode, SafetyLimits
 from nldamp.sim.scenario import Scenario
-from nldamp.sim.session import SimSession, paper_limits, sim_session
+from nldamp.sim.session import Session, paper_limits, sim_session
 
 T = 1e-3
 
 
-def _session(duration: float = 1.5, ideal: bool = False, **limits: float) -> SimSession:
+def _session(duration: float = 1.5, ideal: bool = False, **limits: float) -> Session:
     session = sim_session(Scenario(duration=duration), PRESETS["nonlinear_damping"], 1000.0, lockstep=True,
                           ideal=ideal)
     if limits:
@@ -31,7 +31,7 @@ def _session(duration: float = 1.5, ideal: bool = False, **limits: float) -> Sim
     return session
 
 
-def _run(session: SimSession, seconds: float, at: Callable[[float], None] | None = None) -> list[np.void]:
+def _run(session: Session, seconds: float, at: Callable[[float], None] | None = None) -> list[np.void]:
     """Run the loop, calling ``at(t)`` between cycles with t the time since the loop's first cycle
     (after the start-up tare) of the cycle just run — so a fault injected from t on reaches the
     cycle at t + T; return the recorded cycles."""
@@ -47,7 +47,7 @@ def _run(session: SimSession, seconds: float, at: Callable[[float], None] | None
     return rows
 
 
-def _inject(session: SimSession, kind: str, start: float, stop: float = np.inf) -> Callable[[float], None]:
+def _inject(session: Session, kind: str, start: float, stop: float = np.inf) -> Callable[[float], None]:
     def at(t: float) -> None:
         if start <= t < stop:
             session.world.inject.add(kind)
@@ -57,11 +57,11 @@ def _inject(session: SimSession, kind: str, start: float, stop: float = np.inf) 
     return at
 
 
-def _f_n(rows: list[np.void], session: SimSession) -> np.ndarray:
+def _f_n(rows: list[np.void], session: Session) -> np.ndarray:
     return np.array([r["f_meas"][:2] @ session.scenario.normal for r in rows])
 
 
-def _assert_safe_stop(session: SimSession, rows: list[np.void], code: FaultCode) -> None:
+def _assert_safe_stop(session: Session, rows: list[np.void], code: FaultCode) -> None:
     """Latched fault of ``code``; torque blended from the last command, clipped, no jump; then disabled."""
     faults = session.loop.report.faults
     assert [f.code for f in faults] == [code], [f.message for f in faults]

@@ -197,6 +197,17 @@ def mapping_dlc(mapping: Sequence[PdoEntry]) -> int:
     return sum(bits for _, _, bits in mapping) // 8
 
 
+def interpolation_period(period: float) -> tuple[int, int]:
+    """0x60C2 (value U8, index INT8) for ``period`` [s]: period = value · 10^index, the largest
+    index that represents it exactly (1 ms → (1, −3), 500 µs → (5, −4))."""
+    for exponent in range(0, -7, -1):
+        value = period / 10.0**exponent
+        if 1 <= round(value) <= 255 and abs(value - round(value)) < 1e-6 * max(1.0, value):
+            return round(value), exponent
+    raise ConfigError(f"period {period!r} s is not a whole number of µs up to 255 s: cannot be written as "
+                      f"0x60C2 value · 10^index")
+
+
 _RPDO1 = struct.Struct("<Hh")
 _TPDO1 = struct.Struct("<Hh")
 _TPDO2 = struct.Struct("<ii")

@@ -1,0 +1,225 @@
+"""The SocketCAN backend: CiA 402 drives in cyclic synchronous torque mode and an ATI F/T sensor.
+
+``CanBackend.open(config=CanConfig(...), clock=..., interface="socketcan", channel="can0")``
+checks the bus plan, reads the sensor's calibration, configures every drive over SDO and starts
+them (:mod:`.setup`), and returns a :class:`CanRobot` and a :class:`CanForceSensor` over one
+:class:`~.master.CanMaster`. From then on the path is cyclic and ours:
+
+* :meth:`CanRobot.read` runs the cycle's exchange (SYNC → TPDOs and the F/T answer) and returns
+  the joint state sampled at that SYNC; :meth:`CanRobot.write` sends the RPDOs, applied at the
+  next SYNC (one period of transport delay, as on every CST drive);
+* :meth:`CanForceSensor.read` returns the F/T sample of the same exchange (it runs an exchange
+  itself when the robot has not, e.g. while the loop tares the sensor with the drives off);
+* :meth:`CanRobot.enable` walks the CiA 402 state machine to operation enabled over the RPDO
+  controlword, one step per period, resetting drive faults (it is the explicit reset of a
+  latched fault); :meth:`CanRobot.disable` sends disable voltage;
+* close: disable, one more SYNC so it takes effect, NMT reset communication (the drives stop
+  watching our heartbeat and return to pre-operational), the buses are released.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Any
+
+import can
+import numpy as np
+
+from nldamp.errors import BackendError, ConfigError, DeviceFault, SensorFault, StaleData
+from nldamp.hal.base import ForceSensor, Robot
+from nldamp.hal.can.busplan import Bus, BusPlan
+from nldamp.hal.can.codec import (
+    CW_DISABLE_VOLTAGE,
+    CW_ENABLE_OPERATION,
+    DriveState,
+    NmtCommand,
+    ati_status_errors,
+    next_controlword,
+    torque_to_permille,
+)
+from nldamp.hal.can.config import CanConfig
+from nldamp.hal.can.master import CanMaster
+from nldamp.hal.can.setup import AtiInfo, DriveInfo, configure_drives, read_ati
+from nldamp.model.base import Vec
+from nldamp.types import Clock, JointState, Wrench
+
+log = logging.getLogger(__name__)
+
+
+class _Buses:
+    """The buses the backend opened itself, shut down once both devices are closed."""
+
+    def __init__(self, owned: list[can.BusABC]) -> None:
+        self.owned = owned
+        self.users = 2
+
+    def release(self) -> None:
+        self.users -= 1
+        if self.users == 0:
+            for bus in self.owned:
+                bus.shutdown()
+
+
+class CanRobot(Robot):
+    actuation_delay = 1  #: an RPDO is applied at the SYNC after the one whose TPDOs it answers
+
+    def __init__(self, master: CanMaster, clock: Clock, max_age: float, buses: _Buses,
+                 drives: list[DriveInfo], plan: BusPlan) -> None:
+        super().__init__(len(master.drives), clock, max_age)
+        self.master = master
+        self.drives = drives  #: what each drive reported at set-up
+        self.plan = plan
+        self._buses = buses
+
+    def _read(self) -> JointState:
+        self.master.exchange()
+        q, qd, tau, stamp, seq = self.master.joint_arrays()
+        if seq < 0:
+            silent = [d.node for d in self.master.drives if d.seq < 0]
+            raise StaleData(f"no complete joint state yet: drive(s) {silent} sent no TPDO1/TPDO2")
+        return JointState(q, qd, stamp, seq, tau)
+
+    def _write(self, tau: Vec) -> None:
+        if self.master.fault is not None:
+            raise self.master.fault
+        self.master.send_torques(tau, CW_ENABLE_OPERATION)
+
+    def _enable(self, hold: Vec) -> None:
+        """Walk every drive to operation enabled, one controlword per period, the holding torque
+        in the same RPDOs (clears the latch). Returns one period after the SYNC that found every
+        drive enabled, so that the next exchange keeps the SYNC period."""
+        m = self.master
+        m.reset()
+        T = m.config.period
+        steps = max(4, math.ceil(m.config.enable_timeout / T))
+        pm = {d.node: torque_to_permille(float(hold[d.joint]), d.scale, limit=d.limit) for d in m.drives}
+        for _ in range(steps):
+            if m.seq:
+                self.clock.sleep_until(m.stamp + T)  # SYNCs a period apart, also after a read
+            m.exchange()
+            states = m.states()
+            if all(s is DriveState.OPERATION_ENABLED for s in states.values()):
+                m.watch_state = True
+                log.info("drives %s in operation enabled", list(states))
+                self.clock.sleep_until(m.stamp + T)
+                return
+            words = {d.node: next_controlword(states[d.node] or DriveState.SWITCH_ON_DISABLED,
+                                              DriveState.OPERATION_ENABLED, d.controlword) for d in m.drives}
+            m.send_controlwords(words, pm)
+        m.send_controlwords(CW_DISABLE_VOLTAGE)
+        detail = ", ".join(f"drive {d.node}: " + ("no TPDO (not NMT operational?)" if d.state is None else
+                                                  f"{d.state.value} (statusword {d.statusword:#06x})")
+                           for d in m.drives)
+        raise BackendError(f"the drives did not reach operation enabled within {m.config.enable_timeout:g} s: "
+                           f"{detail}")
+
+    def _disable(self) -> None:
+        self.master.watch_state = False
+        self.master.send_controlwords(CW_DISABLE_VOLTAGE)
+
+    def _close(self) -> None:
+        m = self.master
+        try:
+            try:
+                m.exchange()  # the SYNC at which disable voltage takes effect
+            except DeviceFault:
+                pass
+            m.nmt(NmtCommand.RESET_COMMUNICATION)
+        finally:
+            self._buses.release()
+
+
+class CanForceSensor(ForceSensor):
+    """The ATI sensor's samples in its own frame [N, N m] (calibration matrix × gauges / counts)."""
+
+    def __init__(self, master: CanMaster, info: AtiInfo, clock: Clock, max_age: float, buses: _Buses) -> None:
+        super().__init__(clock, max_age)
+        self.master = master
+        self.info = info
+        self._to_si = np.ascontiguousarray(info.to_si)
+        self._buses = buses
+        self._taken = -1  #: the exchange whose sample was returned last
+
+    def _read(self) -> Wrench | None:
+        m = self.master
+        if self._taken == m.seq:  # this exchange's sample is spent: the robot has not read since
+            m.exchange()
+        self._taken = m.seq
+        if m.ft is None or m.ft_seq != m.seq:
+            return None
+        status, gauges = m.ft
+        if status:
+            errors = ati_status_errors(status)
+            raise SensorFault(f"ATI sensor {self.info.serial} status {status:#06x}: {', '.join(errors) or 'error'}")
+        return Wrench(self._to_si @ np.asarray(gauges, dtype=float), m.stamp, m.seq)
+
+    def _close(self) -> None:
+        self._buses.release()
+
+
+class CanBackend:
+    """``open(config=CanConfig, clock=…, interface="socketcan", channel="can0", sensor_channel=None,
+    bitrate=1_000_000, max_age=…, allow_overload=False)`` → (CanRobot, CanForceSensor).
+
+    Instead of interface/channel, ``bus=`` (and ``sensor_bus=``) hand in python-can buses the
+    caller owns (tests use the ``virtual`` interface). The bus plan is checked first (ConfigError
+    above 90 % load unless ``allow_overload``; warnings are logged and kept in ``plan``).
+    """
+
+    @classmethod
+    def open(cls, **options: Any) -> tuple[CanRobot, CanForceSensor]:
+        known = {"config", "clock", "interface", "channel", "sensor_channel", "bitrate", "bus", "sensor_bus",
+                 "max_age", "allow_overload"}
+        unknown = set(options) - known
+        if unknown:
+            raise ConfigError(f"unknown CAN backend option(s) {sorted(unknown)}; known: {sorted(known)}")
+        config, clock = options.get("config"), options.get("clock")
+        if not isinstance(config, CanConfig) or clock is None:
+            raise ConfigError("the can backend needs config=CanConfig(...) and clock=...")
+        if config.sensor is None:
+            raise ConfigError("the can backend needs the F/T sensor: CanConfig(sensor=AtiConfig(base=...))")
+        bitrate = float(options.get("bitrate", 1_000_000))
+        max_age = float(options.get("max_age", 3.5 * config.period))
+        channel = options.get("channel")
+        sensor_channel = options.get("sensor_channel")
+        arm_name = str(channel or getattr(options.get("bus"), "channel_info", "can"))
+        sensor_name = None if sensor_channel is None and options.get("sensor_bus") is None else \
+            str(sensor_channel or getattr(options.get("sensor_bus"), "channel_info", "can-ft"))
+        if sensor_name == arm_name:
+            sensor_name = f"{sensor_name} (sensor)"
+        plan = config.plan(Bus(arm_name, bitrate), None if sensor_name is None else Bus(sensor_name, bitrate),
+                           allow_overload=bool(options.get("allow_overload", False)))
+        for warning in plan.warnings:
+            log.warning("bus plan: %s", warning)
+        owned: list[can.BusABC] = []
+        try:
+            arm_bus = options.get("bus")
+            if arm_bus is None:
+                if channel is None:
+                    raise ConfigError("the can backend needs channel= (e.g. 'can0', 'vcan0') or bus=")
+                arm_bus = _open_bus(options.get("interface", "socketcan"), str(channel), bitrate)
+                owned.append(arm_bus)
+            sensor_bus = options.get("sensor_bus")
+            if sensor_bus is None and sensor_channel is not None:
+                sensor_bus = _open_bus(options.get("interface", "socketcan"), str(sensor_channel), bitrate)
+                owned.append(sensor_bus)
+            info = read_ati(sensor_bus or arm_bus, config.sensor, config.sdo_timeout)
+            log.info("%s", info.describe())
+            drives = configure_drives(arm_bus, config)
+            master = CanMaster(config, clock, arm_bus, sensor_bus)
+        except BaseException:
+            for bus in owned:
+                bus.shutdown()
+            raise
+        buses = _Buses(owned)
+        return (CanRobot(master, clock, max_age, buses, drives, plan),
+                CanForceSensor(master, info, clock, max_age, buses))
+
+
+def _open_bus(interface: object, channel: str, bitrate: float) -> can.BusABC:
+    try:
+        return can.Bus(interface=str(interface), channel=channel, bitrate=int(bitrate))
+    except (can.CanError, OSError, ValueError) as exc:
+        raise BackendError(f"cannot open CAN interface {interface} channel {channel}: {exc} (is the interface "
+                           f"up? `ip link show {channel}`; for development see deploy/vcan-setup.sh)") from exc

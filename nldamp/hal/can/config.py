@@ -1,0 +1,146 @@
+"""What the SocketCAN backend needs to know about a robot: node IDs, scaling, the sensor, timing.
+
+All values are SI at the joint (N m, rad, s) and validated when built: a bad value is a
+ConfigError naming the field, the value and what is allowed, before anything is sent on a bus.
+:meth:`CanConfig.plan` checks the cyclic traffic against the bus budget (:mod:`.busplan`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+from nldamp._validate import positive, whole
+from nldamp.errors import ConfigError
+from nldamp.hal.can.busplan import Bus, BusPlan, plan_buses
+from nldamp.hal.can.codec import INT16_MAX, JointScale, ati_ids, interpolation_period
+
+#: an example joint scale: 300 N m at 1000 ‰ (a 3 N m motor behind a 100:1 gear), a 17-bit
+#: encoder — 0.48 µrad per count and 0.3 N m per ‰ at the joint. The simulated drives ship with
+#: it; an example only: use the robot's.
+EXAMPLE_SCALE = JointScale(rated_torque=300.0, counts_per_rev=2**17, gear_ratio=100.0)
+
+@dataclass(frozen=True)
+class CanJoint:
+    """One joint: its drive's CANopen node id, its scaling, and the torque the drive may be
+    asked for [N m at the joint] (None: the whole INT16 ‰ range of the drive)."""
+
+    node: int
+    scale: JointScale
+    torque_limit: float | None = None
+
+    def __post_init__(self) -> None:
+        whole("joint node id", self.node, 1)
+        if self.node > 127:
+            raise ConfigError(f"joint node id must be 1..127, got {self.node}")
+        if self.torque_limit is not None:
+            positive(f"torque_limit of node {self.node} [N m]", self.torque_limit)
+
+    @property
+    def permille_limit(self) -> int:
+        """The torque clamp in ‰ of rated torque (what the RPDO may carry)."""
+        if self.torque_limit is None:
+            return INT16_MAX
+        return min(INT16_MAX, math.floor(self.torque_limit / self.scale.rated_torque * 1000.0))
+
+
+@dataclass(frozen=True)
+class AtiConfig:
+    """The ATI Net CAN OEM sensor: base ID (CAN IDs base << 4 | opcode), the calibration to
+    select at start (0..15), and optionally the serial number it must report."""
+
+    base: int = 0x68
+    calibration: int = 0
+    serial: str | None = None
+
+    def __post_init__(self) -> None:
+        ati_ids(self.base)  # validates the base
+        if isinstance(self.calibration, bool) or not isinstance(self.calibration, int) \
+                or not 0 <= self.calibration <= 15:
+            raise ConfigError(f"ATI calibration index must be 0..15, got {self.calibration!r}")
+
+
+@dataclass(frozen=True)
+class CanConfig:
+    """The arm's drives and the sensor.
+
+    period [s]: the SYNC period (= control period), written to 0x1006 and 0x60C2;
+    master_node: our node id, whose heartbeat the drives consume (0x1016); heartbeat_period [s]:
+    our heartbeat and the drives' (0x1017); heartbeat_misses: periods without a heartbeat before
+    either side calls the other lost; abort_connection_option: the drives' reaction to losing
+    ours (0x6007: 1 fault, 2 disable voltage, 3 quick stop); response_timeout [s]: how long a
+    cycle waits for the TPDOs and the F/T answer after SYNC (None: half a period; a lockstep run
+    on a slow machine needs more); sdo_timeout [s] for each set-up transfer; enable_timeout [s]:
+    the CiA 402 state machine must reach operation enabled within it.
+    """
+
+    joints: tuple[CanJoint, ...]
+    period: float = 1e-3
+    sensor: AtiConfig | None = field(default_factory=AtiConfig)
+    master_node: int = 0x7F
+    heartbeat_period: float = 0.05
+    heartbeat_misses: int = 3
+    abort_connection_option: int = 1
+    response_timeout: float | None = None
+    sdo_timeout: float = 0.5
+    enable_timeout: float = 0.5
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "joints", tuple(self.joints))
+        if not self.joints:
+            raise ConfigError("a CAN arm needs at least one joint")
+        nodes = [j.node for j in self.joints]
+        if len(set(nodes)) != len(nodes):
+            raise ConfigError(f"joint node ids must be distinct, got {nodes}")
+        whole("master_node", self.master_node, 1)
+        if self.master_node > 127 or self.master_node in nodes:
+            raise ConfigError(f"master_node must be 1..127 and not a drive's id {nodes}, got {self.master_node}")
+        positive("period [s]", self.period)
+        interpolation_period(self.period)  # representable in 0x60C2
+        if abs(self.period * 1e6 - round(self.period * 1e6)) > 1e-6:
+            raise ConfigError(f"period must be a whole number of µs (0x1006), got {self.period!r} s")
+        hb_ms = self.heartbeat_period * 1e3
+        if not (1 <= round(hb_ms) <= 0xFFFF and abs(hb_ms - round(hb_ms)) < 1e-9):
+            raise ConfigError(f"heartbeat_period must be a whole number of ms, 1..65535, got {self.heartbeat_period!r} s")
+        whole("heartbeat_misses", self.heartbeat_misses, 2)
+        if self.abort_connection_option not in (1, 2, 3):
+            raise ConfigError(f"abort_connection_option (0x6007) must be 1 (fault), 2 (disable voltage) or "
+                              f"3 (quick stop), got {self.abort_connection_option!r}")
+        if self.response_timeout is not None:
+            positive("response_timeout [s]", self.response_timeout)
+        positive("sdo_timeout [s]", self.sdo_timeout)
+        positive("enable_timeout [s]", self.enable_timeout)
+
+    @classmethod
+    def make(cls, nodes: Sequence[int], scales: JointScale | Sequence[JointScale], **options: object) -> CanConfig:
+        """One joint per node id, with one scale for all or one each."""
+        per = [scales] * len(nodes) if isinstance(scales, JointScale) else list(scales)
+        if len(per) != len(nodes):
+            raise ConfigError(f"give one JointScale per joint ({len(nodes)}), got {len(per)}")
+        return cls(tuple(CanJoint(n, s) for n, s in zip(nodes, per, strict=True)), **options)  # type: ignore[arg-type]
+
+    @property
+    def nodes(self) -> tuple[int, ...]:
+        return tuple(j.node for j in self.joints)
+
+    @property
+    def wait(self) -> float:
+        """How long a cycle waits for its answers [s]."""
+        return self.response_timeout if self.response_timeout is not None else 0.5 * self.period
+
+    @property
+    def heartbeat_timeout(self) -> float:
+        """A heartbeat is lost after this long without one [s]."""
+        return self.heartbeat_misses * self.heartbeat_period
+
+    def plan(self, arm_bus: Bus, sensor_bus: Bus | None = None, *, allow_overload: bool = False) -> BusPlan:
+        """The bus plan of this arm at 1/period: the sensor on ``sensor_bus`` if given, else on
+        the arm's bus. Refuses (ConfigError) a load above 90 % unless ``allow_overload``."""
+        buses = [arm_bus] if sensor_bus is None else [arm_bus, sensor_bus]
+        placement = dict.fromkeys(self.nodes, arm_bus.name)
+        base = None if self.sensor is None else self.sensor.base
+        ati_bus = None if base is None else (sensor_bus or arm_bus).name
+        return plan_buses(buses, placement, 1.0 / self.period, ati_base=base, ati_bus=ati_bus,
+                          heartbeat_period=self.heartbeat_period, master_node=self.master_node,
+                          allow_overload=allow_overload)

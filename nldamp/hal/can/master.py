@@ -1,0 +1,379 @@
+"""The cyclic path on the bus: one exchange per control period, no SDO, no helper threads.
+
+An exchange (DESIGN §4 cycle), all in the caller's thread:
+
+1. everything already received is handled first: EMCY, heartbeats and error frames are
+   supervised; a PDO or F/T answer that arrives now belongs to an earlier SYNC, so it is counted
+   as late and dropped;
+2. our heartbeat goes out when due; each drive's heartbeat must have come within the timeout;
+3. SYNC on the arm's bus and the READ_SG request to the F/T sensor (its own bus or the same);
+4. the TPDOs of every drive and the two F/T answers are collected until all are in or the
+   response timeout ends (a missing one leaves that value as it was, with its old stamp).
+
+The torques go out as RPDOs (:meth:`CanMaster.send_torques`) before the next SYNC, which the
+drives apply at it. Malformed frames (unknown ID, wrong DLC, bad value) are counted and dropped,
+never decoded into a value. Any drive fault — an EMCY with a non-zero code, a lost heartbeat or a
+heartbeat from a drive that has left NMT operational, a drive that leaves operation enabled while
+the arm is enabled, bus-off, a failed send — is latched: every drive gets quick stop at once and
+the fault is raised (:class:`~nldamp.errors.DeviceFault`) by every exchange until :meth:`reset`.
+
+Limitation (CANopen's, not ours): a PDO carries no cycle number, so a TPDO delayed past the next
+SYNC is indistinguishable from that SYNC's own and is taken as it.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from nldamp.errors import DeviceFault, FrameError
+from nldamp.hal.can.codec import (
+    CW_DISABLE_VOLTAGE,
+    CW_QUICK_STOP,
+    EMCY_BASE,
+    HEARTBEAT_BASE,
+    TPDO1_BASE,
+    TPDO2_BASE,
+    AtiOp,
+    DriveState,
+    FrameKind,
+    NmtCommand,
+    NmtState,
+    ati_id,
+    classify,
+    counts_per_s_to_rad_per_s,
+    counts_to_rad,
+    decode_ati_sg_even,
+    decode_ati_sg_odd,
+    decode_emcy,
+    decode_heartbeat,
+    decode_tpdo1,
+    decode_tpdo2,
+    drive_state,
+    encode_ati_request,
+    encode_heartbeat,
+    encode_nmt,
+    encode_rpdo1,
+    encode_sync,
+    from_message,
+    join_ati_gauges,
+    permille_to_torque,
+    to_message,
+    torque_to_permille,
+)
+from nldamp.hal.can.config import CanConfig
+from nldamp.types import Clock
+
+log = logging.getLogger(__name__)
+
+#: SocketCAN error classes in the ID of an error frame (linux/can/error.h)
+CAN_ERR_BUSOFF = 0x040
+CAN_ERR_CRTL = 0x004
+
+
+@dataclass
+class BusStats:
+    """Frame counters of the cyclic path (never reset)."""
+
+    exchanges: int = 0
+    sent: int = 0
+    received: int = 0
+    late: int = 0              #: PDOs / F/T answers that came after their exchange
+    missing_tpdo: int = 0      #: TPDOs that did not come within the response timeout
+    missing_ft: int = 0
+    malformed: int = 0         #: unknown ID, wrong DLC, bad value: dropped
+    emcy: int = 0
+    heartbeats: int = 0
+    error_frames: int = 0
+    send_errors: int = 0
+    malformed_log: list[str] = field(default_factory=list)  #: the first few, for the report
+
+    def to_dict(self) -> dict[str, int]:
+        return {k: v for k, v in self.__dict__.items() if isinstance(v, int)}
+
+
+class _Drive:
+    """What the master knows of one drive."""
+
+    __slots__ = ("node", "joint", "scale", "limit", "statusword", "torque", "position", "velocity",
+                 "seq1", "seq2", "stamp", "seq", "heartbeat", "nmt", "controlword")
+
+    def __init__(self, node: int, joint: int, config: CanConfig) -> None:
+        j = config.joints[joint]
+        self.node, self.joint, self.scale, self.limit = node, joint, j.scale, j.permille_limit
+        self.statusword: int | None = None
+        self.torque = 0
+        self.position: int | None = None
+        self.velocity = 0
+        self.seq1 = self.seq2 = -1  #: exchange whose TPDO1 / TPDO2 was received last
+        self.stamp = -math.inf      #: time of the SYNC of the last complete sample
+        self.seq = -1
+        self.heartbeat: float | None = None
+        self.nmt: NmtState | None = None
+        self.controlword = CW_DISABLE_VOLTAGE
+
+    @property
+    def state(self) -> DriveState | None:
+        return None if self.statusword is None else drive_state(self.statusword)
+
+
+class CanMaster:
+    """The cyclic exchange over the arm's bus and the sensor's (the same bus, or its own)."""
+
+    def __init__(self, config: CanConfig, clock: Clock, arm_bus: can.BusABC,
+                 sensor_bus: can.BusABC | None = None) -> None:
+        self.config, self.clock = config, clock
+        self.arm_bus = arm_bus
+        self.sensor_bus = sensor_bus if sensor_bus is not None else arm_bus
+        self.stats = BusStats()
+        self.drives = [_Drive(n, i, config) for i, n in enumerate(config.nodes)]
+        self._by_node = {d.node: d for d in self.drives}
+        self.seq = 0
+        self.stamp = 0.0
+        self.fault: DeviceFault | None = None
+        self.watch_state = False  #: drives must stay operation enabled (set while the arm is enabled)
+        self._hb_next: float | None = None
+        self._hb_msg = to_message(encode_heartbeat(config.master_node, NmtState.OPERATIONAL))
+        self._sync_msg = to_message(encode_sync())
+        base = None if config.sensor is None else config.sensor.base
+        self._ati_base = base
+        self._ati_request = None if base is None else to_message(encode_ati_request(base, AtiOp.READ_SG))
+        self._ati_ids = () if base is None else (ati_id(base, AtiOp.READ_SG), ati_id(base, AtiOp.SG_ODD))
+        self._ft_even: tuple[int, tuple[int, int, int]] | None = None
+        self._ft_odd: tuple[int, int, int] | None = None
+        #: the F/T answer of the last exchange: (status, gauges SG0..SG5) or None if incomplete
+        self.ft: tuple[int, tuple[int, int, int, int, int, int]] | None = None
+        self.ft_seq = -1
+        # ID → handler of the frames a cycle expects on each bus
+        self._tpdo1 = {TPDO1_BASE + d.node: d for d in self.drives}
+        self._tpdo2 = {TPDO2_BASE + d.node: d for d in self.drives}
+
+    # ---------------------------------------------------------------- the exchange
+
+    def exchange(self) -> None:
+        """One cycle's SYNC, F/T request and answers; raises DeviceFault while a fault is latched."""
+        now = self.clock.now()
+        self._drain()
+        self._heartbeats(now)
+        self.seq += 1
+        self.stamp = now
+        self.stats.exchanges += 1
+        self._ft_even = self._ft_odd = None
+        self.ft = None
+        self._send(self.arm_bus, self._sync_msg)
+        if self._ati_request is not None:
+            self._send(self.sensor_bus, self._ati_request)
+        end = time.perf_counter() + self.config.wait
+        self._collect(self.arm_bus, end, self._arm_complete)
+        if self.sensor_bus is not self.arm_bus and self._ati_request is not None:
+            self._collect(self.sensor_bus, end, self._ft_complete)
+        missing = sum(d.seq1 != self.seq or d.seq2 != self.seq for d in self.drives)
+        self.stats.missing_tpdo += missing
+        if self._ati_request is not None and self.ft is None:
+            self.stats.missing_ft += 1
+        if self.watch_state and self.fault is None:
+            for d in self.drives:
+                if d.seq1 == self.seq and d.state is not DriveState.OPERATION_ENABLED:
+                    self._latch(f"drive {d.node} (joint {d.joint + 1}) left operation enabled: {d.state.value if d.state else '?'} "
+                                f"(statusword {d.statusword:#06x})", "drive_state", d.joint, node=d.node,
+                                statusword=d.statusword)
+        if self.fault is not None:
+            raise self.fault
+
+    def _arm_complete(self) -> bool:
+        s = self.seq
+        drives_in = all(d.seq1 == s and d.seq2 == s for d in self.drives)
+        return drives_in and (self.sensor_bus is not self.arm_bus or self._ati_request is None or self.ft is not None)
+
+    def _ft_complete(self) -> bool:
+        return self.ft is not None
+
+    def _collect(self, bus: can.BusABC, end: float, complete: object) -> None:
+        done = complete  # a bound method returning bool
+        while not done():  # type: ignore[operator]
+            left = end - time.perf_counter()
+            if left <= 0:
+                return
+            msg = bus.recv(timeout=left)
+            if msg is None:
+                return
+            self._handle(msg, current=True)
+
+    def _drain(self) -> None:
+        buses = (self.arm_bus,) if self.sensor_bus is self.arm_bus else (self.arm_bus, self.sensor_bus)
+        for bus in buses:
+            while (msg := bus.recv(timeout=0.0)) is not None:
+                self._handle(msg, current=False)
+
+    # ---------------------------------------------------------------- receiving
+
+    def _handle(self, msg: can.Message, current: bool) -> None:
+        self.stats.received += 1
+        if msg.is_error_frame:
+            self._error_frame(msg)
+            return
+        cid = msg.arbitration_id
+        try:
+            if (d := self._tpdo1.get(cid)) is not None:
+                if current:
+                    p1 = decode_tpdo1(from_message(msg))
+                    drive_state(p1.statusword)  # a pattern that is no state is malformed
+                    d.statusword, d.torque, d.seq1 = p1.statusword, p1.torque_actual, self.seq
+                    self._complete(d)
+                else:
+                    self.stats.late += 1
+                return
+            if (d := self._tpdo2.get(cid)) is not None:
+                if current:
+                    p2 = decode_tpdo2(from_message(msg))
+                    d.position, d.velocity, d.seq2 = p2.position, p2.velocity, self.seq
+                    self._complete(d)
+                else:
+                    self.stats.late += 1
+                return
+            if cid in self._ati_ids and self._ati_base is not None:
+                if not current or self.ft is not None:
+                    self.stats.late += 1
+                    return
+                frame = from_message(msg)
+                if cid == self._ati_ids[0]:
+                    self._ft_even = decode_ati_sg_even(frame, self._ati_base)
+                    self._ft_odd = None
+                else:
+                    self._ft_odd = decode_ati_sg_odd(frame, self._ati_base)
+                if self._ft_even is not None and self._ft_odd is not None:
+                    self.ft = join_ati_gauges(self._ft_even[0], self._ft_even[1], self._ft_odd)
+                    self.ft_seq = self.seq
+                return
+            frame = from_message(msg)
+            kind, node = classify(frame, self._by_node, self._ati_base, master_node=self.config.master_node)
+            if kind is FrameKind.EMCY and node is not None:
+                self._emcy(decode_emcy(frame), self._by_node[node])
+            elif kind is FrameKind.HEARTBEAT and node in self._by_node:
+                self._heartbeat_of(self._by_node[node], decode_heartbeat(frame).state)
+            # our own heartbeat echoed, SDO answers after set-up, other ATI answers: not cyclic data
+        except FrameError as exc:
+            self.stats.malformed += 1
+            if len(self.stats.malformed_log) < 20:
+                self.stats.malformed_log.append(str(exc))
+            log.debug("dropped: %s", exc)
+
+    def _complete(self, d: _Drive) -> None:
+        if d.seq1 == self.seq and d.seq2 == self.seq:
+            d.stamp, d.seq = self.stamp, self.seq
+
+    def _emcy(self, emcy: object, d: _Drive) -> None:
+        self.stats.emcy += 1
+        code, register = emcy.code, emcy.register  # type: ignore[attr-defined]
+        if code == 0:
+            log.info("drive %d: EMCY error reset", d.node)
+            return
+        self._latch(f"drive {d.node} (joint {d.joint + 1}) EMCY {code:#06x}, error register {register:#04x}",
+                    "emcy", d.joint, node=d.node, code=code, register=register)
+
+    def _heartbeat_of(self, d: _Drive, state: NmtState) -> None:
+        self.stats.heartbeats += 1
+        d.heartbeat, d.nmt = self.clock.now(), state
+        # a heartbeat queued before NMT start took effect says pre-operational: only one sent
+        # after this drive's first TPDO (it is operational then) can report a change
+        if state is not NmtState.OPERATIONAL and d.seq1 >= 0:
+            what = "rebooted (boot-up message)" if state is NmtState.BOOTUP else f"is NMT {state.name.lower()}"
+            self._latch(f"drive {d.node} (joint {d.joint + 1}) {what}", "nmt_state", d.joint, node=d.node,
+                        nmt=state.name)
+
+    def _error_frame(self, msg: can.Message) -> None:
+        self.stats.error_frames += 1
+        cid = msg.arbitration_id
+        if cid & CAN_ERR_BUSOFF:
+            self._latch(f"bus {msg.channel or self.arm_bus.channel_info}: bus-off", "bus_off", None,
+                        error_class=cid)
+        else:
+            log.warning("CAN error frame on %s: class %#x, data %s", msg.channel, cid, bytes(msg.data).hex())
+
+    # ---------------------------------------------------------------- sending
+
+    def _send(self, bus: can.BusABC, msg: can.Message) -> None:
+        try:
+            bus.send(msg)
+            self.stats.sent += 1
+        except (can.CanError, OSError) as exc:
+            self.stats.send_errors += 1
+            self._latch(f"bus {bus.channel_info}: send failed ({exc})", "send_failed", None)
+
+    def _heartbeats(self, now: float) -> None:
+        cfg = self.config
+        if self._hb_next is None:  # the cyclic path starts: we and the drives are watched from now
+            self._hb_next = now
+            for d in self.drives:
+                d.heartbeat = now if d.heartbeat is None else d.heartbeat
+        if now >= self._hb_next:
+            self._send(self.arm_bus, self._hb_msg)
+            self._hb_next += cfg.heartbeat_period
+            if self._hb_next <= now:
+                self._hb_next = now + cfg.heartbeat_period
+        if self.fault is None:
+            for d in self.drives:
+                if d.heartbeat is not None and now - d.heartbeat > cfg.heartbeat_timeout:
+                    self._latch(f"drive {d.node} (joint {d.joint + 1}): no heartbeat for "
+                                f"{(now - d.heartbeat) * 1e3:.0f} ms (timeout {cfg.heartbeat_timeout * 1e3:.0f} ms)",
+                                "heartbeat_lost", d.joint, node=d.node)
+
+    def send_controlwords(self, words: dict[int, int] | int, permille: dict[int, int] | None = None) -> None:
+        """RPDO1 to every drive: a controlword (one for all, or per node) and a torque [‰] (0 unless given)."""
+        for d in self.drives:
+            cw = words if isinstance(words, int) else words[d.node]
+            d.controlword = cw
+            self._send(self.arm_bus, to_message(encode_rpdo1(d.node, cw, 0 if permille is None else permille[d.node])))
+
+    def send_torques(self, tau: np.ndarray, controlword: int) -> None:
+        """RPDO1 with ``controlword`` and the joint torques ``tau`` [N m] (clamped per joint)."""
+        for d in self.drives:
+            pm = torque_to_permille(float(tau[d.joint]), d.scale, limit=d.limit)
+            d.controlword = controlword
+            self._send(self.arm_bus, to_message(encode_rpdo1(d.node, controlword, pm)))
+
+    def nmt(self, command: NmtCommand) -> None:
+        for d in self.drives:
+            self._send(self.arm_bus, to_message(encode_nmt(command, d.node)))
+
+    # ---------------------------------------------------------------- the latch
+
+    def _latch(self, message: str, kind: str, joint: int | None, **values: object) -> None:
+        if self.fault is not None:
+            return
+        self.fault = DeviceFault(message, kind, joint, **values)
+        log.error("CAN fault latched: %s", message, extra={"fault_kind": kind, "joint": joint, "values": values})
+        self.watch_state = False
+        self.send_controlwords(CW_QUICK_STOP)  # every axis, at the next SYNC
+
+    def reset(self) -> None:
+        """Clear the latch (an explicit reset); the drives' own faults are reset by the enable walk."""
+        self.fault = None
+        self._hb_next = None
+        for d in self.drives:
+            d.heartbeat = None
+
+    # ---------------------------------------------------------------- values in SI
+
+    def joint_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, int]:
+        """(q [rad], q̇ [rad/s], measured torque [N m], stamp, seq) of the oldest drive's last
+        complete sample — a drive that stopped answering makes the whole state stale."""
+        n = len(self.drives)
+        q, qd, tau = np.empty(n), np.empty(n), np.empty(n)
+        for d in self.drives:
+            if d.position is None:
+                q[d.joint] = math.nan
+            else:
+                q[d.joint] = counts_to_rad(d.position, d.scale)
+            qd[d.joint] = counts_per_s_to_rad_per_s(d.velocity, d.scale)
+            tau[d.joint] = permille_to_torque(d.torque, d.scale)
+        oldest = min(self.drives, key=lambda d: d.seq)
+        return q, qd, tau, oldest.stamp, oldest.seq
+
+    def states(self) -> dict[int, DriveState | None]:
+        return {d.node: d.state for d in self.drives}

@@ -1,0 +1,301 @@
+"""Start-up of the CAN devices, before the cyclic path runs: blocking, with timeouts.
+
+* :func:`configure_drives` — every drive over SDO (the ``canopen`` package as SDO client, its
+  receive thread running only for the duration of the set-up): checks that it is a CiA 402 drive
+  with cyclic synchronous torque and the rated torque the joint scale assumes, selects CST,
+  writes the SYNC and interpolation period, maps the PDOs of :mod:`.codec` (synchronous, every
+  SYNC) and switches every other PDO off, sets heartbeat producer, consumer of our heartbeat and
+  the reaction to losing it; then NMT start.
+* :func:`read_ati` — the ATI sensor's serial number, firmware, active calibration, counts per
+  unit, units and calibration matrix: the conversion from gauges to SI of every later sample.
+"""
+
+from __future__ import annotations
+
+import logging
+import struct
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import can
+import canopen
+import numpy as np
+from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
+from numpy.typing import NDArray
+
+from nldamp.errors import BackendError, ConfigError, FrameError
+from nldamp.hal.can.codec import (
+    MODE_CST,
+    OD_ABORT_CONNECTION_OPTION,
+    OD_COMM_CYCLE_PERIOD,
+    OD_CONSUMER_HEARTBEAT,
+    OD_INTERPOLATION_PERIOD,
+    OD_MODES_OF_OPERATION,
+    OD_PRODUCER_HEARTBEAT,
+    OD_RATED_TORQUE,
+    OD_TARGET_TORQUE,
+    OD_TORQUE_OFFSET,
+    PDO_TRANSMISSION_SYNC,
+    RPDO1_BASE,
+    RPDO1_MAPPING,
+    TPDO1_BASE,
+    TPDO1_MAPPING,
+    TPDO2_BASE,
+    TPDO2_MAPPING,
+    ATI_FORCE_UNITS,
+    ATI_TORQUE_UNITS,
+    AtiOp,
+    Frame,
+    NmtCommand,
+    PdoEntry,
+    ati_id,
+    decode_ati_calibration,
+    decode_ati_counts,
+    decode_ati_firmware,
+    decode_ati_matrix_part,
+    decode_ati_serial,
+    decode_ati_units,
+    encode_ati_request,
+    encode_nmt,
+    from_message,
+    interpolation_period,
+    to_message,
+)
+from nldamp.hal.can.config import AtiConfig, CanConfig, CanJoint
+
+log = logging.getLogger(__name__)
+
+OD_DEVICE_TYPE = 0x1000
+OD_IDENTITY = 0x1018
+OD_SUPPORTED_MODES = 0x6502
+PDO_INVALID = 1 << 31
+PDO_NO_RTR = 1 << 30
+ABORT_NO_OBJECT = 0x0602_0000
+
+#: (communication index, mapping index, default COB-ID base, mapping) of the PDOs we use
+PDOS: tuple[tuple[int, int, int, tuple[PdoEntry, ...]], ...] = (
+    (0x1400, 0x1600, RPDO1_BASE, RPDO1_MAPPING),
+    (0x1800, 0x1A00, TPDO1_BASE, TPDO1_MAPPING),
+    (0x1801, 0x1A01, TPDO2_BASE, TPDO2_MAPPING),
+)
+#: the PDOs a drive may ship enabled that we switch off: RPDO2..4, TPDO3..4
+UNUSED_PDOS = (0x1401, 0x1402, 0x1403, 0x1802, 0x1803)
+
+
+@dataclass(frozen=True)
+class DriveInfo:
+    node: int
+    vendor_id: int
+    product_code: int
+    revision: int
+    serial: int
+    rated_torque_mnm: int
+
+
+class _Sdo:
+    """Typed SDO access to one node with errors that name the drive and the object."""
+
+    def __init__(self, node: canopen.RemoteNode, timeout: float) -> None:
+        self.node = node
+        node.sdo.RESPONSE_TIMEOUT = timeout
+        node.sdo.MAX_RETRIES = 0
+
+    def _call(self, what: str, index: int, sub: int, fn: Callable[[], bytes | None]) -> bytes | None:
+        try:
+            return fn()
+        except SdoAbortedError as exc:
+            raise BackendError(f"drive {self.node.id}: {what} {index:#06x}:{sub} refused: {exc}") from exc
+        except SdoCommunicationError as exc:
+            raise BackendError(f"drive {self.node.id}: no SDO answer to {what} {index:#06x}:{sub} ({exc}): is the "
+                               f"drive powered, on this bus, with node id {self.node.id} and the same bit rate?") from exc
+
+    def read(self, index: int, sub: int = 0, fmt: str = "<I") -> int:
+        raw = self._call("read", index, sub, lambda: self.node.sdo.upload(index, sub)) or b""
+        size = struct.calcsize(fmt)
+        if len(raw) < size:
+            raise BackendError(f"drive {self.node.id}: {index:#06x}:{sub} returned {len(raw)} bytes, expected {size}")
+        return int(struct.unpack_from(fmt, raw)[0])
+
+    def write(self, index: int, sub: int, fmt: str, value: int) -> None:
+        data = struct.pack(fmt, value)
+        self._call("write", index, sub, lambda: self.node.sdo.download(index, sub, data))
+
+    def try_write(self, index: int, sub: int, fmt: str, value: int) -> bool:
+        """Write an object the drive may not have (False if it has not)."""
+        try:
+            self.node.sdo.download(index, sub, struct.pack(fmt, value))
+        except SdoAbortedError as exc:
+            if exc.code == ABORT_NO_OBJECT:
+                return False
+            raise BackendError(f"drive {self.node.id}: write {index:#06x}:{sub} refused: {exc}") from exc
+        except SdoCommunicationError as exc:
+            raise BackendError(f"drive {self.node.id}: no SDO answer writing {index:#06x}:{sub} ({exc})") from exc
+        return True
+
+
+def _configure_one(sdo: _Sdo, joint: CanJoint, config: CanConfig) -> DriveInfo:
+    node = joint.node
+    device_type = sdo.read(OD_DEVICE_TYPE)
+    if device_type & 0xFFFF != 402:
+        raise ConfigError(f"node {node} is not a CiA 402 drive: device type 0x1000 = {device_type:#010x}")
+    identity = [sdo.read(OD_IDENTITY, s) for s in range(1, 5)]
+    modes = sdo.read(OD_SUPPORTED_MODES)
+    if not modes & 1 << (MODE_CST - 1):
+        raise ConfigError(f"drive {node} does not support cyclic synchronous torque mode: 0x6502 = {modes:#010x}")
+    rated = sdo.read(OD_RATED_TORQUE)
+    expected = joint.scale.rated_torque / joint.scale.gear_ratio * 1000.0
+    if rated <= 0 or abs(rated - expected) > 0.01 * expected + 0.5:
+        raise ConfigError(f"drive {node}: motor rated torque 0x6076 = {rated} mN m, but the joint scale assumes "
+                          f"{expected:.0f} mN m (rated_torque {joint.scale.rated_torque:g} N m at the joint / gear "
+                          f"{joint.scale.gear_ratio:g}): fix the scale in the configuration")
+    sdo.write(OD_MODES_OF_OPERATION, 0, "<b", MODE_CST)
+    period_us = round(config.period * 1e6)
+    sdo.write(OD_COMM_CYCLE_PERIOD, 0, "<I", period_us)
+    ip_value, ip_index = interpolation_period(config.period)
+    sdo.write(OD_INTERPOLATION_PERIOD, 1, "<B", ip_value)
+    sdo.write(OD_INTERPOLATION_PERIOD, 2, "<b", ip_index)
+    for comm in UNUSED_PDOS:
+        cob = sdo.read(comm, 1) if sdo.try_write(comm, 1, "<I", PDO_INVALID | 0x7FF) else None
+        if cob is not None and not cob & PDO_INVALID:
+            raise BackendError(f"drive {node}: PDO {comm:#06x} could not be switched off")
+    for comm, mapping_index, base, mapping in PDOS:
+        transmit = comm >= 0x1800
+        cob = base + node
+        sdo.write(comm, 1, "<I", PDO_INVALID | (PDO_NO_RTR if transmit else 0) | cob)
+        sdo.write(mapping_index, 0, "<B", 0)
+        for i, (index, sub, bits) in enumerate(mapping, start=1):
+            sdo.write(mapping_index, i, "<I", index << 16 | sub << 8 | bits)
+        sdo.write(mapping_index, 0, "<B", len(mapping))
+        sdo.write(comm, 2, "<B", PDO_TRANSMISSION_SYNC)
+        sdo.write(comm, 1, "<I", (PDO_NO_RTR if transmit else 0) | cob)
+    sdo.write(OD_TARGET_TORQUE, 0, "<h", 0)
+    sdo.try_write(OD_TORQUE_OFFSET, 0, "<h", 0)
+    hb_ms = round(config.heartbeat_period * 1e3)
+    sdo.write(OD_PRODUCER_HEARTBEAT, 0, "<H", hb_ms)
+    sdo.write(OD_CONSUMER_HEARTBEAT, 1, "<I", config.master_node << 16 | round(config.heartbeat_timeout * 1e3))
+    sdo.write(OD_ABORT_CONNECTION_OPTION, 0, "<h", config.abort_connection_option)
+    return DriveInfo(node, *identity, rated)
+
+
+def configure_drives(bus: can.BusABC, config: CanConfig) -> list[DriveInfo]:
+    """Configure every drive of ``config`` over SDO and start them (NMT operational).
+
+    The drives are first sent to pre-operational (they may still be operational from an earlier
+    run). canopen's notifier thread reads ``bus`` during the set-up only; afterwards the bus
+    belongs to the cyclic path alone.
+    """
+    network = canopen.Network(bus)
+    network.NOTIFIER_CYCLE = 0.02  # its receive thread stops within 20 ms
+    network.connect()
+    try:
+        for j in config.joints:
+            network.send_message(*_nmt(NmtCommand.PRE_OPERATIONAL, j.node))
+        infos = []
+        for j in config.joints:
+            node = network.add_node(j.node, canopen.ObjectDictionary())
+            infos.append(_configure_one(_Sdo(node, config.sdo_timeout), j, config))
+            log.info("drive %d: vendor %#010x product %#010x revision %#010x serial %#010x, rated %d mN m",
+                     *(getattr(infos[-1], f) for f in ("node", "vendor_id", "product_code", "revision", "serial",
+                                                       "rated_torque_mnm")))
+        for j in config.joints:
+            network.send_message(*_nmt(NmtCommand.START, j.node))
+        return infos
+    finally:
+        if network.notifier is not None:
+            network.notifier.stop()
+            network.notifier = None
+
+
+def _nmt(command: NmtCommand, node: int) -> tuple[int, bytes]:
+    frame = encode_nmt(command, node)
+    return frame.can_id, frame.data
+
+
+# ============================================================================================
+# the ATI sensor
+
+#: unit code → factor to N and to N m
+FORCE_UNIT_SI = {"lbf": 4.4482216152605, "N": 1.0, "klbf": 4448.2216152605, "kN": 1000.0, "kgf": 9.80665,
+                 "gf": 0.00980665}
+TORQUE_UNIT_SI = {"lbf-in": 0.112984829027617, "lbf-ft": 1.3558179483314, "N-m": 1.0, "N-mm": 1e-3,
+                  "kgf-cm": 0.0980665, "kN-m": 1000.0}
+assert set(FORCE_UNIT_SI) == set(ATI_FORCE_UNITS.values()) and set(TORQUE_UNIT_SI) == set(ATI_TORQUE_UNITS.values())
+
+
+@dataclass(frozen=True)
+class AtiInfo:
+    """What the sensor reported at start, and the gauge → SI matrix made of it."""
+
+    serial: str
+    firmware: tuple[int, int, int]
+    calibration: int
+    counts_per_force: int
+    counts_per_torque: int
+    force_unit: str
+    torque_unit: str
+    matrix: NDArray[np.float64]      #: the sensor's calibration matrix (6×6, float32 values)
+    to_si: NDArray[np.float64]       #: wrench [N, N m] = to_si @ gauges
+
+    def describe(self) -> str:
+        return (f"ATI sensor {self.serial}, firmware {'.'.join(map(str, self.firmware))}, calibration "
+                f"{self.calibration}, {self.counts_per_force} counts/{self.force_unit}, "
+                f"{self.counts_per_torque} counts/{self.torque_unit}")
+
+
+def _ask(bus: can.BusABC, request: Frame, answers: tuple[int, ...], timeout: float) -> list[Frame]:
+    """Send ``request``, return the frames with the IDs ``answers`` in that order (other frames
+    on the bus are skipped); BackendError if they do not all come within ``timeout``."""
+    bus.send(to_message(request))
+    got: list[Frame] = []
+    end = time.perf_counter() + timeout
+    while len(got) < len(answers):
+        left = end - time.perf_counter()
+        msg = bus.recv(timeout=max(left, 0.0)) if left > 0 else None
+        if msg is None:
+            raise BackendError(f"ATI sensor: no answer to {request} within {timeout * 1e3:.0f} ms (got "
+                               f"{[str(f) for f in got]}): is the sensor powered, at this base ID and bit rate?")
+        if msg.is_error_frame or msg.arbitration_id != answers[len(got)]:
+            continue
+        try:
+            got.append(from_message(msg))
+        except FrameError as exc:
+            raise BackendError(f"ATI sensor: malformed answer to {request}: {exc}") from exc
+    return got
+
+
+def read_ati(bus: can.BusABC, config: AtiConfig, timeout: float) -> AtiInfo:
+    """Select the calibration and read what converting the gauges needs."""
+    b = config.base
+    try:
+        (echo,) = _ask(bus, encode_ati_request(b, AtiOp.SET_CALIBRATION, config.calibration),
+                       (ati_id(b, AtiOp.SET_CALIBRATION),), timeout)
+        calibration = decode_ati_calibration(echo, b)
+        (s,) = _ask(bus, encode_ati_request(b, AtiOp.READ_SERIAL), (ati_id(b, AtiOp.READ_SERIAL),), timeout)
+        serial = decode_ati_serial(s, b)
+        (fw,) = _ask(bus, encode_ati_request(b, AtiOp.READ_FIRMWARE), (ati_id(b, AtiOp.READ_FIRMWARE),), timeout)
+        firmware = decode_ati_firmware(fw, b)
+        (c,) = _ask(bus, encode_ati_request(b, AtiOp.READ_COUNTS_PER_UNIT),
+                    (ati_id(b, AtiOp.READ_COUNTS_PER_UNIT),), timeout)
+        cpf, cpt = decode_ati_counts(c, b)
+        (u,) = _ask(bus, encode_ati_request(b, AtiOp.READ_UNIT_CODES), (ati_id(b, AtiOp.READ_UNIT_CODES),), timeout)
+        force_unit, torque_unit = decode_ati_units(u, b)
+        rows = []
+        ids = tuple(ati_id(b, op) for op in (AtiOp.READ_MATRIX, AtiOp.MATRIX_2, AtiOp.MATRIX_3))
+        for row in range(6):
+            parts = _ask(bus, encode_ati_request(b, AtiOp.READ_MATRIX, row), ids, timeout)
+            rows.append([v for p in parts for v in decode_ati_matrix_part(p, b)[1]])
+    except FrameError as exc:
+        raise BackendError(f"ATI sensor at base {b:#04x}: {exc}") from exc
+    if calibration != config.calibration:
+        raise BackendError(f"ATI sensor: asked for calibration {config.calibration}, it echoed {calibration}")
+    if config.serial is not None and serial != config.serial:
+        raise ConfigError(f"ATI sensor at base {b:#04x} is serial {serial!r}, the configuration expects "
+                          f"{config.serial!r}: wrong sensor, or update the configuration")
+    if cpf <= 0 or cpt <= 0:
+        raise BackendError(f"ATI sensor: counts per unit must be > 0, got {cpf} (force) and {cpt} (torque)")
+    matrix = np.array(rows, dtype=np.float64)
+    if not np.all(np.isfinite(matrix)) or abs(np.linalg.det(matrix)) < 1e-300:
+        raise BackendError("ATI sensor: its calibration matrix is not finite and invertible; recalibrate it")
+    scale = np.array([FORCE_UNIT_SI[force_unit] / cpf] * 3 + [TORQUE_UNIT_SI[torque_unit] / cpt] * 3)
+    return AtiInfo(serial, firmware, calibration, cpf, cpt, force_unit, torque_unit, matrix, scale[:, None] * matrix)
