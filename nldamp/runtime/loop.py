@@ -25,7 +25,7 @@ import numpy as np
 
 from nldamp._validate import positive, whole
 from nldamp.control.controller import ControlOutput, ForceController
-from nldamp.errors import BackendError, ConfigError, SensorFault, StaleData
+from nldamp.errors import BackendError, ConfigError, DeviceFault, SensorFault, StaleData
 from nldamp.hal.base import ForceSensor, Robot
 from nldamp.hal.ft import TaskWrench, WrenchChain, planar_tool_pose
 from nldamp.model.base import DynamicsTerms, Vec
@@ -371,6 +371,9 @@ class ControlLoop:
         except StaleData as exc:
             self._fault_once(FaultCode.JOINT_STALE, str(exc))
             return self._last_js
+        except DeviceFault as exc:  # EMCY, lost heartbeat, bus-off…: latched by the backend too
+            self._fault_once(FaultCode.BACKEND, f"joint state: {exc}", joint=exc.joint, kind=exc.kind, **exc.values)
+            return self._last_js
         except BackendError as exc:
             self._fault_once(FaultCode.BACKEND, f"joint state: {exc}")
             return self._last_js
@@ -491,10 +494,10 @@ class ControlLoop:
             self._fault_once(FaultCode.BACKEND, f"torque write: {exc}")
             self._disable()
 
-    def _fault_once(self, code: FaultCode, message: str, **values: Any) -> None:
+    def _fault_once(self, code: FaultCode, message: str, joint: int | None = None, **values: Any) -> None:
         """Raise a fault unless the loop is already stopping for one."""
         if self.state in (LoopState.RUNNING, LoopState.IDLE):
-            self.safe_stop(code, message, **values)
+            self.safe_stop(code, message, joint, **values)
 
     # -- ring buffer ---------------------------------------------------------------------------
     def _record(self, t: float, js: JointState | None, task: TaskWrench | None, out: ControlOutput | None,

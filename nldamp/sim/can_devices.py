@@ -1302,13 +1302,14 @@ def scenario_devices(bus: can.BusABC, scenario: Scenario | None = None, *, nodes
                      scales: JointScale | Sequence[JointScale] = EXAMPLE_SCALE, period: float = 1e-3,
                      ati_base: int | None = 0x68, sensor_model: SensorModel | None = None,
                      mounting: SensorMounting | None = None, tool: ToolLoad | None = None,
-                     config: DriveConfig | None = None, clock: Clock | None = None) -> SimCanDevices:
+                     config: DriveConfig | None = None, clock: Clock | None = None,
+                     record: bool = False) -> SimCanDevices:
     """The devices of a scenario's arm (default: the paper's study) on one bus: its plant in a
-    :class:`SimWorld` (not recorded), one drive per joint and, unless ``ati_base`` is None, the
+    :class:`SimWorld` (recorded if ``record``), one drive per joint and, unless ``ati_base`` is None, the
     ATI sensor — what ``nldamp can-sim`` serves. Call :meth:`SimCanDevices.start` (or run it)."""
     sc = scenario or Scenario()
     plant = Plant(sc.arm, sc.workpiece, sc.q0, dt=sc.plant_dt)
-    world = SimWorld(plant, mounting, tool, sensor_model, record=False)
+    world = SimWorld(plant, mounting, tool, sensor_model, record=record)
     arm = SimCanArm(world, nodes, scales, period, config)
     sensor = None if ati_base is None else SimAtiSensor(world, ati_base)
     return SimCanDevices(bus, arm, sensor, clock)

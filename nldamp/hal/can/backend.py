@@ -73,7 +73,10 @@ class CanRobot(Robot):
         self._buses = buses
 
     def _read(self) -> JointState:
-        self.master.exchange()
+        if self.master.due:
+            self.master.exchange()
+        elif self.master.fault is not None:
+            raise self.master.fault
         q, qd, tau, stamp, seq = self.master.joint_arrays()
         if seq < 0:
             silent = [d.node for d in self.master.drives if d.seq < 0]
@@ -139,11 +142,13 @@ class CanForceSensor(ForceSensor):
         self.info = info
         self._to_si = np.ascontiguousarray(info.to_si)
         self._buses = buses
-        self._taken = -1  #: the exchange whose sample was returned last
+        self._taken = 0  #: the exchange whose sample was returned last (0: none yet)
 
     def _read(self) -> Wrench | None:
         m = self.master
-        if self._taken == m.seq:  # this exchange's sample is spent: the robot has not read since
+        if self._taken == m.seq:  # this exchange's sample is spent and the robot has not read since
+            if not m.due:
+                return None  # nothing new within one period
             m.exchange()
         self._taken = m.seq
         if m.ft is None or m.ft_seq != m.seq:

@@ -155,6 +155,12 @@ class CanMaster:
 
     # ---------------------------------------------------------------- the exchange
 
+    @property
+    def due(self) -> bool:
+        """Whether a new exchange may start: at most one per control period (a second read in
+        the same period returns what the first got, and sends no second SYNC)."""
+        return self.seq == 0 or self.clock.now() >= self.stamp + 0.5 * self.config.period
+
     def exchange(self) -> None:
         """One cycle's SYNC, F/T request and answers; raises DeviceFault while a fault is latched."""
         now = self.clock.now()
@@ -274,7 +280,7 @@ class CanMaster:
             log.info("drive %d: EMCY error reset", d.node)
             return
         self._latch(f"drive {d.node} (joint {d.joint + 1}) EMCY {code:#06x}, error register {register:#04x}",
-                    "emcy", d.joint, node=d.node, code=code, register=register)
+                    "emcy", d.joint, node=d.node, error_code=code, register=register)
 
     def _heartbeat_of(self, d: _Drive, state: NmtState) -> None:
         self.stats.heartbeats += 1

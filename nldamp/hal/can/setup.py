@@ -99,7 +99,7 @@ class _Sdo:
     def __init__(self, node: canopen.RemoteNode, timeout: float) -> None:
         self.node = node
         node.sdo.RESPONSE_TIMEOUT = timeout
-        node.sdo.MAX_RETRIES = 0
+        node.sdo.MAX_RETRIES = 1  # canopen counts attempts: 1 = no retry (0 would retry forever)
 
     def _call(self, what: str, index: int, sub: int, fn: Callable[[], bytes | None]) -> bytes | None:
         try:

@@ -1,0 +1,526 @@
+"""The SocketCAN backend (nldamp.hal.can) against the simulated devices, in-process, on python-can's
+``virtual`` bus: set-up, the paper scenario through ControlLoop, every CAN fault of DESIGN §5.
+
+The devices are stepped deterministically: the master's bus is a real python-can virtual bus
+whose ``recv`` first lets the devices handle what is queued on theirs (:class:`SteppedBus`) — no
+thread hand-offs, so a lockstep run is exact and a frame that does not come is known at once.
+One test serves the devices from a background thread instead, as ``nldamp can-sim`` does.
+
+Why the scenario is compared with a *delayed* simulation: a CST drive applies an RPDO at the SYNC
+after the one whose TPDOs it answers, so every torque acts one period later than in
+``nldamp simulate`` (which has no transport delay). The in-process backend with
+``actuation_delay=1`` has exactly that delay; what is left between the two is quantisation —
+torque in ‰ (0.3 N m per ‰ with the example scale), position in encoder counts (0.48 µrad),
+velocity in counts/s, the gauges in counts with a float32 calibration matrix — measured at
+≈ 0.02 N on the normal force over the whole run; the tolerance is 0.1 N. Against
+``nldamp simulate`` itself the contact comes exactly one period later and the settled force is
+the same; the overshoot is larger (the price of the delay, written down in the README).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field, replace
+
+import can
+import numpy as np
+import pytest
+
+from nldamp.control import PRESETS
+from nldamp.errors import BackendError, ConfigError, DeviceFault
+from nldamp.hal import registry
+from nldamp.hal.base import ForceSensor, Robot
+from nldamp.hal.can.backend import CanBackend, CanForceSensor, CanRobot
+from nldamp.hal.can.codec import DriveState, JointScale
+from nldamp.hal.can.config import EXAMPLE_SCALE, AtiConfig, CanConfig
+from nldamp.runtime.clock import LockstepClock
+from nldamp.runtime.loop import LoopState
+from nldamp.runtime.safety import FaultCode
+from nldamp.sim.can_devices import SimAtiSensor, SimCanDevices, scenario_devices
+from nldamp.sim.plant import Plant
+from nldamp.sim.scenario import Scenario, simulate, trace_metrics
+from nldamp.sim.sensor import SensorModel
+from nldamp.sim.session import Session, backend_session, paper_loop
+from nldamp.sim.world import SimWorld
+from tests.contract.contract import ForceSensorContract, RobotContract
+
+LAW = PRESETS["nonlinear_damping"]
+NODES = (1, 2, 3)
+
+
+class SteppedBus(can.BusABC):  # type: ignore[misc]
+    """A virtual bus whose receive first steps the devices on the same channel."""
+
+    def __init__(self, channel: str) -> None:
+        self._inner = can.Bus(interface="virtual", channel=channel)
+        self.devices: list[SimCanDevices] = []
+        self.dead = False  #: the devices stopped answering (their process died)
+        super().__init__(channel=channel)
+        self.channel_info = f"virtual {channel[:8]}"
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._inner.send(msg, timeout)
+
+    def _pump(self) -> can.Message | None:
+        if not self.dead:
+            for d in self.devices:
+                d.process_pending()
+        return self._inner.recv(0.0)  # type: ignore[no-any-return]
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        msg = self._pump()
+        if msg is None and timeout:  # canopen's receive thread: do not spin
+            time.sleep(min(timeout, 1e-4))
+            msg = self._pump()
+        return msg
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return self.recv(timeout), False
+
+    def shutdown(self) -> None:
+        self._inner.shutdown()
+        super().shutdown()
+
+
+@dataclass
+class Rig:
+    clock: LockstepClock
+    config: CanConfig
+    world: SimWorld
+    devices: list[SimCanDevices]
+    buses: list[SteppedBus]
+    robot: CanRobot | None = None
+    sensor: CanForceSensor | None = None
+    closers: list[Callable[[], None]] = field(default_factory=list)
+
+    @property
+    def arm(self) -> SimCanDevices:
+        return self.devices[0]
+
+    @property
+    def ft(self) -> SimCanDevices:
+        return self.devices[-1]
+
+    def open(self, **options: object) -> tuple[CanRobot, CanForceSensor]:
+        kw: dict[str, object] = {"config": self.config, "clock": self.clock, "bus": self.buses[0]}
+        if len(self.buses) > 1:
+            kw["sensor_bus"] = self.buses[1]
+        kw.update(options)
+        robot, sensor = registry.get("can").open(**kw)
+        assert isinstance(robot, CanRobot) and isinstance(sensor, CanForceSensor)
+        self.robot, self.sensor = robot, sensor
+        return robot, sensor
+
+    def close(self) -> None:
+        for close in self.closers:
+            close()
+        for dev in (self.robot, self.sensor):
+            if dev is not None:
+                dev.close()
+        for bus in self.buses:
+            bus.shutdown()
+        for d in self.devices:
+            d.bus.shutdown()
+
+
+def make_rig(rate: float = 500.0, two_buses: bool = False, sensor_model: SensorModel | None = None,
+             record: bool = False, scenario: Scenario | None = None, **config: object) -> Rig:
+    """Devices of the paper arm on one virtual bus (or the sensor on a second), and the config
+    of a master for them (lockstep: a long response timeout, which only a lost frame waits for)."""
+    clock = LockstepClock()
+    period = 1.0 / rate
+    sc = scenario or Scenario()
+    channels = [uuid.uuid4().hex for _ in range(2 if two_buses else 1)]
+    arm = scenario_devices(can.Bus(interface="virtual", channel=channels[0]), sc, period=period,
+                           sensor_model=sensor_model or SensorModel(), ati_base=None if two_buses else 0x68,
+                           clock=clock, record=record)
+    assert arm.arm is not None
+    devices = [arm]
+    if two_buses:
+        devices.append(SimCanDevices(can.Bus(interface="virtual", channel=channels[1]),
+                                     sensor=SimAtiSensor(arm.arm.world, 0x68), clock=clock))
+    buses = [SteppedBus(ch) for ch in channels]
+    for bus, dev in zip(buses, devices, strict=True):
+        bus.devices.append(dev)
+    options: dict[str, object] = {"period": period, "response_timeout": 1.0, "sdo_timeout": 0.2, **config}
+    cfg = CanConfig.make(NODES, EXAMPLE_SCALE, **options)
+    return Rig(clock, cfg, arm.arm.world, devices, buses)
+
+
+@pytest.fixture
+def rig() -> Iterator[Rig]:
+    r = make_rig()
+    yield r
+    r.close()
+
+
+# ============================================================================================
+# set-up
+
+
+def test_setup_configures_every_drive_and_reads_the_sensor(rig: Rig) -> None:
+    robot, sensor = rig.open()
+    assert [d.node for d in robot.drives] == list(NODES)
+    assert all(d.rated_torque_mnm == 3000 for d in robot.drives)
+    assert sensor.info.serial == "FT-SIM01" and sensor.info.force_unit == "N"
+    arm = rig.arm.arm
+    assert arm is not None
+    for drive in arm.drives:
+        assert drive.read(0x6060) == 10 and drive.read(0x1006) == 2000  # CST, 2 ms
+        assert drive.read(0x60C2, 1) == 2 and drive.read(0x60C2, 2) == -3
+        assert drive.read(0x1017) == 50 and drive.read(0x1016, 1) == 0x7F << 16 | 150
+        assert drive.read(0x6007) == 1
+        assert drive.nmt.name == "OPERATIONAL"
+    assert robot.plan.bus(rig.buses[0].channel_info).load == pytest.approx(0.670, abs=0.01)
+    # the sensor's wrench through the read calibration is the plant's (exact sensor here)
+    rig.clock.sleep_until(rig.clock.now() + rig.config.period)
+    robot.read()
+    w = sensor.read()
+    assert w is not None and np.allclose(w.values, 0.0, atol=1e-5)
+
+
+def test_enable_walks_the_state_machine_and_close_resets_communication(rig: Rig) -> None:
+    robot, _ = rig.open()
+    robot.enable(hold=np.array([1.0, -2.0, 3.0]))
+    assert set(robot.master.states().values()) == {DriveState.OPERATION_ENABLED}
+    arm = rig.arm.arm
+    assert arm is not None
+    assert [d.torque_command() for d in arm.drives] == [3, -7, 10]  # the hold torque in ‰ (0.3 N m each)
+    robot.write(np.array([30.0, 0.0, -30.0]))
+    robot.read()
+    assert [d.torque_command() for d in arm.drives] == [100, 0, -100]
+    robot.disable()
+    robot.close()
+    rig.arm.process_pending()
+    assert all(d.state is DriveState.SWITCH_ON_DISABLED for d in arm.drives)
+    assert all(d.nmt.name == "PRE_OPERATIONAL" and d.read(0x1016, 1) == 0 for d in arm.drives)
+
+
+def test_setup_refusals_name_what_is_wrong() -> None:
+    r = make_rig(rate=1000.0)  # one bus at 1 kHz: 134 % load
+    try:
+        with pytest.raises(ConfigError, match=r"134\.0 %.*at most 520 Hz"):
+            r.open()
+        assert r.arm.stats.received == 0  # refused before anything went on the bus
+        with pytest.raises(ConfigError, match="rated torque 0x6076 = 3000 mN m"):
+            r.config = replace(r.config, period=2e-3, joints=tuple(
+                replace(j, scale=JointScale(rated_torque=150.0, counts_per_rev=2**17, gear_ratio=100.0))
+                for j in r.config.joints))
+            r.open()
+        r.config = CanConfig.make((1, 2, 4), EXAMPLE_SCALE, period=2e-3, sdo_timeout=0.05)
+        with pytest.raises(BackendError, match="drive 4: no SDO answer"):
+            r.open()
+        r.config = CanConfig.make(NODES, EXAMPLE_SCALE, period=2e-3, sensor=AtiConfig(serial="FT-0042"))
+        with pytest.raises(ConfigError, match="serial 'FT-SIM01'.*expects 'FT-0042'"):
+            r.open()
+        r.config = CanConfig.make(NODES, EXAMPLE_SCALE, period=2e-3, sensor=AtiConfig(base=0x69), sdo_timeout=0.05)
+        with pytest.raises(BackendError, match="ATI sensor: no answer"):
+            r.open()
+    finally:
+        r.close()
+
+
+@pytest.mark.parametrize(("options", "message"), [
+    ({}, "config=CanConfig"),
+    ({"config": "x", "clock": LockstepClock()}, "config=CanConfig"),
+    ({"config": CanConfig.make(NODES, EXAMPLE_SCALE, period=2e-3), "clock": LockstepClock(), "speed": 1},
+     r"unknown CAN backend option\(s\) \['speed'\]"),
+    ({"config": CanConfig.make(NODES, EXAMPLE_SCALE, period=2e-3), "clock": LockstepClock()}, "channel="),
+    ({"config": CanConfig.make(NODES, EXAMPLE_SCALE, period=2e-3, sensor=None), "clock": LockstepClock()},
+     "needs the F/T sensor"),
+])
+def test_backend_options_are_checked(options: dict[str, object], message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        CanBackend.open(**options)
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"joints": ()}, "at least one joint"),
+    ({"master_node": 2}, "master_node"),
+    ({"period": 1.5e-6}, "whole number of µs"),
+    ({"heartbeat_period": 0.0005}, "heartbeat_period"),
+    ({"heartbeat_misses": 1}, "heartbeat_misses"),
+    ({"abort_connection_option": 0}, "0x6007"),
+    ({"response_timeout": -1.0}, "response_timeout"),
+])
+def test_config_refusals(kwargs: dict[str, object], message: str) -> None:
+    base: dict[str, object] = {"joints": CanConfig.make(NODES, EXAMPLE_SCALE).joints, **kwargs}
+    with pytest.raises(ConfigError, match=message):
+        CanConfig(**base)  # type: ignore[arg-type]
+
+
+# ============================================================================================
+# the paper scenario
+
+
+def _delayed_reference(scenario: Scenario, rate: float) -> tuple[Session, SimWorld]:
+    """The in-process backend with the drives' one period of actuation delay."""
+    clock = LockstepClock()
+    world = SimWorld(Plant(scenario.arm, scenario.workpiece, scenario.q0, dt=scenario.plant_dt), sensor=SensorModel())
+    robot, sensor = registry.get("sim").open(world=world, clock=clock, max_age=3.5 / rate, actuation_delay=1)
+    return Session(scenario, paper_loop(scenario, LAW, robot, sensor, clock, rate, ideal=True), clock, world=world), world
+
+
+@pytest.mark.parametrize(("rate", "two_buses"), [(500.0, False), (1000.0, True)])
+def test_paper_scenario_over_can_is_the_simulation_with_the_drives_delay(rate: float, two_buses: bool) -> None:
+    sc = Scenario(duration=0.6)
+    r = make_rig(rate, two_buses, record=True, scenario=sc)
+    try:
+        # at 1 kHz the three drives' PDOs alone load a 1 Mbit/s bus to 104 %: a real arm splits them
+        # or uses CAN FD; the virtual bus has no bit rate, so the plan's refusal is overridden here
+        robot, sensor = r.open(allow_overload=rate > 600)
+        session = backend_session(sc, LAW, robot, sensor, r.clock, rate, ideal=True)
+        measured = session.run()
+        assert not session.loop.report.faults
+        stats = robot.master.stats
+        assert stats.missing_tpdo == stats.missing_ft == stats.malformed == stats.late == 0
+    finally:
+        r.close()
+    ref, ref_world = _delayed_reference(sc, rate)
+    expected = ref.run()
+    # the devices' world time is one period ahead of the master's clock: SYNC k reports the state
+    # after the k-th period (the world advances, then the TPDOs are sampled)
+    T = 1.0 / rate
+    t, _, w = r.world.trace()
+    keep = t >= session.loop.t_active + T - 1e-12
+    t_can, w_can = t[keep] - session.loop.t_active - T, w[keep]
+    t_ref, _, w_ref = ref_world.trace()
+    n = min(len(t_can), len(t_ref))
+    assert np.allclose(t_can[:n], t_ref[:n], atol=1e-9)
+    f_can, f_ref = w_can[:n, :2] @ sc.normal, w_ref[:n, :2] @ sc.normal
+    assert np.max(np.abs(f_can - f_ref)) < 0.1, "CAN run differs by more than quantisation"
+    plant = trace_metrics(sc, t_can[:n], w_can[:n])
+    assert plant.contact_time_s == pytest.approx(expected.contact_time_s, abs=1e-9)
+    assert plant.overshoot_pct == pytest.approx(expected.overshoot_pct, abs=1.0)
+    assert plant.settling_time_s == pytest.approx(expected.settling_time_s, abs=2e-3)
+    # what the sensor measured at the control rate tells the same story
+    assert measured.overshoot_pct == pytest.approx(plant.overshoot_pct, abs=2.0)
+    assert measured.final_force_n == pytest.approx(sc.force, abs=0.02)
+    # against nldamp simulate (no transport delay): contact exactly one period later, same settled force
+    sim = simulate(sc, LAW, rate).metrics
+    assert plant.contact_time_s is not None and sim.contact_time_s is not None
+    assert plant.contact_time_s - sim.contact_time_s == pytest.approx(T, abs=1.5 * sc.plant_dt)
+    assert plant.final_force_n == pytest.approx(sim.final_force_n, abs=0.01)
+    assert plant.overshoot_pct > sim.overshoot_pct  # the delay's cost, measured in bench/can.py
+
+
+def test_devices_served_by_a_thread_as_can_sim_does() -> None:
+    """The same path with the devices answering from their own thread (real hand-offs)."""
+    sc = Scenario(duration=0.2)
+    clock = LockstepClock()
+    ch = uuid.uuid4().hex
+    devices = scenario_devices(can.Bus(interface="virtual", channel=ch), sc, period=2e-3,
+                               sensor_model=SensorModel(), clock=clock)
+    bus = can.Bus(interface="virtual", channel=ch)
+    try:
+        with devices.serving(max_wait=0.001):
+            robot, sensor = CanBackend.open(config=CanConfig.make(NODES, EXAMPLE_SCALE, period=2e-3,
+                                                                  response_timeout=1.0), clock=clock, bus=bus)
+            session = backend_session(sc, LAW, robot, sensor, clock, 500.0, ideal=True)
+            session.run()
+            session.close()
+        assert not session.loop.report.faults and session.loop.report.cycles == 100
+        assert robot.master.stats.missing_tpdo == 0
+    finally:
+        bus.shutdown()
+        devices.bus.shutdown()
+
+
+# ============================================================================================
+# faults (DESIGN §5): every one ends in a safe stop of the whole arm, latched until a reset
+
+
+def _session(r: Rig, sensor_model: SensorModel | None = None) -> Session:
+    robot, sensor = r.open()
+    return backend_session(Scenario(duration=1.0), LAW, robot, sensor, r.clock, 500.0, ideal=sensor_model is None)
+
+
+def _run(session: Session, seconds: float, at: Callable[[float], None] | None = None) -> list[np.void]:
+    rows: list[np.void] = []
+    trace = session.loop.observer
+
+    def observe(row: np.void) -> None:
+        rows.append(row.copy())
+        if trace is not None:
+            trace(row)
+
+    session.loop.observer = observe
+
+    def tick() -> bool:
+        if at is not None and rows:
+            at(session.clock.now() - session.loop.t_active)
+        return False
+
+    session.loop.run(session.scenario.f_ref, duration=seconds, should_stop=tick)
+    session.loop.observer = trace
+    return rows
+
+
+def _once(action: Callable[[], None], when: float) -> Callable[[float], None]:
+    done = [False]
+
+    def at(t: float) -> None:
+        if t >= when and not done[0]:
+            done[0] = True
+            action()
+
+    return at
+
+
+def _assert_stopped(r: Rig, session: Session, code: FaultCode, kind: str | None = None) -> None:
+    loop = session.loop
+    assert loop.state is LoopState.STOPPED, loop.state
+    fault = loop.report.faults[0]
+    assert fault.code is code, fault
+    if kind is not None:
+        assert fault.values.get("kind") == kind, fault
+    assert fault.history is not None and fault.history.shape[0] > 10  # the cycles before it are kept
+    assert not loop.robot.enabled
+    arm = r.arm.arm
+    assert arm is not None
+    r.arm.process_pending()
+    assert all(d.state is not DriveState.OPERATION_ENABLED for d in arm.drives), [d.state for d in arm.drives]
+
+
+CONTACT = 0.2  #: in contact, settling
+
+
+@pytest.mark.parametrize(("inject", "code", "kind"), [
+    ({"kind": "emcy", "node": 2, "code": 0x2310}, FaultCode.BACKEND, "emcy"),
+    ({"kind": "heartbeat_stop", "node": 3}, FaultCode.BACKEND, "heartbeat_lost"),
+    ({"kind": "reboot", "node": 1}, FaultCode.BACKEND, "nmt_state"),
+    ({"kind": "bus_error", "error": "bus_off"}, FaultCode.BACKEND, "bus_off"),
+    ({"kind": "drop_tpdo", "node": 2}, FaultCode.JOINT_STALE, None),
+    ({"kind": "late_tpdo", "node": 1, "delay": 1e-4}, FaultCode.JOINT_STALE, None),
+    ({"kind": "bad_dlc", "node": 3, "pdo": 2}, FaultCode.JOINT_STALE, None),
+    ({"kind": "ati_status", "bits": 0x8010}, FaultCode.FT_INVALID, None),
+    ({"kind": "ati_drop"}, FaultCode.FT_MISSING, None),
+    ({"kind": "ati_bad_dlc"}, FaultCode.FT_MISSING, None),
+])
+def test_every_can_fault_ends_in_a_safe_stop(rig: Rig, inject: dict[str, object], code: FaultCode,
+                                             kind: str | None) -> None:
+    session = _session(rig)
+    options = dict(inject)
+    name = str(options.pop("kind"))
+    if name in ("drop_tpdo", "late_tpdo", "bad_dlc", "ati_drop", "ati_bad_dlc"):
+        options["count"] = 1000  # persisting; a single one is held (next test)
+    # the safe stop brakes the arm to rest (at most stop_timeout = 1 s), then disables the drives
+    _run(session, CONTACT + 1.1, _once(lambda: rig.arm.inject(name, **options), CONTACT))  # type: ignore[arg-type]
+    _assert_stopped(rig, session, code, kind)
+    fault = session.loop.report.faults[0]
+    assert CONTACT < fault.t - session.loop.t_active < CONTACT + (0.2 if name == "heartbeat_stop" else 0.02)
+
+
+@pytest.mark.parametrize("inject", [
+    {"kind": "drop_tpdo", "node": 2}, {"kind": "late_tpdo", "node": 1, "delay": 1e-4},
+    {"kind": "bad_dlc", "node": 3}, {"kind": "unknown_id", "count": 5}, {"kind": "ati_drop"},
+    {"kind": "ati_bad_dlc"}, {"kind": "ati_status", "count": 2}, {"kind": "bus_error", "error": "error_passive"},
+    {"kind": "emcy", "node": 2, "code": 0x0000, "fault": False},
+])
+def test_a_single_bad_or_missing_frame_is_counted_and_held_not_a_stop(rig: Rig, inject: dict[str, object]) -> None:
+    session = _session(rig)
+    options = dict(inject)
+    name = str(options.pop("kind"))
+    _run(session, 0.4, _once(lambda: rig.arm.inject(name, **options), CONTACT))  # type: ignore[arg-type]
+    assert not session.loop.report.faults and session.loop.state is LoopState.RUNNING
+    stats = session.loop.robot.master.stats  # type: ignore[attr-defined]
+    seen = stats.missing_tpdo + stats.missing_ft + stats.malformed + stats.late + stats.error_frames + stats.emcy
+    assert seen + session.loop.report.ft_missing >= 1, stats
+
+
+def test_devices_that_die_stop_the_arm_within_a_few_periods(rig: Rig) -> None:
+    session = _session(rig)
+
+    def die() -> None:
+        rig.buses[0].dead = True
+
+    rows = _run(session, 0.4, _once(die, CONTACT))
+    assert session.loop.report.faults[0].code is FaultCode.JOINT_STALE
+    t_fault = session.loop.report.faults[0].t - session.loop.t_active
+    assert t_fault - CONTACT < 5 * rig.config.period
+    assert session.loop.state is LoopState.STOPPED and not session.loop.robot.enabled
+    assert rows[-1]["state"] == "stopped"
+
+
+def test_a_drive_fault_is_latched_until_an_explicit_reset(rig: Rig) -> None:
+    session = _session(rig)
+    _run(session, 0.3, _once(lambda: rig.arm.inject("emcy", node=2), CONTACT))
+    _assert_stopped(rig, session, FaultCode.BACKEND, "emcy")
+    _run(session, 0.1)  # still stopped: nothing clears it by itself
+    assert session.loop.state is LoopState.STOPPED and len(session.loop.report.faults) == 1
+    robot = session.loop.robot
+    with pytest.raises(DeviceFault, match="EMCY 0x2310"):
+        robot.write(np.zeros(3)) if robot.enabled else robot.read()  # reads keep raising the latch
+    session.loop.reset()  # the explicit reset: fault reset on the drive, back to operation enabled
+    assert session.loop.state is LoopState.RUNNING
+    rows = _run(session, 0.3)
+    assert len(session.loop.report.faults) == 1 and session.loop.state is LoopState.RUNNING
+    f_n = np.array([r["f_raw"][:2] for r in rows]) @ session.scenario.normal
+    assert abs(f_n[-1] - 20.0) < 1.0  # pressing again
+
+
+def test_a_persisting_drive_fault_refuses_the_reset(rig: Rig) -> None:
+    session = _session(rig)
+    _run(session, 0.3, _once(lambda: rig.arm.inject("emcy", node=1, persist=True), CONTACT))
+    with pytest.raises(BackendError, match="drive 1: fault"):
+        session.loop.reset()
+    assert not session.loop.robot.enabled
+
+
+def test_a_noisy_real_sensor_runs_through_the_kalman_filter() -> None:
+    """Noise, bias and a sample of delay from the simulated sensor; the loop tares and filters."""
+    from nldamp.sim.session import REAL_SENSOR
+
+    r = make_rig(sensor_model=REAL_SENSOR)
+    try:
+        session = _session(r, REAL_SENSOR)
+        metrics = session.run()
+        assert not session.loop.report.faults
+        assert metrics.final_force_n == pytest.approx(20.0, abs=1.0)
+    finally:
+        r.close()
+
+
+# ============================================================================================
+# the Robot / ForceSensor contract
+
+
+class _CanContract:
+    rigs: list[Rig]
+
+    @pytest.fixture(autouse=True)
+    def _cleanup(self) -> Iterator[None]:
+        self.rigs = []
+        yield
+        for r in self.rigs:
+            r.close()
+
+    def _open(self, max_age: float) -> tuple[Rig, CanRobot, CanForceSensor]:
+        r = make_rig()
+        self.rigs.append(r)
+        robot, sensor = r.open(max_age=max_age if math.isfinite(max_age) else 1e9)
+        return r, robot, sensor
+
+    def advance(self, clock: LockstepClock) -> None:
+        clock.sleep_until(clock.now() + 2e-3)
+
+
+class TestCanRobot(_CanContract, RobotContract):
+    def make_robot(self, max_age: float = math.inf) -> tuple[Robot, LockstepClock]:
+        r, robot, _ = self._open(max_age)
+        return robot, r.clock
+
+    def _freeze(self, robot: Robot) -> None:
+        self.rigs[-1].buses[0].dead = True
+
+
+class TestCanForceSensor(_CanContract, ForceSensorContract):
+    def make_sensor(self, max_age: float = math.inf) -> tuple[ForceSensor, LockstepClock]:
+        r, _, sensor = self._open(max_age)
+        return sensor, r.clock
+
+    def _freeze(self, sensor: ForceSensor) -> None:
+        self.rigs[-1].buses[0].dead = True
