@@ -52,7 +52,9 @@ class LoopState(enum.StrEnum):
 @dataclass(frozen=True)
 class LoopConfig:
     """rate_hz: control rate; force_ramp: the largest rate of change of F_r [N/s, N m/s] (inf:
-    a step); ft_max_missing: periods without a usable F/T sample (missing, NaN/Inf) before a
+    a step); predict_delay: control the state predicted over the robot's actuation delay (a CST
+    drive applies a torque one period late; without the prediction the inner loop at its gain cap
+    goes unstable, bench/can.py); ft_max_missing: periods without a usable F/T sample (missing, NaN/Inf) before a
     fault — they are held, never read as zero; overrun_streak: deadlines missed in a row before
     a fault; history: cycles kept for fault records; tare_samples: F/T samples averaged into the
     chain's bias at start, with the drives still off and the tool out of contact (0: no tare)."""
@@ -63,6 +65,7 @@ class LoopConfig:
     overrun_streak: int = 10
     history: int = 256
     tare_samples: int = 0
+    predict_delay: bool = True
 
     def __post_init__(self) -> None:
         positive("rate_hz", self.rate_hz)
@@ -437,7 +440,7 @@ class ControlLoop:
             self._alpha = np.zeros_like(js.q)
         f_ref = self._ramp.step(f_target, self.config.period)
         q, qd = js.q, js.qd
-        if self.robot.actuation_delay:
+        if self.robot.actuation_delay and self.config.predict_delay:
             # the torque written now acts one period later: control the state it will meet there,
             # predicted under the acceleration commanded last period (q̈ = α on the model)
             T = self.config.period * self.robot.actuation_delay

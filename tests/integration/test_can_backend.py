@@ -214,7 +214,7 @@ def test_setup_refusals_name_what_is_wrong() -> None:
         with pytest.raises(BackendError, match="drive 4: no SDO answer"):
             r.open()
         r.config = CanConfig.make(NODES, EXAMPLE_SCALE, period=2e-3, sensor=AtiConfig(serial="FT-0042"))
-        with pytest.raises(ConfigError, match="serial 'FT-SIM01'.*expects 'FT-0042'"):
+        with pytest.raises(ConfigError, match=r"serial 'FT-SIM01'.*expects 'FT-0042'"):
             r.open()
         r.config = CanConfig.make(NODES, EXAMPLE_SCALE, period=2e-3, sensor=AtiConfig(base=0x69), sdo_timeout=0.05)
         with pytest.raises(BackendError, match="ATI sensor: no answer"):
@@ -261,7 +261,8 @@ def _delayed_reference(scenario: Scenario, rate: float) -> tuple[Session, SimWor
     clock = LockstepClock()
     world = SimWorld(Plant(scenario.arm, scenario.workpiece, scenario.q0, dt=scenario.plant_dt), sensor=SensorModel())
     robot, sensor = registry.get("sim").open(world=world, clock=clock, max_age=3.5 / rate, actuation_delay=1)
-    return Session(scenario, paper_loop(scenario, LAW, robot, sensor, clock, rate, ideal=True), clock, world=world), world
+    loop = paper_loop(scenario, LAW, robot, sensor, clock, rate, ideal=True)
+    return Session(scenario, loop, clock, world=world), world
 
 
 @pytest.mark.parametrize(("rate", "two_buses"), [(500.0, False), (1000.0, True)])

@@ -16,6 +16,7 @@ from nldamp.runtime.loop import LoopConfig, LoopState
 from nldamp.runtime.safety import FaultCode, SafetyLimits
 from nldamp.sim.scenario import Scenario
 from nldamp.sim.session import Session, paper_limits, sim_session
+from nldamp.sim.world import SimWorld
 
 T = 1e-3
 
@@ -29,6 +30,12 @@ def _session(duration: float = 1.5, ideal: bool = False, **limits: float) -> Ses
               "max_force": base.max_force, "max_moment": base.max_moment, **limits}
         session.loop.limits = SafetyLimits.make(3, **kw)
     return session
+
+
+def _world(session: Session) -> SimWorld:
+    """The in-process simulator of a :func:`sim_session` (always there)."""
+    assert session.world is not None
+    return session.world
 
 
 def _run(session: Session, seconds: float, at: Callable[[float], None] | None = None) -> list[np.void]:
@@ -50,9 +57,9 @@ def _run(session: Session, seconds: float, at: Callable[[float], None] | None = 
 def _inject(session: Session, kind: str, start: float, stop: float = np.inf) -> Callable[[float], None]:
     def at(t: float) -> None:
         if start <= t < stop:
-            session.world.inject.add(kind)
+            _world(session).inject.add(kind)
         else:
-            session.world.inject.discard(kind)
+            _world(session).inject.discard(kind)
 
     return at
 
@@ -190,7 +197,7 @@ def test_a_fault_is_latched_until_reset_then_control_resumes_bumplessly() -> Non
     assert session.loop.state is LoopState.STOPPED
     _run(session, 0.1)                                         # nothing clears it by itself
     assert session.loop.state is LoopState.STOPPED and not session.loop.robot.enabled
-    session.world.inject.clear()                               # the sensor is repaired
+    _world(session).inject.clear()                             # the sensor is repaired
     session.loop.reset()
     assert session.loop.state is LoopState.RUNNING and session.loop.robot.enabled
     rows = _run(session, 1.0)
@@ -221,7 +228,7 @@ def test_bad_loop_settings_fail_before_anything_moves(make: Callable[[], object]
 
 def test_a_stall_during_the_start_up_tare_skips_the_stale_sample() -> None:
     session = _session()
-    world, clock = session.world, session.clock
+    world, clock = _world(session), session.clock
     sample = world.sensor_sample
     calls = [0]
 

@@ -7,6 +7,7 @@ import pytest
 
 from nldamp.errors import BackendError, SensorFault, StaleData
 from nldamp.hal.base import ForceSensor, Robot
+from nldamp.model.base import Vec
 from nldamp.runtime.clock import LockstepClock
 from nldamp.types import JointState, Wrench
 

@@ -19,6 +19,7 @@ them (:mod:`.setup`), and returns a :class:`CanRobot` and a :class:`CanForceSens
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 from typing import Any
@@ -124,10 +125,8 @@ class CanRobot(Robot):
     def _close(self) -> None:
         m = self.master
         try:
-            try:
+            with contextlib.suppress(DeviceFault):
                 m.exchange()  # the SYNC at which disable voltage takes effect
-            except DeviceFault:
-                pass
             m.nmt(NmtCommand.RESET_COMMUNICATION)
         finally:
             self._buses.release()
@@ -142,7 +141,7 @@ class CanForceSensor(ForceSensor):
         self.info = info
         self._to_si = np.ascontiguousarray(info.to_si)
         self._buses = buses
-        self._taken = 0  #: the exchange whose sample was returned last (0: none yet)
+        self._taken = master.seq  #: the exchange whose sample was returned last (the start-up one: none)
 
     def _read(self) -> Wrench | None:
         m = self.master
@@ -213,6 +212,11 @@ class CanBackend:
             log.info("%s", info.describe())
             drives = configure_drives(arm_bus, config)
             master = CanMaster(config, clock, arm_bus, sensor_bus)
+            master.exchange(wait=config.start_timeout)  # the first cycle: every drive answers after NMT start
+            silent = [d.node for d in master.drives if d.seq < 0]
+            if silent:
+                raise BackendError(f"drive(s) {silent} sent no TPDO1/TPDO2 within {config.start_timeout:g} s of "
+                                   f"NMT start and SYNC: not operational, or PDOs not mapped as configured?")
         except BaseException:
             for bus in owned:
                 bus.shutdown()

@@ -72,7 +72,9 @@ class CanConfig:
     ours (0x6007: 1 fault, 2 disable voltage, 3 quick stop); response_timeout [s]: how long a
     cycle waits for the TPDOs and the F/T answer after SYNC (None: half a period; a lockstep run
     on a slow machine needs more); sdo_timeout [s] for each set-up transfer; enable_timeout [s]:
-    the CiA 402 state machine must reach operation enabled within it.
+    the CiA 402 state machine must reach operation enabled within it; start_timeout [s]: the
+    first cycle after NMT start waits this long for every device's answer (a device may load
+    its code on the first SYNC).
     """
 
     joints: tuple[CanJoint, ...]
@@ -85,6 +87,7 @@ class CanConfig:
     response_timeout: float | None = None
     sdo_timeout: float = 0.5
     enable_timeout: float = 0.5
+    start_timeout: float = 5.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "joints", tuple(self.joints))
@@ -102,7 +105,8 @@ class CanConfig:
             raise ConfigError(f"period must be a whole number of µs (0x1006), got {self.period!r} s")
         hb_ms = self.heartbeat_period * 1e3
         if not (1 <= round(hb_ms) <= 0xFFFF and abs(hb_ms - round(hb_ms)) < 1e-9):
-            raise ConfigError(f"heartbeat_period must be a whole number of ms, 1..65535, got {self.heartbeat_period!r} s")
+            raise ConfigError(f"heartbeat_period must be a whole number of ms, 1..65535, "
+                              f"got {self.heartbeat_period!r} s")
         whole("heartbeat_misses", self.heartbeat_misses, 2)
         if self.abort_connection_option not in (1, 2, 3):
             raise ConfigError(f"abort_connection_option (0x6007) must be 1 (fault), 2 (disable voltage) or "
@@ -111,6 +115,7 @@ class CanConfig:
             positive("response_timeout [s]", self.response_timeout)
         positive("sdo_timeout [s]", self.sdo_timeout)
         positive("enable_timeout [s]", self.enable_timeout)
+        positive("start_timeout [s]", self.start_timeout)
 
     @classmethod
     def make(cls, nodes: Sequence[int], scales: JointScale | Sequence[JointScale], **options: object) -> CanConfig:

@@ -26,6 +26,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import can
@@ -35,12 +36,11 @@ from nldamp.errors import DeviceFault, FrameError
 from nldamp.hal.can.codec import (
     CW_DISABLE_VOLTAGE,
     CW_QUICK_STOP,
-    EMCY_BASE,
-    HEARTBEAT_BASE,
     TPDO1_BASE,
     TPDO2_BASE,
     AtiOp,
     DriveState,
+    Emcy,
     FrameKind,
     NmtCommand,
     NmtState,
@@ -100,8 +100,8 @@ class BusStats:
 class _Drive:
     """What the master knows of one drive."""
 
-    __slots__ = ("node", "joint", "scale", "limit", "statusword", "torque", "position", "velocity",
-                 "seq1", "seq2", "stamp", "seq", "heartbeat", "nmt", "controlword")
+    __slots__ = ("controlword", "heartbeat", "joint", "limit", "nmt", "node", "position", "scale", "seq", "seq1",
+                 "seq2", "stamp", "statusword", "torque", "velocity")
 
     def __init__(self, node: int, joint: int, config: CanConfig) -> None:
         j = config.joints[joint]
@@ -143,7 +143,8 @@ class CanMaster:
         base = None if config.sensor is None else config.sensor.base
         self._ati_base = base
         self._ati_request = None if base is None else to_message(encode_ati_request(base, AtiOp.READ_SG))
-        self._ati_ids = () if base is None else (ati_id(base, AtiOp.READ_SG), ati_id(base, AtiOp.SG_ODD))
+        self._ati_ids: tuple[int, ...] = (() if base is None else
+                                          (ati_id(base, AtiOp.READ_SG), ati_id(base, AtiOp.SG_ODD)))
         self._ft_even: tuple[int, tuple[int, int, int]] | None = None
         self._ft_odd: tuple[int, int, int] | None = None
         #: the F/T answer of the last exchange: (status, gauges SG0..SG5) or None if incomplete
@@ -161,8 +162,9 @@ class CanMaster:
         the same period returns what the first got, and sends no second SYNC)."""
         return self.seq == 0 or self.clock.now() >= self.stamp + 0.5 * self.config.period
 
-    def exchange(self) -> None:
-        """One cycle's SYNC, F/T request and answers; raises DeviceFault while a fault is latched."""
+    def exchange(self, wait: float | None = None) -> None:
+        """One cycle's SYNC, F/T request and answers, waiting at most ``wait`` [s] for them
+        (default: the configured response timeout); raises DeviceFault while a fault is latched."""
         now = self.clock.now()
         self._drain()
         self._heartbeats(now)
@@ -174,7 +176,7 @@ class CanMaster:
         self._send(self.arm_bus, self._sync_msg)
         if self._ati_request is not None:
             self._send(self.sensor_bus, self._ati_request)
-        end = time.perf_counter() + self.config.wait
+        end = time.perf_counter() + (self.config.wait if wait is None else wait)
         self._collect(self.arm_bus, end, self._arm_complete)
         if self.sensor_bus is not self.arm_bus and self._ati_request is not None:
             self._collect(self.sensor_bus, end, self._ft_complete)
@@ -185,9 +187,9 @@ class CanMaster:
         if self.watch_state and self.fault is None:
             for d in self.drives:
                 if d.seq1 == self.seq and d.state is not DriveState.OPERATION_ENABLED:
-                    self._latch(f"drive {d.node} (joint {d.joint + 1}) left operation enabled: {d.state.value if d.state else '?'} "
-                                f"(statusword {d.statusword:#06x})", "drive_state", d.joint, node=d.node,
-                                statusword=d.statusword)
+                    self._latch(f"drive {d.node} (joint {d.joint + 1}) left operation enabled: "
+                                f"{d.state.value if d.state else '?'} (statusword {d.statusword:#06x})",
+                                "drive_state", d.joint, node=d.node, statusword=d.statusword)
         if self.fault is not None:
             raise self.fault
 
@@ -199,9 +201,8 @@ class CanMaster:
     def _ft_complete(self) -> bool:
         return self.ft is not None
 
-    def _collect(self, bus: can.BusABC, end: float, complete: object) -> None:
-        done = complete  # a bound method returning bool
-        while not done():  # type: ignore[operator]
+    def _collect(self, bus: can.BusABC, end: float, complete: Callable[[], bool]) -> None:
+        while not complete():
             left = end - time.perf_counter()
             if left <= 0:
                 return
@@ -273,9 +274,9 @@ class CanMaster:
         if d.seq1 == self.seq and d.seq2 == self.seq:
             d.stamp, d.seq = self.stamp, self.seq
 
-    def _emcy(self, emcy: object, d: _Drive) -> None:
+    def _emcy(self, emcy: Emcy, d: _Drive) -> None:
         self.stats.emcy += 1
-        code, register = emcy.code, emcy.register  # type: ignore[attr-defined]
+        code, register = emcy.code, emcy.register
         if code == 0:
             log.info("drive %d: EMCY error reset", d.node)
             return
@@ -313,10 +314,11 @@ class CanMaster:
 
     def _heartbeats(self, now: float) -> None:
         cfg = self.config
-        if self._hb_next is None:  # the cyclic path starts: we and the drives are watched from now
+        if self._hb_next is None:  # the cyclic path starts: our heartbeat from now on
             self._hb_next = now
-            for d in self.drives:
-                d.heartbeat = now if d.heartbeat is None else d.heartbeat
+        for d in self.drives:  # and the drives' are watched from now (again after a reset)
+            if d.heartbeat is None:
+                d.heartbeat = now
         if now >= self._hb_next:
             self._send(self.arm_bus, self._hb_msg)
             self._hb_next += cfg.heartbeat_period
@@ -360,7 +362,6 @@ class CanMaster:
     def reset(self) -> None:
         """Clear the latch (an explicit reset); the drives' own faults are reset by the enable walk."""
         self.fault = None
-        self._hb_next = None
         for d in self.drives:
             d.heartbeat = None
 

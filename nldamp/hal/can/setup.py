@@ -26,6 +26,8 @@ from numpy.typing import NDArray
 
 from nldamp.errors import BackendError, ConfigError, FrameError
 from nldamp.hal.can.codec import (
+    ATI_FORCE_UNITS,
+    ATI_TORQUE_UNITS,
     MODE_CST,
     OD_ABORT_CONNECTION_OPTION,
     OD_COMM_CYCLE_PERIOD,
@@ -43,8 +45,6 @@ from nldamp.hal.can.codec import (
     TPDO1_MAPPING,
     TPDO2_BASE,
     TPDO2_MAPPING,
-    ATI_FORCE_UNITS,
-    ATI_TORQUE_UNITS,
     AtiOp,
     Frame,
     NmtCommand,
@@ -108,7 +108,8 @@ class _Sdo:
             raise BackendError(f"drive {self.node.id}: {what} {index:#06x}:{sub} refused: {exc}") from exc
         except SdoCommunicationError as exc:
             raise BackendError(f"drive {self.node.id}: no SDO answer to {what} {index:#06x}:{sub} ({exc}): is the "
-                               f"drive powered, on this bus, with node id {self.node.id} and the same bit rate?") from exc
+                               f"drive powered, on this bus, with node id {self.node.id} and the same bit "
+                               f"rate?") from exc
 
     def read(self, index: int, sub: int = 0, fmt: str = "<I") -> int:
         raw = self._call("read", index, sub, lambda: self.node.sdo.upload(index, sub)) or b""
@@ -139,7 +140,7 @@ def _configure_one(sdo: _Sdo, joint: CanJoint, config: CanConfig) -> DriveInfo:
     device_type = sdo.read(OD_DEVICE_TYPE)
     if device_type & 0xFFFF != 402:
         raise ConfigError(f"node {node} is not a CiA 402 drive: device type 0x1000 = {device_type:#010x}")
-    identity = [sdo.read(OD_IDENTITY, s) for s in range(1, 5)]
+    vendor_id, product_code, revision, serial = (sdo.read(OD_IDENTITY, s) for s in range(1, 5))
     modes = sdo.read(OD_SUPPORTED_MODES)
     if not modes & 1 << (MODE_CST - 1):
         raise ConfigError(f"drive {node} does not support cyclic synchronous torque mode: 0x6502 = {modes:#010x}")
@@ -175,7 +176,7 @@ def _configure_one(sdo: _Sdo, joint: CanJoint, config: CanConfig) -> DriveInfo:
     sdo.write(OD_PRODUCER_HEARTBEAT, 0, "<H", hb_ms)
     sdo.write(OD_CONSUMER_HEARTBEAT, 1, "<I", config.master_node << 16 | round(config.heartbeat_timeout * 1e3))
     sdo.write(OD_ABORT_CONNECTION_OPTION, 0, "<h", config.abort_connection_option)
-    return DriveInfo(node, *identity, rated)
+    return DriveInfo(node, vendor_id, product_code, revision, serial, rated)
 
 
 def configure_drives(bus: can.BusABC, config: CanConfig) -> list[DriveInfo]:
@@ -193,7 +194,7 @@ def configure_drives(bus: can.BusABC, config: CanConfig) -> list[DriveInfo]:
             network.send_message(*_nmt(NmtCommand.PRE_OPERATIONAL, j.node))
         infos = []
         for j in config.joints:
-            node = network.add_node(j.node, canopen.ObjectDictionary())
+            node = network.add_node(j.node, canopen.ObjectDictionary())  # type: ignore[no-untyped-call]
             infos.append(_configure_one(_Sdo(node, config.sdo_timeout), j, config))
             log.info("drive %d: vendor %#010x product %#010x revision %#010x serial %#010x, rated %d mN m",
                      *(getattr(infos[-1], f) for f in ("node", "vendor_id", "product_code", "revision", "serial",
