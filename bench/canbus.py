@@ -3,7 +3,8 @@
     python bench/canbus.py [--cycles N]
 
 1. Bus plan of the 3-joint arm with the ATI sensor (1 Mbit/s classic CAN): frames per cycle and
-   worst-case load at 500 Hz and 1 kHz, all on one bus and with the sensor on its own bus.
+   worst-case load at 500 Hz and 1 kHz, all on one bus, the sensor on its own bus, and the joints
+   split over two buses (1-2 | 3 + sensor).
 2. CPU per cycle of the master's cyclic path in-process (CanRobot.read + CanForceSensor.read +
    CanRobot.write: drain, heartbeat, SYNC, F/T request, 6 TPDOs and 2 F/T answers decoded, 3 RPDOs),
    with the simulated devices answering from their own thread on python-can's virtual bus: the
@@ -46,13 +47,20 @@ def bus_plans() -> None:
     print("bus plan, 3 CiA 402 joints + ATI sensor, 1 Mbit/s classic CAN (worst-case stuffing):")
     for rate in (500.0, 1000.0):
         cfg = CanConfig.make((1, 2, 3), EXAMPLE_SCALE, period=1.0 / rate)
-        one = cfg.plan(Bus("can0"), allow_overload=True)
-        two = cfg.plan(Bus("can0"), Bus("can1"), allow_overload=True)
+        one = cfg.plan([Bus("can0")], allow_overload=True)
+        two = CanConfig.make((1, 2, 3), EXAMPLE_SCALE, period=1.0 / rate, sensor_bus=1).plan(
+            [Bus("can0"), Bus("can1")], allow_overload=True)
+        split = CanConfig.make((1, 2, 3), EXAMPLE_SCALE, buses=(0, 0, 1), period=1.0 / rate, sensor_bus=1).plan(
+            [Bus("can0"), Bus("can1")], allow_overload=True)
         b = one.bus("can0")
         a, s = two.bus("can0"), two.bus("can1")
+        x, y = split.bus("can0"), split.bus("can1")
         print(f"  {rate:6.0f} Hz  one bus: {len(b.cycle_ids)} frames, {b.cycle_bits} bits/cycle, load "
-              f"{100 * b.load:5.1f} %   |   sensor on its own bus: can0 {len(a.cycle_ids)} frames "
-              f"{100 * a.load:5.1f} %, can1 {len(s.cycle_ids)} frames {100 * s.load:5.1f} %")
+              f"{100 * b.load:5.1f} %")
+        print(f"           sensor on its own bus: {len(a.cycle_ids)} frames {100 * a.load:5.1f} % | "
+              f"{len(s.cycle_ids)} frames {100 * s.load:5.1f} %")
+        print(f"           joints 1-2 | joint 3 + sensor: {len(x.cycle_ids)} frames {100 * x.load:5.1f} % | "
+              f"{len(y.cycle_ids)} frames {100 * y.load:5.1f} %")
 
 
 def bare_round_trip(n: int) -> float:

@@ -203,8 +203,8 @@ def _can_config(args: argparse.Namespace, period: float, lockstep: bool) -> CanC
     from nldamp.hal.can.config import EXAMPLE_SCALE, AtiConfig, CanConfig
 
     timeout = args.response_timeout if args.response_timeout is not None else (1.0 if lockstep else None)
-    return CanConfig.make(args.nodes, EXAMPLE_SCALE, period=period, sensor=AtiConfig(base=args.ati_base),
-                          response_timeout=timeout)
+    return CanConfig.make(args.nodes, EXAMPLE_SCALE, buses=args.joint_buses, period=period,
+                          sensor=AtiConfig(base=args.ati_base), sensor_bus=args.sensor_bus, response_timeout=timeout)
 
 
 def _open_session(args: argparse.Namespace, scenario: Scenario) -> Session:
@@ -223,25 +223,37 @@ def _open_session(args: argparse.Namespace, scenario: Scenario) -> Session:
     clock: Clock = LockstepClock() if args.lockstep else RealTimeClock()
     robot, sensor = registry.get("can").open(
         config=_can_config(args, period, args.lockstep), clock=clock, interface=args.interface,
-        channel=args.channel, sensor_channel=args.sensor_channel, bitrate=args.bitrate,
+        channel=args.channel.split(","), bitrate=args.bitrate,
         allow_overload=args.allow_overload)
-    return backend_session(scenario, law, robot, sensor, clock, args.rate, ideal=args.ideal)
+    try:
+        return backend_session(scenario, law, robot, sensor, clock, args.rate, ideal=args.ideal)
+    except BaseException:
+        robot.close()
+        sensor.close()
+        raise
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    import signal
+
     from nldamp.runtime.clock import configure_realtime
 
     scenario = Scenario(duration=args.duration, force=args.force, gap=args.gap, tilt=args.tilt)
-    if args.backend == "sim" and (args.channel or args.sensor_channel):
-        raise NldampError("--channel and --sensor-channel belong to --backend can")
-    session = _open_session(args, scenario)
-    notes = configure_realtime(cpu=args.cpu) if args.rt else []
+    if args.backend == "sim" and args.channel:
+        raise NldampError("--channel belongs to --backend can")
+    notes = configure_realtime(cpu=args.cpu) if args.rt else []  # before the devices: mlockall takes time
     for note in notes:
         print(f"realtime: {note}", file=sys.stderr)
+    stop: list[int] = []
+    previous = signal.signal(signal.SIGTERM, lambda signum, _frame: stop.append(signum))
     try:
-        metrics = session.run()
+        session = _open_session(args, scenario)
+        try:
+            metrics = session.run(should_stop=lambda: bool(stop))  # SIGTERM: leave the loop, then close
+        finally:
+            session.close()  # the safe state: drives disabled, backends closed
     finally:
-        session.close()
+        signal.signal(signal.SIGTERM, previous)
     report = session.loop.report
     payload = {**report.summary(), "metrics": metrics.to_dict()}
     bus = getattr(session.loop.robot, "master", None)
@@ -274,31 +286,31 @@ def cmd_can_sim(args: argparse.Namespace) -> int:
     import can
 
     from nldamp.runtime.clock import RealTimeClock
-    from nldamp.sim.can_devices import SimAtiSensor, SimCanDevices, SyncClock, scenario_devices
+    from nldamp.sim.can_devices import SyncClock, scenario_devices, serve
     from nldamp.sim.sensor import SensorModel
     from nldamp.sim.session import REAL_SENSOR
 
     scenario = Scenario(gap=args.gap, tilt=args.tilt)
     period = 1.0 / args.rate
     model = SensorModel() if args.ideal else replace(REAL_SENSOR, seed=args.seed)
-    channels = [args.channel or "vcan0"] + ([args.sensor_channel] if args.sensor_channel else [])
+    channels = (args.channel or "vcan0").split(",")
     try:
         buses = [can.Bus(interface=args.interface, channel=ch) for ch in channels]
     except (can.CanError, OSError, ValueError) as exc:
-        raise NldampError(f"cannot open CAN interface {args.interface} channel {args.channel}: {exc}") from exc
+        raise NldampError(f"cannot open CAN interface {args.interface} channel(s) {channels}: {exc}") from exc
     clock: Clock = SyncClock() if args.lockstep else RealTimeClock()
-    devices = [scenario_devices(buses[0], scenario, nodes=args.nodes, period=period, sensor_model=model,
-                                ati_base=None if args.sensor_channel else args.ati_base, clock=clock)]
-    if args.sensor_channel:
-        arm = devices[0].arm
-        assert arm is not None
-        devices.append(SimCanDevices(buses[1], sensor=SimAtiSensor(arm.world, args.ati_base), clock=clock))
+    try:
+        devices = scenario_devices(buses, scenario, nodes=args.nodes, period=period, sensor_model=model,
+                                   ati_base=args.ati_base, clock=clock, joint_buses=args.joint_buses,
+                                   sensor_bus=args.sensor_bus).peers
+    except NldampError:
+        for b in buses:
+            b.shutdown()
+        raise
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    threads = [threading.Thread(target=d.run, args=(stop, 0.01), name=f"can-sim-{i}") for i, d in enumerate(devices)]
-    for d in devices:
-        d.start()
+    threads = [threading.Thread(target=serve, args=(devices, stop, 0.01), name="can-sim")]
     for t in threads:
         t.start()
     names = " and ".join(b.channel_info for b in buses)
@@ -323,11 +335,14 @@ def cmd_can_sim(args: argparse.Namespace) -> int:
 def _add_can_args(p: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
     p.add_argument("--interface", default="socketcan",
                    help="python-can interface (default socketcan; virtual for in-process experiments)")
-    p.add_argument("--channel", default=None, help="the arm's bus, e.g. can0 or vcan0 (can-sim default vcan0)")
-    p.add_argument("--sensor-channel", default=None, metavar="CHANNEL",
-                   help="put the F/T sensor on its own bus (default: on the arm's)")
+    p.add_argument("--channel", default=None, metavar="CH[,CH]",
+                   help="the bus(es), e.g. can0 or vcan0,vcan1 (bus 0, bus 1, …; can-sim default vcan0)")
     p.add_argument("--nodes", type=_int_list("node ids"), default=[1, 2, 3], metavar="N,N,N",
                    help="CANopen node id of each joint's drive, in joint order (default 1,2,3)")
+    p.add_argument("--joint-buses", type=_int_list("joint buses"), default=None, metavar="B,B,B",
+                   help="the bus index of each joint's drive (default all on bus 0); e.g. 0,0,1 for 1 kHz")
+    p.add_argument("--sensor-bus", type=_one_int("sensor bus"), default=0, metavar="B",
+                   help="the bus index of the F/T sensor (default 0)")
     p.add_argument("--ati-base", type=_one_int("ATI base ID"), default=0x68,
                    metavar="ID", help="the ATI sensor's base ID (CAN IDs base<<4 | opcode; default 0x68)")
 

@@ -197,7 +197,8 @@ class ControlLoop:
         self._streak = 0
         self._saturated = 0
         self._tau = np.zeros(n)
-        self._alpha = np.zeros(n)  #: α commanded last cycle, for the state prediction over an actuation delay
+        self._no_alpha = np.zeros(n)
+        self._alpha = self._no_alpha  #: α commanded last cycle, for the state prediction over an actuation delay
         self._stop: SafeStop | None = None
         self._ramp: RateLimiter | None = None
         self._cycle = 0
@@ -226,8 +227,10 @@ class ControlLoop:
         """Tare the F/T chain if configured, enable the drives; the controller then activates
         bumplessly on the first good cycle."""
         if self.state is LoopState.IDLE:
+            # the compiled kernels load before the first device read, not between two of them (a
+            # CAN master's heartbeat only goes out with the reads)
+            self.warm_up(np.zeros(self.robot.n_joints))
             q = self.robot.read().q
-            self.warm_up(q)
             if self.config.tare_samples:
                 self.tare(q, self.config.tare_samples)
             self._enable_holding(q)
@@ -361,6 +364,8 @@ class ControlLoop:
             # nothing usable yet: hold the arm against gravity, do not push
             tau = np.clip(terms.gravity, -self.limits.tau_max, self.limits.tau_max)
         compute = time.perf_counter() - c0
+        if out is None:
+            self._alpha = self._no_alpha  # holding or stopping: no commanded acceleration to predict with
         if tau is not None:
             self._write(tau)
         self.report.period_error.append(t0 - deadline)
@@ -374,11 +379,8 @@ class ControlLoop:
         except StaleData as exc:
             self._fault_once(FaultCode.JOINT_STALE, str(exc))
             return self._last_js
-        except DeviceFault as exc:  # EMCY, lost heartbeat, bus-off…: latched by the backend too
-            self._fault_once(FaultCode.BACKEND, f"joint state: {exc}", joint=exc.joint, kind=exc.kind, **exc.values)
-            return self._last_js
         except BackendError as exc:
-            self._fault_once(FaultCode.BACKEND, f"joint state: {exc}")
+            self._backend_fault("joint state", exc)
             return self._last_js
         self._last_js, self._js_fresh = js, True
         if self.state is LoopState.RUNNING:
@@ -396,7 +398,7 @@ class ControlLoop:
         except StaleData:
             return None
         except BackendError as exc:
-            self._fault_once(FaultCode.BACKEND, f"F/T sensor: {exc}")
+            self._backend_fault("F/T sensor", exc)
             return None
 
     def _process_wrench(self, sample: Wrench | str | None, terms: DynamicsTerms | None) -> TaskWrench | None:
@@ -463,7 +465,10 @@ class ControlLoop:
                            f"{self.limits.tau_max[j]:.2f} N m for {self._saturated} cycles (asked "
                            f"{out.tau[j]:.2f} N m)", j, tau=out.tau.tolist())
             return None
-        return replace(out, tau=np.clip(out.tau, -self.limits.tau_max, self.limits.tau_max))
+        clipped = np.clip(out.tau, -self.limits.tau_max, self.limits.tau_max)
+        if self.robot.actuation_delay:  # the acceleration the clipped torque gives, for the prediction
+            self._alpha = self._alpha + np.linalg.solve(terms.mass, clipped - out.tau)
+        return replace(out, tau=clipped)
 
     def _stopping(self, js: JointState | None, terms: DynamicsTerms | None) -> Vec | None:
         """The safe-stop torque; disables the drives once the arm is at rest — or at once when the
@@ -494,8 +499,16 @@ class ControlLoop:
         try:
             self.robot.write(self._tau)
         except BackendError as exc:
-            self._fault_once(FaultCode.BACKEND, f"torque write: {exc}")
+            self._backend_fault("torque write", exc)
             self._disable()
+
+    def _backend_fault(self, what: str, exc: BackendError) -> None:
+        """A device failed; a DeviceFault (EMCY, lost heartbeat, bus-off …, latched by the backend
+        too) brings its kind, joint and values into the record."""
+        if isinstance(exc, DeviceFault):
+            self._fault_once(FaultCode.BACKEND, f"{what}: {exc}", exc.joint, kind=exc.kind, **exc.values)
+        else:
+            self._fault_once(FaultCode.BACKEND, f"{what}: {exc}")
 
     def _fault_once(self, code: FaultCode, message: str, joint: int | None = None, **values: Any) -> None:
         """Raise a fault unless the loop is already stopping for one."""

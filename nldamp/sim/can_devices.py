@@ -1020,6 +1020,9 @@ class SimCanArm:
         self.config = config or DriveConfig()
         self.drives = [SimDrive(self, node, j, per_joint[j], self.config, self.period) for j, node in enumerate(ids)]
         self.syncs = 0
+        self._ports: list[object] = []  #: the SimCanDevices of the buses the drives are on
+        self._pending: dict[int, int] = {}  #: SYNCs received per port and not yet acted on
+        self._deferred: list[Callable[[], None]] = []  #: what waits for the cycle in progress
 
     @property
     def steps_per_period(self) -> int:
@@ -1047,8 +1050,32 @@ class SimCanArm:
                 return d
         raise ConfigError(f"no drive with node id {node}: the arm has nodes {[d.node for d in self.drives]}")
 
-    def on_sync(self, seq: int) -> None:
-        """One SYNC: advance, latch the RPDOs, send the TPDOs (module docstring)."""
+    def attach(self, port: object) -> None:
+        """A SimCanDevices serving some of these drives on its bus."""
+        self._ports.append(port)
+        self._pending[id(port)] = 0
+
+    @property
+    def mid_cycle(self) -> bool:
+        """Some buses have had this cycle's SYNC, not all: the world has not advanced yet."""
+        return any(v > 0 for v in self._pending.values())
+
+    def after_cycle(self, action: Callable[[], None]) -> None:
+        """Run ``action`` once the cycle in progress is done (at once if none is): an F/T request
+        on another bus that overtook the last SYNC reads the world at that SYNC, as on one bus."""
+        if self.mid_cycle:
+            self._deferred.append(action)
+        else:
+            action()
+
+    def on_sync(self, port: object, seq: int) -> None:
+        """A SYNC on one bus; once every bus the drives are on has had it: advance, latch the
+        RPDOs, send the TPDOs (module docstring). One bus: at once."""
+        self._pending[id(port)] = self._pending.get(id(port), 0) + 1
+        if min(self._pending.values()) == 0:
+            return
+        for key in self._pending:
+            self._pending[key] -= 1
         self.syncs += 1
         torques = [d.torque_command() for d in self.drives]
         driven = [d.driven for d in self.drives]
@@ -1070,6 +1097,9 @@ class SimCanArm:
             d.latch()
         for d in self.drives:
             d.transmit(seq)
+        deferred, self._deferred = self._deferred, []
+        for action in deferred:
+            action()
 
 
 # ============================================================================================
@@ -1298,21 +1328,48 @@ class _Port(Protocol):
     def heartbeat_allowed(self, node: int) -> bool: ...
 
 
-def scenario_devices(bus: can.BusABC, scenario: Scenario | None = None, *, nodes: Sequence[int] = (1, 2, 3),
-                     scales: JointScale | Sequence[JointScale] = EXAMPLE_SCALE, period: float = 1e-3,
-                     ati_base: int | None = 0x68, sensor_model: SensorModel | None = None,
+def scenario_devices(bus: can.BusABC | Sequence[can.BusABC], scenario: Scenario | None = None, *,
+                     nodes: Sequence[int] = (1, 2, 3), scales: JointScale | Sequence[JointScale] = EXAMPLE_SCALE,
+                     period: float = 1e-3, ati_base: int | None = 0x68, sensor_model: SensorModel | None = None,
                      mounting: SensorMounting | None = None, tool: ToolLoad | None = None,
-                     config: DriveConfig | None = None, clock: Clock | None = None,
-                     record: bool = False) -> SimCanDevices:
-    """The devices of a scenario's arm (default: the paper's study) on one bus: its plant in a
-    :class:`SimWorld` (recorded if ``record``), one drive per joint and, unless ``ati_base`` is None, the
-    ATI sensor — what ``nldamp can-sim`` serves. Call :meth:`SimCanDevices.start` (or run it)."""
+                     config: DriveConfig | None = None, clock: Clock | None = None, record: bool = False,
+                     joint_buses: Sequence[int] | None = None, sensor_bus: int = 0) -> SimCanDevices:
+    """The devices of a scenario's arm (default: the paper's study): its plant in a
+    :class:`SimWorld` (recorded if ``record``), one drive per joint and, unless ``ati_base`` is
+    None, the ATI sensor — what ``nldamp can-sim`` serves. Call :meth:`SimCanDevices.start` (or
+    run it).
+
+    On several buses (a list; ``joint_buses[j]`` and ``sensor_bus`` are indices into it) each bus
+    gets its own SimCanDevices over the same arm; the first is returned, all are in its ``peers``
+    (serve them together with :func:`serve`)."""
+    buses = [bus] if isinstance(bus, can.BusABC) else list(bus)
     sc = scenario or Scenario()
     plant = Plant(sc.arm, sc.workpiece, sc.q0, dt=sc.plant_dt)
     world = SimWorld(plant, mounting, tool, sensor_model, record=record)
     arm = SimCanArm(world, nodes, scales, period, config)
-    sensor = None if ati_base is None else SimAtiSensor(world, ati_base)
-    return SimCanDevices(bus, arm, sensor, clock)
+    on = [0] * len(arm.drives) if joint_buses is None else list(joint_buses)
+    if len(on) != len(arm.drives) or not all(0 <= b < len(buses) for b in [*on, sensor_bus]):
+        raise ConfigError(f"joint_buses {on} and sensor_bus {sensor_bus} must index the {len(buses)} bus(es), "
+                          f"one per joint")
+    devices = []
+    for i, b in enumerate(buses):
+        here = [d.node for d, k in zip(arm.drives, on, strict=True) if k == i]
+        sensor = SimAtiSensor(world, ati_base) if ati_base is not None and sensor_bus == i else None
+        devices.append(SimCanDevices(b, arm if here else None, sensor, clock, nodes=here or None))
+    for d in devices:
+        d.peers = devices
+    return devices[0]
+
+
+def serve(devices: Sequence[SimCanDevices], stop: threading.Event, max_wait: float = 0.01) -> None:
+    """Serve the devices of several buses from one thread until ``stop`` is set: an arm split
+    over buses must not be stepped by two threads."""
+    for d in devices:
+        d.start()
+    wait = max_wait / len(devices)
+    while not stop.is_set():
+        for d in devices:
+            d.poll(wait)
 
 
 # ============================================================================================
@@ -1330,11 +1387,15 @@ class SimCanDevices:
     """
 
     def __init__(self, bus: can.BusABC, arm: SimCanArm | None = None, sensor: SimAtiSensor | None = None,
-                 clock: Clock | None = None) -> None:
+                 clock: Clock | None = None, nodes: Sequence[int] | None = None) -> None:
         if arm is None and sensor is None:
             raise ConfigError("SimCanDevices needs an arm, a sensor or both")
         self.bus = bus
         self.arm = arm
+        #: the arm's drives on this bus (``nodes``; default all): an arm split over buses has one
+        #: SimCanDevices per bus, and advances once every bus has had its SYNC
+        self.drives: list[SimDrive] = [] if arm is None else \
+            (list(arm.drives) if nodes is None else [arm.drive(n) for n in nodes])
         self.sensor = sensor
         self.clock: Clock = clock or RealTimeClock()
         self.stats = DeviceStats()
@@ -1344,12 +1405,14 @@ class SimCanDevices:
         self._faults: list[_Injected] = []
         self._late: list[tuple[float | None, Frame]] = []
         self._seq = 0
+        self.peers: list[SimCanDevices] = [self]  #: the devices of every bus of this arm
         if arm is not None:
-            for d in arm.drives:
+            arm.attach(self)
+            for d in self.drives:
                 d._port = self
                 self._network.add_node(d._local)
             if sensor is not None:
-                taken = {i for d in arm.drives for i in (SDO_REQUEST_BASE + d.node, SDO_RESPONSE_BASE + d.node,
+                taken = {i for d in self.drives for i in (SDO_REQUEST_BASE + d.node, SDO_RESPONSE_BASE + d.node,
                                                          TPDO1_BASE + d.node, TPDO2_BASE + d.node,
                                                          RPDO1_BASE + d.node, HEARTBEAT_BASE + d.node,
                                                          0x80 + d.node)}
@@ -1400,9 +1463,8 @@ class SimCanDevices:
         if self.started:
             return
         self.started = True
-        if self.arm is not None:
-            for d in self.arm.drives:
-                d.boot()
+        for d in self.drives:
+            d.boot()
 
     def process_pending(self) -> int:
         """Handle every frame queued on the bus now, run the timers; returns the frames handled."""
@@ -1454,8 +1516,7 @@ class SimCanDevices:
 
     def next_timer(self) -> float | None:
         due = [t for t, _ in self._late if t is not None]
-        if self.arm is not None:
-            due += [t for d in self.arm.drives if (t := d.next_timer()) is not None]
+        due += [t for d in self.drives if (t := d.next_timer()) is not None]
         return min(due) if due else None
 
     def _step(self) -> None:
@@ -1473,9 +1534,8 @@ class SimCanDevices:
             self._late = [(t, f) for t, f in self._late if t is None or now < t]
             for _, frame in due:
                 self.send(frame)
-        if self.arm is not None:
-            for d in self.arm.drives:
-                d.tick(now)
+        for d in self.drives:
+            d.tick(now)
 
     # ---------------------------------------------------------------- receiving
 
@@ -1500,8 +1560,21 @@ class SimCanDevices:
         cid = frame.can_id
         if self.sensor is not None and cid >> 4 == self.sensor.base:
             self.stats.ati_requests += 1
-            for answer in self.sensor.handle(frame):
-                self.send(answer)
+            sensor = self.sensor
+            arm = next((p.arm for p in self.peers if p.arm is not None), None)
+
+            def answer() -> None:
+                try:
+                    for reply in sensor.handle(frame):
+                        self.send(reply)
+                except FrameError as exc:
+                    self.stats.malformed += 1
+                    log.debug("dropped: %s", exc)
+
+            if arm is None:
+                answer()
+            else:
+                arm.after_cycle(answer)
             return
         arm = self.arm
         if arm is None:
@@ -1509,7 +1582,7 @@ class SimCanDevices:
             return
         if cid == NMT_ID:
             nmt = decode_nmt(frame)
-            for d in arm.drives:
+            for d in self.drives:
                 if nmt.node in (0, d.node):
                     d.on_nmt(nmt.command)
             return
@@ -1521,10 +1594,10 @@ class SimCanDevices:
             self._release_late_at_sync()
             if isinstance(self.clock, SyncClock):
                 self.clock.t += arm.period
-            arm.on_sync(self._seq)  # time passes for the world whatever the NMT states
+            arm.on_sync(self, self._seq)  # time passes for the world whatever the NMT states
             return
         taken = False
-        for d in arm.drives:
+        for d in self.drives:
             if cid == SDO_REQUEST_BASE + d.node:
                 if frame.dlc != 8:
                     raise FrameError(f"SDO request {frame} to node {d.node}: expected DLC 8, got {frame.dlc}")
@@ -1542,10 +1615,10 @@ class SimCanDevices:
                         self.stats.ignored += 1
         if taken:
             return
-        if HEARTBEAT_BASE < cid <= HEARTBEAT_BASE + 127 and cid - HEARTBEAT_BASE not in {d.node for d in arm.drives}:
+        if HEARTBEAT_BASE < cid <= HEARTBEAT_BASE + 127 and cid - HEARTBEAT_BASE not in {d.node for d in self.drives}:
             node = cid - HEARTBEAT_BASE
             decode_heartbeat(frame)  # another node's heartbeat (the master's): valid even if nobody watches it
-            watchers = [d for d in arm.drives if d.watches(node)]
+            watchers = [d for d in self.drives if d.watches(node)]
             for d in watchers:
                 d.on_heartbeat(node, self.now())
             if not watchers:
@@ -1597,9 +1670,10 @@ class SimCanDevices:
             raise ConfigError(f"error must be one of {sorted(BUS_ERRORS)}, got {error!r}")
         drive_kinds = {"emcy", "heartbeat_stop", "drop_tpdo", "late_tpdo", "bad_dlc", "reboot"}
         if kind in drive_kinds:
-            if node is None or self.arm is None:
-                raise ConfigError(f"fault {kind!r} needs node= one of the arm's drives")
-            drive = self.arm.drive(node)
+            if node is None or node not in {d.node for d in self.drives}:
+                raise ConfigError(f"fault {kind!r} needs node= one of the drives on this bus "
+                                  f"{[d.node for d in self.drives]}")
+            drive = next(d for d in self.drives if d.node == node)
         elif node is not None:
             raise ConfigError(f"fault {kind!r} takes no node")
         elif kind.startswith("ati_") and self.sensor is None:
@@ -1647,8 +1721,8 @@ class SimCanDevices:
         def command() -> None:
             self._faults = [f for f in self._faults if not ((kind is None or f.kind == kind)
                                                            and (node is None or f.node == node))]
-            if self.arm is not None and kind in (None, "emcy"):
-                for d in self.arm.drives:
+            if kind in (None, "emcy"):
+                for d in self.drives:
                     if node in (None, d.node):
                         d.clear_persistent_fault()
             if self.sensor is not None and node is None:

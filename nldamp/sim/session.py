@@ -113,10 +113,10 @@ class Session:
     world: SimWorld | None = None
     trace: MeasuredTrace | None = None
 
-    def run(self) -> ForceMetrics:
-        """Run the scenario's duration through the loop; metrics from the loop's first cycle on
-        (a tare before it takes time with the drives off)."""
-        self.loop.run(self.scenario.f_ref, duration=self.scenario.duration)
+    def run(self, should_stop: Callable[[], bool] | None = None) -> ForceMetrics:
+        """Run the scenario's duration (or until ``should_stop()``) through the loop; metrics from
+        the loop's first cycle on (a tare before it takes time with the drives off)."""
+        self.loop.run(self.scenario.f_ref, duration=self.scenario.duration, should_stop=should_stop)
         t0 = self.loop.t_active
         if self.world is None:
             assert self.trace is not None
@@ -127,8 +127,10 @@ class Session:
         return trace_metrics(self.scenario, t[keep] - t0, w[keep])
 
     def close(self) -> None:
-        self.loop.robot.close()
-        self.loop.sensor.close()
+        try:
+            self.loop.robot.close()
+        finally:
+            self.loop.sensor.close()
 
 
 def backend_session(scenario: Scenario, law: ForceLaw, robot: Robot, sensor: ForceSensor, clock: Clock,

@@ -40,30 +40,63 @@ from tests.integration.test_can_backend import make_rig
 pytestmark = pytest.mark.hil
 
 REPO = Path(__file__).resolve().parents[2]
-RATE = 500.0
 DURATION = 0.5
 
-_SCRIPT = """
-rw="$NLDAMP_HIL_RWDIR"
-candump -L -r 4194304 vcan0 > "$rw/bus.log" 2> "$rw/candump.err" &
-dump=$!
-nldamp can-sim --channel vcan0 --rate {rate} --lockstep --ideal > "$rw/sim.out" 2> "$rw/sim.err" &
+
+@dataclass(frozen=True)
+class Case:
+    """One two-process run: its rate and where the devices are."""
+
+    rate: float
+    channels: tuple[str, ...]
+    joint_buses: tuple[int, ...] = (0, 0, 0)
+    sensor_bus: int = 0
+
+    @property
+    def flags(self) -> str:
+        return (f"--channel {','.join(self.channels)} --rate {self.rate:g} --sensor-bus {self.sensor_bus} "
+                f"--joint-buses {','.join(map(str, self.joint_buses))}")
+
+    def config(self) -> CanConfig:
+        return CanConfig.make((1, 2, 3), EXAMPLE_SCALE, buses=self.joint_buses, period=1.0 / self.rate,
+                              sensor_bus=self.sensor_bus)
+
+
+#: 500 Hz with everything on one bus (67 %); 1 kHz with the joints split (71 % | 69 %)
+CASES = {"one-bus-500hz": Case(500.0, ("vcan0",)),
+         "two-buses-1khz": Case(1000.0, ("vcan0", "vcan1"), (0, 0, 1), 1)}
+
+_RUN = """
+dumps=
+for ch in {channels}; do
+    candump -L -r 4194304 $ch > "$rw/{name}.$ch.log" 2> "$rw/{name}.candump.err" &
+    dumps="$dumps $!"
+done
+nldamp can-sim {flags} --lockstep --ideal > "$rw/{name}.sim.out" 2> "$rw/{name}.sim.err" &
 sim=$!
 i=0
-while ! grep -q ready "$rw/sim.out" 2>/dev/null; do
+while ! grep -q ready "$rw/{name}.sim.out" 2>/dev/null; do
     sleep 0.1; i=$((i + 1))
-    if [ $i -gt 1800 ] || ! kill -0 $sim 2>/dev/null; then echo "can-sim did not start" >> "$rw/sim.err"; break; fi
+    if [ $i -gt 1800 ] || ! kill -0 $sim 2>/dev/null; then
+        echo "can-sim did not start" >> "$rw/{name}.sim.err"; break
+    fi
 done
-start=$(cat /proc/uptime | cut -d' ' -f1)
-nldamp run --backend can --channel vcan0 --rate {rate} --lockstep --ideal --duration {duration} --json \\
-    > "$rw/run.json" 2> "$rw/run.err"
+start=$(cut -d' ' -f1 /proc/uptime)
+nldamp run --backend can {flags} --lockstep --ideal --duration {duration} --json \\
+    > "$rw/{name}.run.json" 2> "$rw/{name}.run.err"
 rc_run=$?
-end=$(cat /proc/uptime | cut -d' ' -f1)
+end=$(cut -d' ' -f1 /proc/uptime)
 kill -TERM $sim; wait $sim; rc_sim=$?
-sleep 0.3; kill -TERM $dump; wait $dump
-echo "run=$rc_run sim=$rc_sim start=$start end=$end" > "$rw/status"
-[ $rc_run = 0 ] && [ $rc_sim = 0 ]
+sleep 0.3; kill -TERM $dumps; wait $dumps
+echo "run=$rc_run sim=$rc_sim start=$start end=$end" > "$rw/{name}.status"
+[ $rc_run = 0 ] && [ $rc_sim = 0 ] || rc=1
 """
+
+
+def _script() -> str:
+    runs = "".join(_RUN.format(name=name, channels=" ".join(c.channels), flags=c.flags, duration=DURATION)
+                   for name, c in CASES.items())
+    return 'rw="$NLDAMP_HIL_RWDIR"\nrc=0\n' + runs + "exit $rc\n"
 
 
 @dataclass
@@ -86,26 +119,25 @@ def _numba_env(rwdir: Path) -> dict[str, str]:
 
 @pytest.fixture(scope="module")
 def hil(tmp_path_factory: pytest.TempPathFactory) -> HilRun:
-    mode = require_vcan(("vcan0",))
+    mode = require_vcan(("vcan0", "vcan1"))
     rwdir = tmp_path_factory.mktemp("hil-can")
     env = _numba_env(rwdir)
     # fill the generic numba cache on the host: the plant, controller and supervisor kernels
     subprocess.run([sys.executable, "-m", "nldamp.cli", "run", "--lockstep", "--ideal", "--duration", "0.02",
                     "--json"], check=True, cwd=REPO, env={**os.environ, **env}, capture_output=True, timeout=300)
-    script = _SCRIPT.format(rate=RATE, duration=DURATION)
-    result = run_with_vcan(script, timeout=600.0, rwdir=rwdir, cwd=REPO, mode=mode, env=env)
-    files = "\n".join(f"--- {n}\n{(rwdir / n).read_text()[-3000:]}" for n in ("sim.err", "run.err", "status")
-                      if (rwdir / n).exists())
+    result = run_with_vcan(_script(), timeout=900.0, rwdir=rwdir, cwd=REPO, mode=mode, env=env)
+    files = "\n".join(f"--- {p.name}\n{p.read_text()[-2000:]}" for p in sorted(rwdir.glob("*.err"))
+                      if p.stat().st_size) + "".join(f"\n--- {p.name}: {p.read_text()}" for p in rwdir.glob("*.status"))
     output = f"--- stdout\n{result.stdout[-3000:]}\n--- stderr\n{result.stderr[-3000:]}\n{files}"
     return HilRun(rwdir, mode, result.returncode, output, result.wall_s)
 
 
-def _in_process_metrics() -> dict[str, Any]:
+def _in_process_metrics(case: Case) -> dict[str, Any]:
     sc = Scenario(duration=DURATION)
-    r = make_rig(RATE, scenario=sc)
+    r = make_rig(case.rate, case.joint_buses, case.sensor_bus, scenario=sc)
     try:
         robot, sensor = r.open()
-        session = backend_session(sc, PRESETS["nonlinear_damping"], robot, sensor, r.clock, RATE, ideal=True)
+        session = backend_session(sc, PRESETS["nonlinear_damping"], robot, sensor, r.clock, case.rate, ideal=True)
         return session.run().to_dict()
     finally:
         r.close()
@@ -115,70 +147,83 @@ def test_two_processes_ran_cleanly(hil: HilRun) -> None:
     assert hil.returncode == 0, hil.output
 
 
-def test_the_force_response_is_the_in_process_one(hil: HilRun) -> None:
-    run = json.loads(hil.read("run.json"))
+@pytest.mark.parametrize("name", CASES)
+def test_the_force_response_is_the_in_process_one(hil: HilRun, name: str) -> None:
+    case = CASES[name]
+    run = json.loads(hil.read(f"{name}.run.json"))
     assert run["faults"] == [], run["faults"]
-    assert run["cycles"] == round(DURATION * RATE)
+    assert run["cycles"] == round(DURATION * case.rate)
     assert run["bus"]["missing_tpdo"] == run["bus"]["missing_ft"] == run["bus"]["malformed"] == 0, run["bus"]
-    got, expected = run["metrics"], _in_process_metrics()
+    got, expected = run["metrics"], _in_process_metrics(case)
     assert got["contact_time_s"] == pytest.approx(expected["contact_time_s"], abs=1e-9)
     # the VM runs numba's generic-CPU code: last-bit differences may flip a ‰ rounding now and then
     assert got["overshoot_pct"] == pytest.approx(expected["overshoot_pct"], abs=0.5)
-    assert got["settling_time_s"] == pytest.approx(expected["settling_time_s"], abs=1.5 / RATE)
+    assert got["settling_time_s"] == pytest.approx(expected["settling_time_s"], abs=1.5 / case.rate)
     assert got["final_force_n"] == pytest.approx(expected["final_force_n"], abs=0.01)
-    sim = json.loads(hil.read("sim.out").splitlines()[-1])
-    assert sim["bus0"]["syncs"] > run["cycles"] and sim["bus0"]["malformed"] == 0
+    sim = json.loads(hil.read(f"{name}.sim.out").splitlines()[-1])
+    assert all(b["malformed"] == 0 for b in sim.values()) and sim["bus0"]["syncs"] > run["cycles"]
 
 
 _LINE = re.compile(r"^\((\d+\.\d+)\) (\S+) ([0-9A-F]{3})#([0-9A-F]*)$")
 
 
-def _frames(hil: HilRun) -> list[tuple[float, int, str]]:
+def _frames(hil: HilRun, name: str, channel: str) -> list[tuple[float, int, str]]:
     frames = []
-    for line in hil.read("bus.log").splitlines():
+    for line in hil.read(f"{name}.{channel}.log").splitlines():
         m = _LINE.match(line)
         assert m, f"not a candump -L line with a standard ID: {line!r}"
+        assert m[2] == channel
         frames.append((float(m[1]), int(m[3], 16), m[4]))
     return frames
 
 
-def test_candump_shows_the_bus_plans_frame_set_every_cycle(hil: HilRun) -> None:
-    cfg = CanConfig.make((1, 2, 3), EXAMPLE_SCALE, period=1.0 / RATE)
-    load = cfg.plan(Bus("vcan0")).bus("vcan0")
-    frames = _frames(hil)
-    syncs = [i for i, (_, cid, _) in enumerate(frames) if cid == SYNC_ID]
-    run = json.loads(hil.read("run.json"))
-    assert len(syncs) >= run["cycles"]
-    heartbeats = {HEARTBEAT_BASE + n for n in (1, 2, 3, cfg.master_node)}
-    cycle = Counter(load.cycle_ids)
-    # the cycles of the force control: every one carries exactly the plan's frames (+ heartbeats)
-    steady = list(zip(syncs[-run["cycles"] - 1:-2], syncs[-run["cycles"]:-1], strict=True))
-    bad = []
-    for a, b in steady:
-        ids = Counter(cid for _, cid, _ in frames[a:b] if cid not in heartbeats)
-        if ids != cycle:
-            bad.append((a, dict(ids - cycle), dict(cycle - ids)))
-    assert not bad, f"{len(bad)} of {len(steady)} cycles differ from the plan (extra, missing): {bad[:3]}"
-    ids = {cid for _, cid, _ in frames[syncs[-run['cycles']]:syncs[-2]]}
-    assert ids <= load.expected_ids, sorted(hex(i) for i in ids - load.expected_ids)
-    # heartbeats at the plan's period: ours every heartbeat_period of (lockstep) time = 25 SYNCs
-    ours = [i for i, (_, cid, _) in enumerate(frames) if cid == HEARTBEAT_BASE + cfg.master_node]
-    per = round(cfg.heartbeat_period * RATE)
-    gaps = [sum(1 for s in syncs if a < s < b) for a, b in pairwise(ours)]
-    assert gaps and all(abs(g - per) <= 1 for g in gaps), gaps
+@pytest.mark.parametrize("name", CASES)
+def test_candump_shows_the_bus_plans_frame_set_every_cycle(hil: HilRun, name: str) -> None:
+    case = CASES[name]
+    cfg = case.config()
+    plan = cfg.plan([Bus(ch) for ch in case.channels])
+    run = json.loads(hil.read(f"{name}.run.json"))
+    n = run["cycles"]
+    for i, channel in enumerate(case.channels):
+        load = plan.bus(channel)
+        frames = _frames(hil, name, channel)
+        nodes = [j.node for j in cfg.joints if j.bus == i]
+        # a bus without drives has no SYNC: its cycle is the sensor's request and answers
+        mark = SYNC_ID if nodes else load.cycle_ids[0]
+        starts = [k for k, (_, cid, data) in enumerate(frames) if cid == mark and (nodes or data == "")]
+        assert len(starts) >= n, (channel, len(starts))
+        heartbeats = {HEARTBEAT_BASE + m for m in (*nodes, cfg.master_node)}
+        cycle = Counter(load.cycle_ids)
+        steady = list(zip(starts[-n - 1:-2], starts[-n:-1], strict=True))  # the force-control cycles
+        bad = []
+        for a, b in steady:
+            ids = Counter(cid for _, cid, _ in frames[a:b] if cid not in heartbeats)
+            if ids != cycle:
+                bad.append((a, dict(ids - cycle), dict(cycle - ids)))
+        assert not bad, f"{channel}: {len(bad)} of {len(steady)} cycles differ from the plan (extra, missing): " \
+                        f"{bad[:3]}"
+        ids = {cid for _, cid, _ in frames[starts[-n]:starts[-2]]}
+        assert ids <= load.expected_ids, (channel, sorted(hex(i) for i in ids - load.expected_ids))
+        if nodes:  # our heartbeat every heartbeat_period of (lockstep) time
+            ours = [k for k, (_, cid, _) in enumerate(frames) if cid == HEARTBEAT_BASE + cfg.master_node]
+            per = round(cfg.heartbeat_period * case.rate)
+            gaps = [sum(1 for s in starts if a < s < b) for a, b in pairwise(ours)]
+            assert gaps and all(abs(g - per) <= 1 for g in gaps), (channel, gaps)
 
 
 def test_figures(hil: HilRun) -> None:
     """Print the cycle time the VM sustained (`-s`)."""
-    frames = _frames(hil)
-    run = json.loads(hil.read("run.json"))
-    t = np.array([ts for ts, cid, _ in frames if cid == SYNC_ID])[-run["cycles"]:]
-    dt = np.diff(t) * 1e3
-    fields = dict(s.split("=") for s in hil.read("status").split())
-    per_cycle = len(CanConfig.make((1, 2, 3), EXAMPLE_SCALE, period=1 / RATE).plan(Bus("vcan0")).bus("vcan0").cycle_ids)
-    print(f"\n[hil-can] mode {hil.mode}, total {hil.wall_s:.1f} s; `nldamp run` took "
-          f"{float(fields['end']) - float(fields['start']):.1f} s (imports, set-up, {run['cycles']} cycles)"
-          f"\n[hil-can] lockstep cycle (SYNC to SYNC) in the {hil.mode}: median {np.median(dt):.2f} ms, "
-          f"p99 {np.percentile(dt, 99):.2f} ms, max {dt.max():.2f} ms; compute p50 "
-          f"{run['compute_us']['p50']:.0f} µs; {per_cycle} frames per cycle")
-    assert np.median(dt) > 0
+    lines = [f"mode {hil.mode}, total {hil.wall_s:.1f} s"]
+    for name, case in CASES.items():
+        run = json.loads(hil.read(f"{name}.run.json"))
+        t = np.array([ts for ts, cid, _ in _frames(hil, name, case.channels[0]) if cid == SYNC_ID])[-run["cycles"]:]
+        dt = np.diff(t) * 1e3
+        fields = dict(s.split("=") for s in hil.read(f"{name}.status").split())
+        plan = case.config().plan([Bus(ch) for ch in case.channels])
+        per_cycle = " | ".join(str(len(b.cycle_ids)) for b in plan.buses)
+        lines.append(f"{name}: `nldamp run` {float(fields['end']) - float(fields['start']):.1f} s (imports, set-up, "
+                     f"{run['cycles']} cycles); lockstep cycle SYNC to SYNC median {np.median(dt):.2f} ms, p99 "
+                     f"{np.percentile(dt, 99):.2f} ms; compute p50 {run['compute_us']['p50']:.0f} µs; "
+                     f"{per_cycle} frames per cycle")
+        assert np.median(dt) > 0
+    print("\n[hil-can] " + "\n[hil-can] ".join(lines))

@@ -39,7 +39,7 @@ from nldamp.hal.can.config import EXAMPLE_SCALE, AtiConfig, CanConfig
 from nldamp.runtime.clock import LockstepClock
 from nldamp.runtime.loop import LoopState
 from nldamp.runtime.safety import FaultCode
-from nldamp.sim.can_devices import SimAtiSensor, SimCanDevices, scenario_devices
+from nldamp.sim.can_devices import SimCanDevices, scenario_devices
 from nldamp.sim.plant import Plant
 from nldamp.sim.scenario import Scenario, simulate, trace_metrics
 from nldamp.sim.sensor import SensorModel
@@ -58,10 +58,15 @@ class SteppedBus(can.BusABC):  # type: ignore[misc]
         self._inner = can.Bus(interface="virtual", channel=channel)
         self.devices: list[SimCanDevices] = []
         self.dead = False  #: the devices stopped answering (their process died)
+        self.fail_send: set[int] = set()  #: IDs whose next send fails (a full transmit queue)
+        self.fail_recv = False  #: receiving fails (the interface went down)
         super().__init__(channel=channel)
         self.channel_info = f"virtual {channel[:8]}"
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if msg.arbitration_id in self.fail_send:
+            self.fail_send.discard(msg.arbitration_id)
+            raise can.CanOperationError("Transmit buffer full [Error Code 105]")
         self._inner.send(msg, timeout)
 
     def _pump(self) -> can.Message | None:
@@ -71,6 +76,8 @@ class SteppedBus(can.BusABC):  # type: ignore[misc]
         return self._inner.recv(0.0)  # type: ignore[no-any-return]
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
+        if self.fail_recv:
+            raise can.CanOperationError("Network is down [Error Code 100]")
         msg = self._pump()
         if msg is None and timeout:  # canopen's receive thread: do not spin
             time.sleep(min(timeout, 1e-4))
@@ -100,14 +107,8 @@ class Rig:
     def arm(self) -> SimCanDevices:
         return self.devices[0]
 
-    @property
-    def ft(self) -> SimCanDevices:
-        return self.devices[-1]
-
     def open(self, **options: object) -> tuple[CanRobot, CanForceSensor]:
-        kw: dict[str, object] = {"config": self.config, "clock": self.clock, "bus": self.buses[0]}
-        if len(self.buses) > 1:
-            kw["sensor_bus"] = self.buses[1]
+        kw: dict[str, object] = {"config": self.config, "clock": self.clock, "bus": list(self.buses)}
         kw.update(options)
         robot, sensor = registry.get("can").open(**kw)
         assert isinstance(robot, CanRobot) and isinstance(sensor, CanForceSensor)
@@ -126,28 +127,27 @@ class Rig:
             d.bus.shutdown()
 
 
-def make_rig(rate: float = 500.0, two_buses: bool = False, sensor_model: SensorModel | None = None,
-             record: bool = False, scenario: Scenario | None = None, **config: object) -> Rig:
-    """Devices of the paper arm on one virtual bus (or the sensor on a second), and the config
-    of a master for them (lockstep: a long response timeout, which only a lost frame waits for)."""
+def make_rig(rate: float = 500.0, joint_buses: tuple[int, ...] = (0, 0, 0), sensor_bus: int = 0,
+             sensor_model: SensorModel | None = None, record: bool = False, scenario: Scenario | None = None,
+             **config: object) -> Rig:
+    """Devices of the paper arm on virtual buses (joint j on bus joint_buses[j], the sensor on
+    sensor_bus), and the config of a master for them (lockstep: a long response timeout, which
+    only a lost frame waits for)."""
     clock = LockstepClock()
     period = 1.0 / rate
     sc = scenario or Scenario()
-    channels = [uuid.uuid4().hex for _ in range(2 if two_buses else 1)]
-    arm = scenario_devices(can.Bus(interface="virtual", channel=channels[0]), sc, period=period,
-                           sensor_model=sensor_model or SensorModel(), ati_base=None if two_buses else 0x68,
-                           clock=clock, record=record)
-    assert arm.arm is not None
-    devices = [arm]
-    if two_buses:
-        devices.append(SimCanDevices(can.Bus(interface="virtual", channel=channels[1]),
-                                     sensor=SimAtiSensor(arm.arm.world, 0x68), clock=clock))
+    channels = [uuid.uuid4().hex for _ in range(1 + max(*joint_buses, sensor_bus))]
+    first = scenario_devices([can.Bus(interface="virtual", channel=ch) for ch in channels], sc, period=period,
+                             sensor_model=sensor_model or SensorModel(), clock=clock, record=record,
+                             joint_buses=joint_buses, sensor_bus=sensor_bus)
+    assert first.arm is not None
     buses = [SteppedBus(ch) for ch in channels]
-    for bus, dev in zip(buses, devices, strict=True):
-        bus.devices.append(dev)
-    options: dict[str, object] = {"period": period, "response_timeout": 1.0, "sdo_timeout": 0.2, **config}
-    cfg = CanConfig.make(NODES, EXAMPLE_SCALE, **options)
-    return Rig(clock, cfg, arm.arm.world, devices, buses)
+    for bus in buses:
+        bus.devices.extend(first.peers)  # an arm over several buses advances once all have had SYNC
+    options: dict[str, object] = {"period": period, "response_timeout": 1.0, "sdo_timeout": 0.2,
+                                  "sensor_bus": sensor_bus, **config}
+    cfg = CanConfig.make(NODES, EXAMPLE_SCALE, buses=joint_buses, **options)
+    return Rig(clock, cfg, first.arm.world, first.peers, buses)
 
 
 @pytest.fixture
@@ -207,7 +207,7 @@ def test_setup_refusals_name_what_is_wrong() -> None:
         assert r.arm.stats.received == 0  # refused before anything went on the bus
         with pytest.raises(ConfigError, match="rated torque 0x6076 = 3000 mN m"):
             r.config = replace(r.config, period=2e-3, joints=tuple(
-                replace(j, scale=JointScale(rated_torque=150.0, counts_per_rev=2**17, gear_ratio=100.0))
+                replace(j, scale=JointScale(rated_torque=100.0, counts_per_rev=2**17, gear_ratio=100.0))
                 for j in r.config.joints))
             r.open()
         r.config = CanConfig.make((1, 2, 4), EXAMPLE_SCALE, period=2e-3, sdo_timeout=0.05)
@@ -229,6 +229,10 @@ def test_setup_refusals_name_what_is_wrong() -> None:
     ({"config": CanConfig.make(NODES, EXAMPLE_SCALE, period=2e-3), "clock": LockstepClock(), "speed": 1},
      r"unknown CAN backend option\(s\) \['speed'\]"),
     ({"config": CanConfig.make(NODES, EXAMPLE_SCALE, period=2e-3), "clock": LockstepClock()}, "channel="),
+    ({"config": CanConfig.make(NODES, EXAMPLE_SCALE, buses=(0, 0, 1), period=2e-3), "clock": LockstepClock(),
+      "channel": "vcan0"}, r"devices on 2 bus\(es\).*got 1"),
+    ({"config": CanConfig.make(NODES, EXAMPLE_SCALE, buses=(0, 0, 1), period=2e-3), "clock": LockstepClock(),
+      "channel": ["vcan0", "vcan0"]}, "its own bus"),
     ({"config": CanConfig.make(NODES, EXAMPLE_SCALE, period=2e-3, sensor=None), "clock": LockstepClock()},
      "needs the F/T sensor"),
 ])
@@ -245,6 +249,7 @@ def test_backend_options_are_checked(options: dict[str, object], message: str) -
     ({"heartbeat_misses": 1}, "heartbeat_misses"),
     ({"abort_connection_option": 0}, "0x6007"),
     ({"response_timeout": -1.0}, "response_timeout"),
+    ({"sensor_bus": 2}, r"numbered 0..n-1"),
 ])
 def test_config_refusals(kwargs: dict[str, object], message: str) -> None:
     base: dict[str, object] = {"joints": CanConfig.make(NODES, EXAMPLE_SCALE).joints, **kwargs}
@@ -265,14 +270,18 @@ def _delayed_reference(scenario: Scenario, rate: float) -> tuple[Session, SimWor
     return Session(scenario, loop, clock, world=world), world
 
 
-@pytest.mark.parametrize(("rate", "two_buses"), [(500.0, False), (1000.0, True)])
-def test_paper_scenario_over_can_is_the_simulation_with_the_drives_delay(rate: float, two_buses: bool) -> None:
+@pytest.mark.parametrize(("rate", "joint_buses", "sensor_bus"), [
+    (500.0, (0, 0, 0), 0),   # one bus: 67 %
+    (500.0, (0, 0, 0), 1),   # the sensor on its own bus
+    (1000.0, (0, 0, 1), 1),  # 1 kHz needs two buses: joints 1-2 | joint 3 + sensor, 71 % | 69 %
+])
+def test_paper_scenario_over_can_is_the_simulation_with_the_drives_delay(
+        rate: float, joint_buses: tuple[int, ...], sensor_bus: int) -> None:
     sc = Scenario(duration=0.6)
-    r = make_rig(rate, two_buses, record=True, scenario=sc)
+    r = make_rig(rate, joint_buses, sensor_bus, record=True, scenario=sc)
     try:
-        # at 1 kHz the three drives' PDOs alone load a 1 Mbit/s bus to 104 %: a real arm splits them
-        # or uses CAN FD; the virtual bus has no bit rate, so the plan's refusal is overridden here
-        robot, sensor = r.open(allow_overload=rate > 600)
+        robot, sensor = r.open()
+        assert not robot.plan.warnings or rate == 1000.0  # 71 % warns
         session = backend_session(sc, LAW, robot, sensor, r.clock, rate, ideal=True)
         measured = session.run()
         assert not session.loop.report.faults
@@ -469,6 +478,74 @@ def test_a_persisting_drive_fault_refuses_the_reset(rig: Rig) -> None:
     with pytest.raises(BackendError, match="drive 1: fault"):
         session.loop.reset()
     assert not session.loop.robot.enabled
+
+
+def test_a_failed_send_stops_every_drive_none_keeps_its_torque(rig: Rig) -> None:
+    session = _session(rig)
+
+    def jam() -> None:
+        rig.buses[0].fail_send.add(0x201)  # node 1's RPDO1
+
+    _run(session, CONTACT + 1.1, _once(jam, CONTACT))
+    _assert_stopped(rig, session, FaultCode.BACKEND, "send_failed")
+    arm = rig.arm.arm
+    assert arm is not None
+    assert [d._cw_prev for d in arm.drives] == [0x02, 0x02, 0x02]  # quick stop, and nothing after it
+    assert all(d.torque_command() == 0 for d in arm.drives)
+
+
+def test_a_latched_drive_fault_keeps_quick_stop_not_disable_voltage(rig: Rig) -> None:
+    session = _session(rig)
+    _run(session, CONTACT + 0.2, _once(lambda: rig.arm.inject("emcy", node=2), CONTACT))
+    arm = rig.arm.arm
+    assert arm is not None
+    assert [d._cw_prev for d in arm.drives] == [0x02, 0x02, 0x02]
+    assert [d.state for d in arm.drives] == [DriveState.SWITCH_ON_DISABLED, DriveState.FAULT,
+                                             DriveState.SWITCH_ON_DISABLED]  # quick stop ended (0x605A = 2)
+
+
+def test_a_rebooted_drive_refuses_the_reset(rig: Rig) -> None:
+    session = _session(rig)
+    _run(session, CONTACT + 0.1, _once(lambda: rig.arm.inject("reboot", node=1), CONTACT))
+    # refused either way: its lost heartbeat (a reboot resets 0x1017) or its lost set-up
+    with pytest.raises(BackendError, match="drive 1"):
+        session.loop.reset()
+    assert not session.loop.robot.enabled
+
+
+def test_a_receive_error_is_a_latched_fault_and_close_still_works(rig: Rig) -> None:
+    session = _session(rig)
+
+    def down() -> None:
+        rig.buses[0].fail_recv = True
+
+    _run(session, CONTACT + 0.05, _once(down, CONTACT))
+    fault = session.loop.report.faults[0]
+    assert fault.code is FaultCode.BACKEND and fault.values["kind"] == "recv_failed"
+    assert not session.loop.robot.enabled
+    session.close()  # no exception: the backends are released
+
+
+def test_a_saturated_gauge_is_a_sensor_fault_not_a_small_force(rig: Rig) -> None:
+    from nldamp.errors import SensorFault
+
+    robot, sensor = rig.open()
+    rig.clock.sleep_until(rig.clock.now() + rig.config.period)
+    robot.read()
+    robot.master.ft = (0, (100, 32767, -5, 7, 0, 1))  # what a real sensor sends: no status bit
+    with pytest.raises(SensorFault, match="saturated"):
+        sensor.read()
+
+
+def test_a_gear_efficiency_in_the_scale_is_accepted() -> None:
+    r = make_rig()
+    try:
+        r.config = CanConfig.make(NODES, JointScale(rated_torque=270.0, counts_per_rev=2**17, gear_ratio=100.0),
+                                  period=2e-3, response_timeout=1.0)  # 3 N m × 100 × 0.9
+        robot, _ = r.open()
+        assert len(robot.drives) == 3
+    finally:
+        r.close()
 
 
 def test_a_noisy_real_sensor_runs_through_the_kalman_filter() -> None:

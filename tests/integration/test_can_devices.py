@@ -808,7 +808,7 @@ def test_inject_refuses_bad_requests(rig: Rig) -> None:
         rig.devices.inject("fire")
     with pytest.raises(ConfigError, match="needs node"):
         rig.devices.inject("drop_tpdo")
-    with pytest.raises(ConfigError, match="no drive with node id 9"):
+    with pytest.raises(ConfigError, match="needs node= one of the drives on this bus \\[1, 2, 3\\]"):
         rig.devices.inject("emcy", node=9)
     with pytest.raises(ConfigError, match="takes"):
         rig.devices.inject("heartbeat_stop", node=1, delay=0.1)

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import json
+import signal
+import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -68,3 +71,32 @@ def test_third_party_backends_come_from_entry_points(tmp_path: Path, monkeypatch
     assert "acme" in registry.available()
     assert registry.get("acme").open() == ("robot", "sensor")
     sys.modules.pop("thirdparty_backend", None)
+
+
+def test_sigterm_leaves_the_loop_stops_the_arm_and_exits_0() -> None:
+    """DESIGN §5: SIGTERM — leave the loop, command the safe state, close the backends."""
+    # a short run first fills numba's cache, so that the signal finds the loop running, not compiling
+    subprocess.run([sys.executable, "-m", "nldamp.cli", "run", "--duration", "0.01", "--json"], check=True,
+                   capture_output=True, timeout=300)
+    proc = subprocess.Popen([sys.executable, "-m", "nldamp.cli", "run", "--duration", "60", "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(4.0)  # imports, warm-up, a few seconds of control
+        assert proc.poll() is None, proc.communicate()
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    report = json.loads(out)
+    assert 0 < report["cycles"] < 60_000 and report["faults"] == []
+
+
+def test_can_backend_needs_a_channel(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["run", "--backend", "can", "--rate", "500"]) == 2
+    assert "--backend can needs --channel" in capsys.readouterr().err
+
+
+def test_can_backend_refuses_an_overloaded_bus_before_opening_it(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["run", "--backend", "can", "--channel", "nosuchcan0", "--rate", "1000"]) == 2
+    assert "134.0 %" in capsys.readouterr().err

@@ -27,7 +27,7 @@ from typing import Any
 import can
 import numpy as np
 
-from nldamp.errors import BackendError, ConfigError, DeviceFault, SensorFault, StaleData
+from nldamp.errors import BackendError, ConfigError, SensorFault, StaleData
 from nldamp.hal.base import ForceSensor, Robot
 from nldamp.hal.can.busplan import Bus, BusPlan
 from nldamp.hal.can.codec import (
@@ -35,6 +35,7 @@ from nldamp.hal.can.codec import (
     CW_ENABLE_OPERATION,
     DriveState,
     NmtCommand,
+    ati_gauges_saturated,
     ati_status_errors,
     next_controlword,
     torque_to_permille,
@@ -112,20 +113,25 @@ class CanRobot(Robot):
                                               DriveState.OPERATION_ENABLED, d.controlword) for d in m.drives}
             m.send_controlwords(words, pm)
         m.send_controlwords(CW_DISABLE_VOLTAGE)
-        detail = ", ".join(f"drive {d.node}: " + ("no TPDO (not NMT operational?)" if d.state is None else
-                                                  f"{d.state.value} (statusword {d.statusword:#06x})")
-                           for d in m.drives)
+        now = m.states()
+        detail = ", ".join(f"drive {d.node}: " + (f"{s.value} (statusword {d.statusword:#06x})" if s is not None else
+                                                  "no TPDO this cycle, or not NMT operational (a rebooted drive has "
+                                                  "lost its set-up: restart to configure it again)")
+                           for d, s in zip(m.drives, now.values(), strict=True))
         raise BackendError(f"the drives did not reach operation enabled within {m.config.enable_timeout:g} s: "
                            f"{detail}")
 
     def _disable(self) -> None:
+        """Disable voltage; after a latched drive fault the quick stop the latch sent stays (the
+        drives ramp down as 0x605A says and end switched on disabled)."""
         self.master.watch_state = False
-        self.master.send_controlwords(CW_DISABLE_VOLTAGE)
+        if self.master.fault is None:
+            self.master.send_controlwords(CW_DISABLE_VOLTAGE)
 
     def _close(self) -> None:
         m = self.master
         try:
-            with contextlib.suppress(DeviceFault):
+            with contextlib.suppress(BackendError):  # a latched fault: the drives are stopping anyway
                 m.exchange()  # the SYNC at which disable voltage takes effect
             m.nmt(NmtCommand.RESET_COMMUNICATION)
         finally:
@@ -156,6 +162,8 @@ class CanForceSensor(ForceSensor):
         if status:
             errors = ati_status_errors(status)
             raise SensorFault(f"ATI sensor {self.info.serial} status {status:#06x}: {', '.join(errors) or 'error'}")
+        if ati_gauges_saturated(gauges):  # the sensor has no saturation bit: the host must look
+            raise SensorFault(f"ATI sensor {self.info.serial}: a gauge is at its limit (saturated) in {gauges}")
         return Wrench(self._to_si @ np.asarray(gauges, dtype=float), m.stamp, m.seq)
 
     def _close(self) -> None:
@@ -163,18 +171,18 @@ class CanForceSensor(ForceSensor):
 
 
 class CanBackend:
-    """``open(config=CanConfig, clock=…, interface="socketcan", channel="can0", sensor_channel=None,
+    """``open(config=CanConfig, clock=…, interface="socketcan", channel="can0" | ["can0", "can1"],
     bitrate=1_000_000, max_age=…, allow_overload=False)`` → (CanRobot, CanForceSensor).
 
-    Instead of interface/channel, ``bus=`` (and ``sensor_bus=``) hand in python-can buses the
-    caller owns (tests use the ``virtual`` interface). The bus plan is checked first (ConfigError
-    above 90 % load unless ``allow_overload``; warnings are logged and kept in ``plan``).
+    One channel per bus index of the configuration (``CanJoint.bus``, ``CanConfig.sensor_bus``).
+    Instead of channels, ``bus=`` hands in python-can buses (one, or a list) that the caller owns
+    (tests use the ``virtual`` interface). The bus plan is checked first (ConfigError above 90 %
+    load unless ``allow_overload``; warnings are logged and kept in ``CanRobot.plan``).
     """
 
     @classmethod
     def open(cls, **options: Any) -> tuple[CanRobot, CanForceSensor]:
-        known = {"config", "clock", "interface", "channel", "sensor_channel", "bitrate", "bus", "sensor_bus",
-                 "max_age", "allow_overload"}
+        known = {"config", "clock", "interface", "channel", "bitrate", "bus", "max_age", "allow_overload"}
         unknown = set(options) - known
         if unknown:
             raise ConfigError(f"unknown CAN backend option(s) {sorted(unknown)}; known: {sorted(known)}")
@@ -183,35 +191,38 @@ class CanBackend:
             raise ConfigError("the can backend needs config=CanConfig(...) and clock=...")
         if config.sensor is None:
             raise ConfigError("the can backend needs the F/T sensor: CanConfig(sensor=AtiConfig(base=...))")
+        given = options.get("bus")
+        given_buses: list[can.BusABC] | None = None if given is None else \
+            (list(given) if isinstance(given, list | tuple) else [given])
+        channel = options.get("channel")
+        channels = None if channel is None else ([channel] if isinstance(channel, str) else [str(c) for c in channel])
+        if given_buses is None and channels is None:
+            raise ConfigError("the can backend needs channel= (e.g. 'can0', 'vcan0', or a list, one per bus) or bus=")
+        names = channels if channels is not None else [str(b.channel_info) for b in given_buses or []]
+        if len(names) != config.bus_count:
+            raise ConfigError(f"the configuration places devices on {config.bus_count} bus(es) (joint buses "
+                              f"{[j.bus for j in config.joints]}, sensor bus {config.sensor_bus}); got {len(names)}: "
+                              f"{names}")
+        same = len({id(b) for b in given_buses}) != len(given_buses) if given_buses is not None else \
+            len(set(names)) != len(names)
+        if same:
+            raise ConfigError(f"every bus index needs its own bus, got {names}: two devices on one bus are one bus "
+                              f"index (CanJoint.bus / CanConfig.sensor_bus)")
         bitrate = float(options.get("bitrate", 1_000_000))
         max_age = float(options.get("max_age", 3.5 * config.period))
-        channel = options.get("channel")
-        sensor_channel = options.get("sensor_channel")
-        arm_name = str(channel or getattr(options.get("bus"), "channel_info", "can"))
-        sensor_name = None if sensor_channel is None and options.get("sensor_bus") is None else \
-            str(sensor_channel or getattr(options.get("sensor_bus"), "channel_info", "can-ft"))
-        if sensor_name == arm_name:
-            sensor_name = f"{sensor_name} (sensor)"
-        plan = config.plan(Bus(arm_name, bitrate), None if sensor_name is None else Bus(sensor_name, bitrate),
-                           allow_overload=bool(options.get("allow_overload", False)))
+        plan = config.plan([Bus(n, bitrate) for n in names], allow_overload=bool(options.get("allow_overload", False)))
         for warning in plan.warnings:
             log.warning("bus plan: %s", warning)
         owned: list[can.BusABC] = []
         try:
-            arm_bus = options.get("bus")
-            if arm_bus is None:
-                if channel is None:
-                    raise ConfigError("the can backend needs channel= (e.g. 'can0', 'vcan0') or bus=")
-                arm_bus = _open_bus(options.get("interface", "socketcan"), str(channel), bitrate)
-                owned.append(arm_bus)
-            sensor_bus = options.get("sensor_bus")
-            if sensor_bus is None and sensor_channel is not None:
-                sensor_bus = _open_bus(options.get("interface", "socketcan"), str(sensor_channel), bitrate)
-                owned.append(sensor_bus)
-            info = read_ati(sensor_bus or arm_bus, config.sensor, config.sdo_timeout)
+            if given_buses is None:
+                for ch in channels or []:
+                    owned.append(_open_bus(options.get("interface", "socketcan"), ch, bitrate))
+            buses = given_buses if given_buses is not None else owned
+            info = read_ati(buses[config.sensor_bus], config.sensor, config.sdo_timeout)
             log.info("%s", info.describe())
-            drives = configure_drives(arm_bus, config)
-            master = CanMaster(config, clock, arm_bus, sensor_bus)
+            drives = configure_drives(buses, config)
+            master = CanMaster(config, clock, buses)
             master.exchange(wait=config.start_timeout)  # the first cycle: every drive answers after NMT start
             silent = [d.node for d in master.drives if d.seq < 0]
             if silent:
@@ -221,9 +232,9 @@ class CanBackend:
             for bus in owned:
                 bus.shutdown()
             raise
-        buses = _Buses(owned)
-        return (CanRobot(master, clock, max_age, buses, drives, plan),
-                CanForceSensor(master, info, clock, max_age, buses))
+        release = _Buses(owned)
+        return (CanRobot(master, clock, max_age, release, drives, plan),
+                CanForceSensor(master, info, clock, max_age, release))
 
 
 def _open_bus(interface: object, channel: str, bitrate: float) -> can.BusABC:

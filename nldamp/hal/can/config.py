@@ -23,15 +23,18 @@ EXAMPLE_SCALE = JointScale(rated_torque=300.0, counts_per_rev=2**17, gear_ratio=
 
 @dataclass(frozen=True)
 class CanJoint:
-    """One joint: its drive's CANopen node id, its scaling, and the torque the drive may be
-    asked for [N m at the joint] (None: the whole INT16 ‰ range of the drive)."""
+    """One joint: its drive's CANopen node id, its scaling, the torque the drive may be asked
+    for [N m at the joint] (None: the whole INT16 ‰ range of the drive), and the bus it is on
+    (an index into the backend's buses)."""
 
     node: int
     scale: JointScale
     torque_limit: float | None = None
+    bus: int = 0
 
     def __post_init__(self) -> None:
         whole("joint node id", self.node, 1)
+        whole(f"bus of node {self.node}", self.bus)
         if self.node > 127:
             raise ConfigError(f"joint node id must be 1..127, got {self.node}")
         if self.torque_limit is not None:
@@ -74,7 +77,7 @@ class CanConfig:
     on a slow machine needs more); sdo_timeout [s] for each set-up transfer; enable_timeout [s]:
     the CiA 402 state machine must reach operation enabled within it; start_timeout [s]: the
     first cycle after NMT start waits this long for every device's answer (a device may load
-    its code on the first SYNC).
+    its code on the first SYNC); sensor_bus: the index of the sensor's bus.
     """
 
     joints: tuple[CanJoint, ...]
@@ -88,6 +91,7 @@ class CanConfig:
     sdo_timeout: float = 0.5
     enable_timeout: float = 0.5
     start_timeout: float = 5.0
+    sensor_bus: int = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "joints", tuple(self.joints))
@@ -116,14 +120,26 @@ class CanConfig:
         positive("sdo_timeout [s]", self.sdo_timeout)
         positive("enable_timeout [s]", self.enable_timeout)
         positive("start_timeout [s]", self.start_timeout)
+        whole("sensor_bus", self.sensor_bus)
+        used = {j.bus for j in self.joints} | ({self.sensor_bus} if self.sensor is not None else set())
+        if used != set(range(self.bus_count)):
+            raise ConfigError(f"buses are numbered 0..n-1 and each carries a device: joints are on "
+                              f"{sorted({j.bus for j in self.joints})}, the sensor on {self.sensor_bus}")
 
     @classmethod
-    def make(cls, nodes: Sequence[int], scales: JointScale | Sequence[JointScale], **options: object) -> CanConfig:
-        """One joint per node id, with one scale for all or one each."""
+    def make(cls, nodes: Sequence[int], scales: JointScale | Sequence[JointScale],
+             buses: Sequence[int] | None = None, **options: object) -> CanConfig:
+        """One joint per node id, with one scale for all or one each, on bus 0 or ``buses[i]``."""
         per = [scales] * len(nodes) if isinstance(scales, JointScale) else list(scales)
-        if len(per) != len(nodes):
-            raise ConfigError(f"give one JointScale per joint ({len(nodes)}), got {len(per)}")
-        return cls(tuple(CanJoint(n, s) for n, s in zip(nodes, per, strict=True)), **options)  # type: ignore[arg-type]
+        on = [0] * len(nodes) if buses is None else list(buses)
+        if len(per) != len(nodes) or len(on) != len(nodes):
+            raise ConfigError(f"give one JointScale and one bus per joint ({len(nodes)}), got {len(per)} and {len(on)}")
+        joints = tuple(CanJoint(n, s, bus=b) for n, s, b in zip(nodes, per, on, strict=True))
+        return cls(joints, **options)  # type: ignore[arg-type]
+
+    @property
+    def bus_count(self) -> int:
+        return 1 + max([j.bus for j in self.joints] + ([self.sensor_bus] if self.sensor is not None else []))
 
     @property
     def nodes(self) -> tuple[int, ...]:
@@ -139,13 +155,14 @@ class CanConfig:
         """A heartbeat is lost after this long without one [s]."""
         return self.heartbeat_misses * self.heartbeat_period
 
-    def plan(self, arm_bus: Bus, sensor_bus: Bus | None = None, *, allow_overload: bool = False) -> BusPlan:
-        """The bus plan of this arm at 1/period: the sensor on ``sensor_bus`` if given, else on
-        the arm's bus. Refuses (ConfigError) a load above 90 % unless ``allow_overload``."""
-        buses = [arm_bus] if sensor_bus is None else [arm_bus, sensor_bus]
-        placement = dict.fromkeys(self.nodes, arm_bus.name)
+    def plan(self, buses: Sequence[Bus], *, allow_overload: bool = False) -> BusPlan:
+        """The bus plan of this arm at 1/period on ``buses`` (one per bus index). Refuses
+        (ConfigError) a load above 90 % unless ``allow_overload``."""
+        if len(buses) != self.bus_count:
+            raise ConfigError(f"the configuration places devices on {self.bus_count} bus(es), got {len(buses)}")
+        placement = {j.node: buses[j.bus].name for j in self.joints}
         base = None if self.sensor is None else self.sensor.base
-        ati_bus = None if base is None else (sensor_bus or arm_bus).name
-        return plan_buses(buses, placement, 1.0 / self.period, ati_base=base, ati_bus=ati_bus,
+        ati_bus = None if base is None else buses[self.sensor_bus].name
+        return plan_buses(list(buses), placement, 1.0 / self.period, ati_base=base, ati_bus=ati_bus,
                           heartbeat_period=self.heartbeat_period, master_node=self.master_node,
                           allow_overload=allow_overload)

@@ -1,14 +1,18 @@
-"""The cyclic path on the bus: one exchange per control period, no SDO, no helper threads.
+"""The cyclic path on the buses: one exchange per control period, no SDO, no helper threads.
 
-An exchange (DESIGN §4 cycle), all in the caller's thread:
+The joints may be spread over several buses (at 1 kHz three CST drives do not fit one 1 Mbit/s
+bus) and the sensor may be on any of them. An exchange (DESIGN §4 cycle), all in the caller's
+thread:
 
 1. everything already received is handled first: EMCY, heartbeats and error frames are
    supervised; a PDO or F/T answer that arrives now belongs to an earlier SYNC, so it is counted
    as late and dropped;
-2. our heartbeat goes out when due; each drive's heartbeat must have come within the timeout;
-3. SYNC on the arm's bus and the READ_SG request to the F/T sensor (its own bus or the same);
-4. the TPDOs of every drive and the two F/T answers are collected until all are in or the
-   response timeout ends (a missing one leaves that value as it was, with its old stamp).
+2. our heartbeat goes out when due on every bus with drives; each drive's heartbeat must have
+   come within the timeout;
+3. SYNC on every bus with drives, back to back, and the READ_SG request to the F/T sensor;
+4. bus after bus, the TPDOs of its drives (and the two F/T answers on the sensor's bus) are
+   collected until all are in or the response timeout ends (a missing one leaves that value as
+   it was, with its old stamp).
 
 The torques go out as RPDOs (:meth:`CanMaster.send_torques`) before the next SYNC, which the
 drives apply at it. Malformed frames (unknown ID, wrong DLC, bad value) are counted and dropped,
@@ -26,13 +30,13 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import can
 import numpy as np
 
-from nldamp.errors import DeviceFault, FrameError
+from nldamp.errors import ConfigError, DeviceFault, FrameError
 from nldamp.hal.can.codec import (
     CW_DISABLE_VOLTAGE,
     CW_QUICK_STOP,
@@ -100,12 +104,12 @@ class BusStats:
 class _Drive:
     """What the master knows of one drive."""
 
-    __slots__ = ("controlword", "heartbeat", "joint", "limit", "nmt", "node", "position", "scale", "seq", "seq1",
-                 "seq2", "stamp", "statusword", "torque", "velocity")
+    __slots__ = ("bus", "controlword", "heartbeat", "joint", "limit", "nmt", "node", "position", "scale", "seq",
+                 "seq1", "seq2", "stamp", "statusword", "torque", "velocity")
 
     def __init__(self, node: int, joint: int, config: CanConfig) -> None:
         j = config.joints[joint]
-        self.node, self.joint, self.scale, self.limit = node, joint, j.scale, j.permille_limit
+        self.node, self.joint, self.scale, self.limit, self.bus = node, joint, j.scale, j.permille_limit, j.bus
         self.statusword: int | None = None
         self.torque = 0
         self.position: int | None = None
@@ -123,16 +127,20 @@ class _Drive:
 
 
 class CanMaster:
-    """The cyclic exchange over the arm's bus and the sensor's (the same bus, or its own)."""
+    """The cyclic exchange over the buses of ``config``: ``buses[i]`` carries the joints whose
+    ``CanJoint.bus`` is i, and the sensor is on ``buses[config.sensor_bus]``."""
 
-    def __init__(self, config: CanConfig, clock: Clock, arm_bus: can.BusABC,
-                 sensor_bus: can.BusABC | None = None) -> None:
+    def __init__(self, config: CanConfig, clock: Clock, buses: Sequence[can.BusABC]) -> None:
+        if len(buses) != config.bus_count:
+            raise ConfigError(f"the configuration places devices on {config.bus_count} bus(es), got {len(buses)}")
         self.config, self.clock = config, clock
-        self.arm_bus = arm_bus
-        self.sensor_bus = sensor_bus if sensor_bus is not None else arm_bus
+        self.buses = list(buses)
         self.stats = BusStats()
         self.drives = [_Drive(n, i, config) for i, n in enumerate(config.nodes)]
         self._by_node = {d.node: d for d in self.drives}
+        #: per bus: its drives, and whether the sensor is on it
+        self._on_bus = [[d for d in self.drives if d.bus == i] for i in range(len(self.buses))]
+        self._sensor_bus = config.sensor_bus if config.sensor is not None else None
         self.seq = 0
         self.stamp = 0.0
         self.fault: DeviceFault | None = None
@@ -150,7 +158,7 @@ class CanMaster:
         #: the F/T answer of the last exchange: (status, gauges SG0..SG5) or None if incomplete
         self.ft: tuple[int, tuple[int, int, int, int, int, int]] | None = None
         self.ft_seq = -1
-        # ID → handler of the frames a cycle expects on each bus
+        # ID → drive of the PDOs a cycle expects
         self._tpdo1 = {TPDO1_BASE + d.node: d for d in self.drives}
         self._tpdo2 = {TPDO2_BASE + d.node: d for d in self.drives}
 
@@ -173,13 +181,14 @@ class CanMaster:
         self.stats.exchanges += 1
         self._ft_even = self._ft_odd = None
         self.ft = None
-        self._send(self.arm_bus, self._sync_msg)
-        if self._ati_request is not None:
-            self._send(self.sensor_bus, self._ati_request)
+        for bus, drives in zip(self.buses, self._on_bus, strict=True):
+            if drives:
+                self._send(bus, self._sync_msg)
+        if self._ati_request is not None and self._sensor_bus is not None:
+            self._send(self.buses[self._sensor_bus], self._ati_request)
         end = time.perf_counter() + (self.config.wait if wait is None else wait)
-        self._collect(self.arm_bus, end, self._arm_complete)
-        if self.sensor_bus is not self.arm_bus and self._ati_request is not None:
-            self._collect(self.sensor_bus, end, self._ft_complete)
+        for i, bus in enumerate(self.buses):
+            self._collect(bus, end, i)
         missing = sum(d.seq1 != self.seq or d.seq2 != self.seq for d in self.drives)
         self.stats.missing_tpdo += missing
         if self._ati_request is not None and self.ft is None:
@@ -193,29 +202,33 @@ class CanMaster:
         if self.fault is not None:
             raise self.fault
 
-    def _arm_complete(self) -> bool:
+    def _complete_on(self, i: int) -> bool:
+        """Whether everything bus i owes this exchange has come."""
         s = self.seq
-        drives_in = all(d.seq1 == s and d.seq2 == s for d in self.drives)
-        return drives_in and (self.sensor_bus is not self.arm_bus or self._ati_request is None or self.ft is not None)
+        if any(d.seq1 != s or d.seq2 != s for d in self._on_bus[i]):
+            return False
+        return self._sensor_bus != i or self.ft is not None
 
-    def _ft_complete(self) -> bool:
-        return self.ft is not None
-
-    def _collect(self, bus: can.BusABC, end: float, complete: Callable[[], bool]) -> None:
-        while not complete():
-            left = end - time.perf_counter()
-            if left <= 0:
-                return
-            msg = bus.recv(timeout=left)
+    def _collect(self, bus: can.BusABC, end: float, i: int) -> None:
+        """Bus i's answers until complete; once the deadline has passed (spent on an earlier bus),
+        what is already queued still counts."""
+        while not self._complete_on(i):
+            msg = self._recv(bus, max(0.0, end - time.perf_counter()))
             if msg is None:
                 return
             self._handle(msg, current=True)
 
     def _drain(self) -> None:
-        buses = (self.arm_bus,) if self.sensor_bus is self.arm_bus else (self.arm_bus, self.sensor_bus)
-        for bus in buses:
-            while (msg := bus.recv(timeout=0.0)) is not None:
+        for bus in self.buses:
+            while (msg := self._recv(bus, 0.0)) is not None:
                 self._handle(msg, current=False)
+
+    def _recv(self, bus: can.BusABC, timeout: float) -> can.Message | None:
+        try:
+            return bus.recv(timeout=timeout)
+        except (can.CanError, OSError) as exc:  # the interface went down, bus-off without restart …
+            self._latch(f"bus {bus.channel_info}: receive failed ({exc})", "recv_failed", None)
+            return None
 
     # ---------------------------------------------------------------- receiving
 
@@ -297,8 +310,7 @@ class CanMaster:
         self.stats.error_frames += 1
         cid = msg.arbitration_id
         if cid & CAN_ERR_BUSOFF:
-            self._latch(f"bus {msg.channel or self.arm_bus.channel_info}: bus-off", "bus_off", None,
-                        error_class=cid)
+            self._latch(f"bus {msg.channel or '?'}: bus-off", "bus_off", None, error_class=cid)
         else:
             log.warning("CAN error frame on %s: class %#x, data %s", msg.channel, cid, bytes(msg.data).hex())
 
@@ -320,7 +332,9 @@ class CanMaster:
             if d.heartbeat is None:
                 d.heartbeat = now
         if now >= self._hb_next:
-            self._send(self.arm_bus, self._hb_msg)
+            for bus, drives in zip(self.buses, self._on_bus, strict=True):
+                if drives:
+                    self._send(bus, self._hb_msg)
             self._hb_next += cfg.heartbeat_period
             if self._hb_next <= now:
                 self._hb_next = now + cfg.heartbeat_period
@@ -332,22 +346,31 @@ class CanMaster:
                                 "heartbeat_lost", d.joint, node=d.node)
 
     def send_controlwords(self, words: dict[int, int] | int, permille: dict[int, int] | None = None) -> None:
-        """RPDO1 to every drive: a controlword (one for all, or per node) and a torque [‰] (0 unless given)."""
+        """RPDO1 to every drive: a controlword (one for all, or per node) and a torque [‰] (0 unless
+        given). Once a fault is latched (also by a failed send on the way), only quick stop goes out."""
         for d in self.drives:
             cw = words if isinstance(words, int) else words[d.node]
+            pm = 0 if permille is None else permille[d.node]
+            if self.fault is not None and cw != CW_QUICK_STOP:
+                return  # the latch has sent quick stop to every drive
             d.controlword = cw
-            self._send(self.arm_bus, to_message(encode_rpdo1(d.node, cw, 0 if permille is None else permille[d.node])))
+            self._send(self.buses[d.bus], to_message(encode_rpdo1(d.node, cw, pm)))
 
     def send_torques(self, tau: np.ndarray, controlword: int) -> None:
-        """RPDO1 with ``controlword`` and the joint torques ``tau`` [N m] (clamped per joint)."""
+        """RPDO1 with ``controlword`` and the joint torques ``tau`` [N m] (clamped per joint);
+        raises the latched fault instead (also one latched by a failed send on the way)."""
         for d in self.drives:
+            if self.fault is not None:
+                raise self.fault
             pm = torque_to_permille(float(tau[d.joint]), d.scale, limit=d.limit)
             d.controlword = controlword
-            self._send(self.arm_bus, to_message(encode_rpdo1(d.node, controlword, pm)))
+            self._send(self.buses[d.bus], to_message(encode_rpdo1(d.node, controlword, pm)))
+        if self.fault is not None:
+            raise self.fault
 
     def nmt(self, command: NmtCommand) -> None:
         for d in self.drives:
-            self._send(self.arm_bus, to_message(encode_nmt(command, d.node)))
+            self._send(self.buses[d.bus], to_message(encode_nmt(command, d.node)))
 
     # ---------------------------------------------------------------- the latch
 
@@ -383,4 +406,7 @@ class CanMaster:
         return q, qd, tau, oldest.stamp, oldest.seq
 
     def states(self) -> dict[int, DriveState | None]:
-        return {d.node: d.state for d in self.drives}
+        """Each drive's state as its TPDO1 of the last exchange says (None: no TPDO1 in it, or a
+        drive that has left NMT operational — a rebooted drive has lost its set-up)."""
+        return {d.node: d.state if d.seq1 == self.seq and d.nmt in (None, NmtState.OPERATIONAL) else None
+                for d in self.drives}

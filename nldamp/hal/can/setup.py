@@ -69,6 +69,7 @@ log = logging.getLogger(__name__)
 OD_DEVICE_TYPE = 0x1000
 OD_IDENTITY = 0x1018
 OD_SUPPORTED_MODES = 0x6502
+OD_MODES_DISPLAY = 0x6061
 PDO_INVALID = 1 << 31
 PDO_NO_RTR = 1 << 30
 ABORT_NO_OBJECT = 0x0602_0000
@@ -122,6 +123,18 @@ class _Sdo:
         data = struct.pack(fmt, value)
         self._call("write", index, sub, lambda: self.node.sdo.download(index, sub, data))
 
+    def try_read(self, index: int, sub: int = 0) -> int | None:
+        """Read a U32 the drive may not have (None if it has not)."""
+        try:
+            raw = self.node.sdo.upload(index, sub)
+        except SdoAbortedError as exc:
+            if exc.code == ABORT_NO_OBJECT:
+                return None
+            raise BackendError(f"drive {self.node.id}: read {index:#06x}:{sub} refused: {exc}") from exc
+        except SdoCommunicationError as exc:
+            raise BackendError(f"drive {self.node.id}: no SDO answer reading {index:#06x}:{sub} ({exc})") from exc
+        return int.from_bytes(raw[:4].ljust(4, b"\0"), "little")
+
     def try_write(self, index: int, sub: int, fmt: str, value: int) -> bool:
         """Write an object the drive may not have (False if it has not)."""
         try:
@@ -145,21 +158,27 @@ def _configure_one(sdo: _Sdo, joint: CanJoint, config: CanConfig) -> DriveInfo:
     if not modes & 1 << (MODE_CST - 1):
         raise ConfigError(f"drive {node} does not support cyclic synchronous torque mode: 0x6502 = {modes:#010x}")
     rated = sdo.read(OD_RATED_TORQUE)
-    expected = joint.scale.rated_torque / joint.scale.gear_ratio * 1000.0
-    if rated <= 0 or abs(rated - expected) > 0.01 * expected + 0.5:
-        raise ConfigError(f"drive {node}: motor rated torque 0x6076 = {rated} mN m, but the joint scale assumes "
-                          f"{expected:.0f} mN m (rated_torque {joint.scale.rated_torque:g} N m at the joint / gear "
-                          f"{joint.scale.gear_ratio:g}): fix the scale in the configuration")
+    # the joint's rated torque is 0x6076 × gear × efficiency: an efficiency of 0.5..1 is plausible
+    ideal = rated / 1000.0 * joint.scale.gear_ratio
+    if rated <= 0 or not 0.5 * ideal <= joint.scale.rated_torque <= 1.01 * ideal:
+        raise ConfigError(f"drive {node}: motor rated torque 0x6076 = {rated} mN m × gear {joint.scale.gear_ratio:g} "
+                          f"= {ideal:g} N m at the joint, but the scale says rated_torque "
+                          f"{joint.scale.rated_torque:g} N m (allowed: 0.5..1.01 of it, for the gear's efficiency): "
+                          f"fix the scale in the configuration")
     sdo.write(OD_MODES_OF_OPERATION, 0, "<b", MODE_CST)
+    shown = sdo.read(OD_MODES_DISPLAY, 0, "<b")
+    if shown != MODE_CST:
+        raise BackendError(f"drive {node}: asked for cyclic synchronous torque (0x6060 = {MODE_CST}), but 0x6061 "
+                           f"shows mode {shown}")
     period_us = round(config.period * 1e6)
     sdo.write(OD_COMM_CYCLE_PERIOD, 0, "<I", period_us)
     ip_value, ip_index = interpolation_period(config.period)
     sdo.write(OD_INTERPOLATION_PERIOD, 1, "<B", ip_value)
     sdo.write(OD_INTERPOLATION_PERIOD, 2, "<b", ip_index)
-    for comm in UNUSED_PDOS:
-        cob = sdo.read(comm, 1) if sdo.try_write(comm, 1, "<I", PDO_INVALID | 0x7FF) else None
+    for comm in UNUSED_PDOS:  # only bit 31 changes: the COB-ID stays what the drive has
+        cob = sdo.try_read(comm, 1)
         if cob is not None and not cob & PDO_INVALID:
-            raise BackendError(f"drive {node}: PDO {comm:#06x} could not be switched off")
+            sdo.write(comm, 1, "<I", cob | PDO_INVALID)
     for comm, mapping_index, base, mapping in PDOS:
         transmit = comm >= 0x1800
         cob = base + node
@@ -179,27 +198,34 @@ def _configure_one(sdo: _Sdo, joint: CanJoint, config: CanConfig) -> DriveInfo:
     return DriveInfo(node, vendor_id, product_code, revision, serial, rated)
 
 
-def configure_drives(bus: can.BusABC, config: CanConfig) -> list[DriveInfo]:
-    """Configure every drive of ``config`` over SDO and start them (NMT operational).
+def configure_drives(buses: list[can.BusABC], config: CanConfig) -> list[DriveInfo]:
+    """Configure every drive of ``config`` over SDO on its bus and start them (NMT operational)."""
+    infos: dict[int, DriveInfo] = {}
+    for i, bus in enumerate(buses):
+        joints = [j for j in config.joints if j.bus == i]
+        if joints:
+            infos.update({d.node: d for d in _configure_bus(bus, joints, config)})
+    return [infos[j.node] for j in config.joints]
 
-    The drives are first sent to pre-operational (they may still be operational from an earlier
-    run). canopen's notifier thread reads ``bus`` during the set-up only; afterwards the bus
-    belongs to the cyclic path alone.
-    """
+
+def _configure_bus(bus: can.BusABC, joints: list[CanJoint], config: CanConfig) -> list[DriveInfo]:
+    """The drives on one bus. They are first sent to pre-operational (they may still be
+    operational from an earlier run). canopen's notifier thread reads ``bus`` during the set-up
+    only; afterwards the bus belongs to the cyclic path alone."""
     network = canopen.Network(bus)
     network.NOTIFIER_CYCLE = 0.02  # its receive thread stops within 20 ms
     network.connect()
     try:
-        for j in config.joints:
+        for j in joints:
             network.send_message(*_nmt(NmtCommand.PRE_OPERATIONAL, j.node))
         infos = []
-        for j in config.joints:
+        for j in joints:
             node = network.add_node(j.node, canopen.ObjectDictionary())  # type: ignore[no-untyped-call]
             infos.append(_configure_one(_Sdo(node, config.sdo_timeout), j, config))
             log.info("drive %d: vendor %#010x product %#010x revision %#010x serial %#010x, rated %d mN m",
                      *(getattr(infos[-1], f) for f in ("node", "vendor_id", "product_code", "revision", "serial",
                                                        "rated_torque_mnm")))
-        for j in config.joints:
+        for j in joints:
             network.send_message(*_nmt(NmtCommand.START, j.node))
         return infos
     finally:
