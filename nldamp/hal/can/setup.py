@@ -102,62 +102,54 @@ class _Sdo:
         node.sdo.RESPONSE_TIMEOUT = timeout
         node.sdo.MAX_RETRIES = 1  # canopen counts attempts: 1 = no retry (0 would retry forever)
 
-    def _call(self, what: str, index: int, sub: int, fn: Callable[[], bytes | None]) -> bytes | None:
+    def _call(self, what: str, index: int, sub: int, fn: Callable[[], bytes | None],
+              optional: bool = False) -> tuple[bool, bytes | None]:
+        """(present, answer) of one transfer; an object the drive lacks is (False, None) when
+        ``optional``, every other abort or silence a BackendError naming the drive and object."""
         try:
-            return fn()
+            return True, fn()
         except SdoAbortedError as exc:
+            if optional and exc.code == ABORT_NO_OBJECT:
+                return False, None
             raise BackendError(f"drive {self.node.id}: {what} {index:#06x}:{sub} refused: {exc}") from exc
         except SdoCommunicationError as exc:
             raise BackendError(f"drive {self.node.id}: no SDO answer to {what} {index:#06x}:{sub} ({exc}): is the "
                                f"drive powered, on this bus, with node id {self.node.id} and the same bit "
                                f"rate?") from exc
 
-    def read(self, index: int, sub: int = 0, fmt: str = "<I") -> int:
-        raw = self._call("read", index, sub, lambda: self.node.sdo.upload(index, sub)) or b""
+    def read(self, index: int, sub: int = 0, fmt: str = "<I", optional: bool = False) -> int | None:
+        """A value (None: an ``optional`` object the drive does not have)."""
+        present, raw = self._call("read", index, sub, lambda: self.node.sdo.upload(index, sub), optional)
+        if not present:
+            return None
         size = struct.calcsize(fmt)
-        if len(raw) < size:
-            raise BackendError(f"drive {self.node.id}: {index:#06x}:{sub} returned {len(raw)} bytes, expected {size}")
+        if raw is None or len(raw) < size:
+            raise BackendError(f"drive {self.node.id}: {index:#06x}:{sub} returned {raw!r}, expected {size} bytes")
         return int(struct.unpack_from(fmt, raw)[0])
 
-    def write(self, index: int, sub: int, fmt: str, value: int) -> None:
+    def value(self, index: int, sub: int = 0, fmt: str = "<I") -> int:
+        """A value the drive must have."""
+        v = self.read(index, sub, fmt)
+        if v is None:  # cannot happen: read raises for a missing object unless optional
+            raise BackendError(f"drive {self.node.id}: {index:#06x}:{sub} missing")
+        return v
+
+    def write(self, index: int, sub: int, fmt: str, value: int, optional: bool = False) -> bool:
+        """Download a value; False: an ``optional`` object the drive does not have."""
         data = struct.pack(fmt, value)
-        self._call("write", index, sub, lambda: self.node.sdo.download(index, sub, data))
-
-    def try_read(self, index: int, sub: int = 0) -> int | None:
-        """Read a U32 the drive may not have (None if it has not)."""
-        try:
-            raw = self.node.sdo.upload(index, sub)
-        except SdoAbortedError as exc:
-            if exc.code == ABORT_NO_OBJECT:
-                return None
-            raise BackendError(f"drive {self.node.id}: read {index:#06x}:{sub} refused: {exc}") from exc
-        except SdoCommunicationError as exc:
-            raise BackendError(f"drive {self.node.id}: no SDO answer reading {index:#06x}:{sub} ({exc})") from exc
-        return int.from_bytes(raw[:4].ljust(4, b"\0"), "little")
-
-    def try_write(self, index: int, sub: int, fmt: str, value: int) -> bool:
-        """Write an object the drive may not have (False if it has not)."""
-        try:
-            self.node.sdo.download(index, sub, struct.pack(fmt, value))
-        except SdoAbortedError as exc:
-            if exc.code == ABORT_NO_OBJECT:
-                return False
-            raise BackendError(f"drive {self.node.id}: write {index:#06x}:{sub} refused: {exc}") from exc
-        except SdoCommunicationError as exc:
-            raise BackendError(f"drive {self.node.id}: no SDO answer writing {index:#06x}:{sub} ({exc})") from exc
-        return True
+        return self._call("write", index, sub, lambda: self.node.sdo.download(index, sub, data), optional)[0]
 
 
 def _configure_one(sdo: _Sdo, joint: CanJoint, config: CanConfig) -> DriveInfo:
     node = joint.node
-    device_type = sdo.read(OD_DEVICE_TYPE)
+    device_type = sdo.value(OD_DEVICE_TYPE)
     if device_type & 0xFFFF != 402:
         raise ConfigError(f"node {node} is not a CiA 402 drive: device type 0x1000 = {device_type:#010x}")
-    vendor_id, product_code, revision, serial = (sdo.read(OD_IDENTITY, s) for s in range(1, 5))
-    modes = sdo.read(OD_SUPPORTED_MODES)
+    vendor_id, product_code, revision, serial = (sdo.value(OD_IDENTITY, s) for s in range(1, 5))
+    modes = sdo.value(OD_SUPPORTED_MODES)
     if not modes & 1 << (MODE_CST - 1):
         raise ConfigError(f"drive {node} does not support cyclic synchronous torque mode: 0x6502 = {modes:#010x}")
-    rated = sdo.read(OD_RATED_TORQUE)
+    rated = sdo.value(OD_RATED_TORQUE)
     # the joint's rated torque is 0x6076 × gear × efficiency: an efficiency of 0.5..1 is plausible
     ideal = rated / 1000.0 * joint.scale.gear_ratio
     if rated <= 0 or not 0.5 * ideal <= joint.scale.rated_torque <= 1.01 * ideal:
@@ -166,7 +158,7 @@ def _configure_one(sdo: _Sdo, joint: CanJoint, config: CanConfig) -> DriveInfo:
                           f"{joint.scale.rated_torque:g} N m (allowed: 0.5..1.01 of it, for the gear's efficiency): "
                           f"fix the scale in the configuration")
     sdo.write(OD_MODES_OF_OPERATION, 0, "<b", MODE_CST)
-    shown = sdo.read(OD_MODES_DISPLAY, 0, "<b")
+    shown = sdo.value(OD_MODES_DISPLAY, 0, "<b")
     if shown != MODE_CST:
         raise BackendError(f"drive {node}: asked for cyclic synchronous torque (0x6060 = {MODE_CST}), but 0x6061 "
                            f"shows mode {shown}")
@@ -176,7 +168,7 @@ def _configure_one(sdo: _Sdo, joint: CanJoint, config: CanConfig) -> DriveInfo:
     sdo.write(OD_INTERPOLATION_PERIOD, 1, "<B", ip_value)
     sdo.write(OD_INTERPOLATION_PERIOD, 2, "<b", ip_index)
     for comm in UNUSED_PDOS:  # only bit 31 changes: the COB-ID stays what the drive has
-        cob = sdo.try_read(comm, 1)
+        cob = sdo.read(comm, 1, optional=True)
         if cob is not None and not cob & PDO_INVALID:
             sdo.write(comm, 1, "<I", cob | PDO_INVALID)
     for comm, mapping_index, base, mapping in PDOS:
@@ -190,7 +182,7 @@ def _configure_one(sdo: _Sdo, joint: CanJoint, config: CanConfig) -> DriveInfo:
         sdo.write(comm, 2, "<B", PDO_TRANSMISSION_SYNC)
         sdo.write(comm, 1, "<I", (PDO_NO_RTR if transmit else 0) | cob)
     sdo.write(OD_TARGET_TORQUE, 0, "<h", 0)
-    sdo.try_write(OD_TORQUE_OFFSET, 0, "<h", 0)
+    sdo.write(OD_TORQUE_OFFSET, 0, "<h", 0, optional=True)
     hb_ms = round(config.heartbeat_period * 1e3)
     sdo.write(OD_PRODUCER_HEARTBEAT, 0, "<H", hb_ms)
     sdo.write(OD_CONSUMER_HEARTBEAT, 1, "<I", config.master_node << 16 | round(config.heartbeat_timeout * 1e3))
