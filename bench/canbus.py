@@ -5,12 +5,13 @@
 1. Bus plan of the 3-joint arm with the ATI sensor (1 Mbit/s classic CAN): frames per cycle and
    worst-case load at 500 Hz and 1 kHz, all on one bus, the sensor on its own bus, and the joints
    split over two buses (1-2 | 3 + sensor).
-2. CPU per cycle of the master's cyclic path in-process (CanRobot.read + CanForceSensor.read +
-   CanRobot.write: drain, heartbeat, SYNC, F/T request, 6 TPDOs and 2 F/T answers decoded, 3 RPDOs),
-   with the simulated devices answering from their own thread on python-can's virtual bus: the
-   control thread's CPU time (time.thread_time) per cycle. Reference in the same run: one bare
-   python-can virtual send + receive of an 8-byte frame in one thread, and the in-process sim
-   backend's read + read + write.
+2. Time per cycle of the master's cyclic path in-process (CanRobot.read + CanForceSensor.read +
+   CanRobot.write: drain, heartbeat, SYNC, F/T request, 6 TPDOs and 2 F/T answers decoded, 3 RPDOs)
+   on python-can's virtual bus, in one thread: the simulated devices answer inside the master's
+   receive calls and their time is measured and taken out (with the devices in a thread of the
+   same process the GIL hand-offs dominate and the figure swings 2-3× from run to run). Reference
+   in the same run: one bare python-can virtual send + receive (thread CPU time), and the
+   in-process sim backend's read + read + write.
 3. The paper scenario at 500 Hz and 1 kHz, nonlinear damping, exact sensor: `nldamp simulate`
    (no transport delay) against the in-process backend with the CST drives' one period of
    actuation delay, with the loop's one-period state prediction and without it.
@@ -33,7 +34,7 @@ from nldamp.hal import registry
 from nldamp.hal.can.busplan import Bus
 from nldamp.hal.can.config import EXAMPLE_SCALE, CanConfig
 from nldamp.runtime.clock import LockstepClock
-from nldamp.sim.can_devices import scenario_devices
+from nldamp.sim.can_devices import SimCanDevices, scenario_devices
 from nldamp.sim.plant import Plant
 from nldamp.sim.scenario import Scenario, simulate
 from nldamp.sim.sensor import SensorModel
@@ -78,31 +79,57 @@ def bare_round_trip(n: int) -> float:
         b.shutdown()
 
 
+class _TimedDevicesBus(can.BusABC):  # type: ignore[misc]
+    """The master's virtual bus; each receive first lets the devices handle what is queued, and
+    the time they take is kept apart, so the master's own share of a cycle can be told."""
+
+    def __init__(self, channel: str, devices: SimCanDevices) -> None:
+        self._inner = can.Bus(interface="virtual", channel=channel)
+        self.devices = devices
+        self.device_time = 0.0
+        super().__init__(channel=channel)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._inner.send(msg, timeout)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        t0 = time.perf_counter()
+        self.devices.process_pending()
+        self.device_time += time.perf_counter() - t0
+        return self._inner.recv(0.0)  # type: ignore[no-any-return]
+
+    def shutdown(self) -> None:
+        self._inner.shutdown()
+        super().shutdown()
+
+
 def can_cycle_cpu(cycles: int) -> tuple[float, float, dict[str, int]]:
-    """(CPU s per cycle of the control thread, wall s per cycle, bus counters)."""
+    """(master's time per cycle, the devices' time per cycle, bus counters), one thread: the
+    devices run inside the master's receive calls and their time is subtracted."""
     clock = LockstepClock()
     ch = uuid.uuid4().hex
     devices = scenario_devices(can.Bus(interface="virtual", channel=ch), period=2e-3, sensor_model=SensorModel(),
                                clock=clock)
-    bus = can.Bus(interface="virtual", channel=ch)
+    bus = _TimedDevicesBus(ch, devices)
     cfg = CanConfig.make((1, 2, 3), EXAMPLE_SCALE, period=2e-3, response_timeout=1.0)
     try:
-        with devices.serving(max_wait=0.001):
-            robot, sensor = registry.get("can").open(config=cfg, clock=clock, bus=bus)
-            with robot, sensor:
-                robot.enable()
-                tau = np.zeros(3)
-                cpu, wall = [], []
-                for _ in range(cycles):
-                    clock.sleep_until(clock.now() + 2e-3)
-                    c0, w0 = time.thread_time(), time.perf_counter()
-                    robot.read()
-                    sensor.read()
-                    robot.write(tau)
-                    cpu.append(time.thread_time() - c0)
-                    wall.append(time.perf_counter() - w0)
-                stats = robot.master.stats.to_dict()  # type: ignore[attr-defined]
-        return statistics.median(cpu), statistics.median(wall), stats
+        robot, sensor = registry.get("can").open(config=cfg, clock=clock, bus=bus)
+        with robot, sensor:
+            robot.enable()
+            tau = np.zeros(3)
+            master, dev = [], []
+            for _ in range(cycles):
+                clock.sleep_until(clock.now() + 2e-3)
+                d0, t0 = bus.device_time, time.perf_counter()
+                robot.read()
+                sensor.read()
+                robot.write(tau)
+                devices.process_pending()  # the RPDOs, outside the timed window as on a real bus
+                spent = bus.device_time - d0
+                master.append(time.perf_counter() - t0 - spent)
+                dev.append(spent)
+            stats = robot.master.stats.to_dict()  # type: ignore[attr-defined]
+        return statistics.median(master), statistics.median(dev), stats
     finally:
         bus.shutdown()
         devices.bus.shutdown()
@@ -148,11 +175,11 @@ def main() -> None:
     print()
     ref = bare_round_trip(args.cycles)
     sim = sim_cycle_cpu(args.cycles)
-    cpu, wall, stats = can_cycle_cpu(args.cycles)
+    cpu, dev, stats = can_cycle_cpu(args.cycles)
     frames = (stats["sent"] + stats["received"]) / stats["exchanges"]
-    print(f"CPU per cycle (control thread, median of {args.cycles}):")
-    print(f"  CAN path (read + read + write, {frames:.1f} frames): {cpu * 1e6:7.1f} µs   wall {wall * 1e6:7.1f} µs "
-          f"(devices answer from another thread)")
+    print(f"time per cycle (median of {args.cycles}, one thread, the devices' share taken out):")
+    print(f"  CAN path, master (read + read + write, {frames:.1f} frames): {cpu * 1e6:7.1f} µs   "
+          f"(the simulated devices: {dev * 1e6:.1f} µs)")
     print(f"  reference: one virtual-bus send + receive      {ref * 1e6:7.1f} µs   → CAN path = {cpu / ref:.1f}×")
     print(f"  reference: sim backend read + read + write     {sim * 1e6:7.1f} µs")
     print()
