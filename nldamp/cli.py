@@ -217,6 +217,22 @@ def _open_session(args: argparse.Namespace, scenario: Scenario) -> Session:
         return sim_session(scenario, law, args.rate, lockstep=args.lockstep, ideal=args.ideal, seed=args.seed)
     from nldamp.hal import registry
 
+    if args.backend == "zenoh":
+        if not args.lockstep:
+            raise NldampError("--backend zenoh runs in lockstep for now: add --lockstep (the simulator's real-time "
+                              "mode is not built yet)")
+        period, _ = periods(scenario, args.rate)
+        lock = LockstepClock()
+        robot_z, sensor_z = registry.get("zenoh").open(clock=lock, connect=args.connect, robot=args.robot,
+                                                       n_joints=scenario.arm.n_joints, max_age=3.5 * period,
+                                                       zenoh_config=args.zenoh_config)
+        try:
+            return backend_session(scenario, law, robot_z, sensor_z, lock, args.rate, ideal=args.ideal)
+        except BaseException:
+            robot_z.close()
+            sensor_z.close()
+            raise
+
     if not args.channel:
         raise NldampError("--backend can needs --channel (the arm's bus, e.g. can0 or vcan0)")
     period, _ = periods(scenario, args.rate)
@@ -239,8 +255,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     from nldamp.runtime.clock import configure_realtime
 
     scenario = Scenario(duration=args.duration, force=args.force, gap=args.gap, tilt=args.tilt)
-    if args.backend == "sim" and args.channel:
+    if args.backend != "can" and args.channel:
         raise NldampError("--channel belongs to --backend can")
+    if args.backend != "zenoh" and (args.connect or args.zenoh_config):
+        raise NldampError("--connect and --zenoh-config belong to --backend zenoh")
     notes = configure_realtime(cpu=args.cpu) if args.rt else []  # before the devices: mlockall takes time
     for note in notes:
         print(f"realtime: {note}", file=sys.stderr)
@@ -277,6 +295,38 @@ def cmd_run(args: argparse.Namespace) -> int:
     for f in report.faults:
         print(f"FAULT {f.code} at t = {f.t:.4f} s: {f.message}")
     return 0 if not report.faults else 1
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from nldamp.hal.zenoh.session import DEFAULT_ENDPOINT, open_session
+    from nldamp.sim.plant import Plant
+    from nldamp.sim.sensor import SensorModel
+    from nldamp.sim.session import REAL_SENSOR
+    from nldamp.sim.world import SimWorld
+    from nldamp.sim.zenoh_sim import ZenohSim
+
+    scenario = Scenario(gap=args.gap, tilt=args.tilt)
+    model = SensorModel() if args.ideal else replace(REAL_SENSOR, seed=args.seed)
+    world = SimWorld(Plant(scenario.arm, scenario.workpiece, scenario.q0, dt=scenario.plant_dt), sensor=model,
+                     record=False)
+    listen = args.listen or (None if args.zenoh_config else DEFAULT_ENDPOINT)
+    session = open_session(listen=listen, config_file=args.zenoh_config)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    sim = ZenohSim(world, session, args.robot)
+    print(f"sim: robot {args.robot!r} ({scenario.arm.n_joints} joints) on {listen or args.zenoh_config}, "
+          f"lockstep: ready", flush=True)
+    try:
+        stop.wait()
+    finally:
+        sim.close()
+        session.close()  # type: ignore[no-untyped-call]
+    print(json.dumps(sim.stats.__dict__), flush=True)
+    return 0
 
 
 def cmd_can_sim(args: argparse.Namespace) -> int:
@@ -371,9 +421,10 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run the paper's scenario through the ControlLoop — the loop that drives a robot — "
                     "on a backend, in real time (default) or lockstep, and print loop statistics, the "
                     "force metrics and any fault. Exit status 1 if a fault stopped the arm.")
-    run.add_argument("--backend", choices=["sim", "can"], default="sim",
+    run.add_argument("--backend", choices=["sim", "can", "zenoh"], default="sim",
                      help="device backend: sim (default), the in-process simulator; can, CiA 402 drives and an "
-                          "ATI sensor on SocketCAN (e.g. served by `nldamp can-sim`)")
+                          "ATI sensor on SocketCAN (e.g. served by `nldamp can-sim`); zenoh, the simulator "
+                          "process `nldamp sim`")
     _add_scenario_args(run, list(PRESETS), "nonlinear_damping")
     run.add_argument("--rate", type=_number("rate [Hz]", 0.0), default=1000.0, metavar="HZ",
                      help="control rate [Hz] (default 1000)")
@@ -390,6 +441,12 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--json", action="store_true",
                      help='print {"cycles", "overruns", "period_error_us", "compute_us", "metrics", "faults"} '
                           '(and "bus", the frame counters, with --backend can)')
+    zopts = run.add_argument_group("--backend zenoh")
+    zopts.add_argument("--connect", default=None, metavar="ENDPOINT",
+                       help="the simulator's Zenoh endpoint (default tcp/127.0.0.1:7447)")
+    zopts.add_argument("--robot", default="arm", help="robot id in the key expressions (default arm)")
+    zopts.add_argument("--zenoh-config", default=None, metavar="FILE",
+                       help="a Zenoh config file instead of the loopback-only default")
     can_opts = run.add_argument_group("--backend can")
     _add_can_args(can_opts)
     can_opts.add_argument("--bitrate", type=_number("bitrate [bit/s]", 0.0), default=1_000_000, metavar="BIT/S",
@@ -400,6 +457,26 @@ def build_parser() -> argparse.ArgumentParser:
     can_opts.add_argument("--allow-overload", action="store_true",
                           help="run even if the bus plan's load is above 90 %%")
     run.set_defaults(func=cmd_run)
+
+    zs = sub.add_parser(
+        "sim", help="serve the simulated arm over Zenoh (lockstep)",
+        description="The paper's arm in its own process: a Zenoh queryable that steps the plant to each "
+                    "request's time under the torque it carries and answers with the joint state and the "
+                    "F/T sample (lockstep; `nldamp run --backend zenoh --lockstep` drives it), and a "
+                    "liveliness token. Loopback only unless --zenoh-config says otherwise. Runs until "
+                    "SIGTERM/SIGINT, then prints its counters as JSON.")
+    zs.add_argument("--listen", default=None, metavar="ENDPOINT",
+                    help="where to listen (default tcp/127.0.0.1:7447)")
+    zs.add_argument("--robot", default="arm", help="robot id in the key expressions (default arm)")
+    zs.add_argument("--zenoh-config", default=None, metavar="FILE",
+                    help="a Zenoh config file instead of the loopback-only default")
+    zs.add_argument("--ideal", action="store_true", help="exact sensor (default: noise, bias, one sample late)")
+    zs.add_argument("--seed", type=int, default=0, help="seed of the simulated sensor noise")
+    zs.add_argument("--gap", type=_number("gap [m]", 0.0), default=0.05, metavar="M",
+                    help="initial distance from tool tip to surface [m] (default 0.05)")
+    zs.add_argument("--tilt", type=_number("tilt [rad]"), default=0.1, metavar="RAD",
+                    help="initial tool angle minus the surface normal angle [rad] (default 0.1)")
+    zs.set_defaults(func=cmd_sim)
 
     cs = sub.add_parser(
         "can-sim", help="serve simulated CiA 402 drives and an ATI sensor on a CAN bus",

@@ -49,3 +49,7 @@ class DeviceFault(BackendError):
         self.kind = kind
         self.joint = joint
         self.values = values
+
+
+class PeerLost(BackendError):
+    """The process on the other side (a simulator, a device server) has gone."""

@@ -22,6 +22,7 @@ GROUP = "nldamp.backends"
 BUILTIN: dict[str, str] = {
     "sim": "nldamp.hal.sim:SimBackend",
     "can": "nldamp.hal.can.backend:CanBackend",
+    "zenoh": "nldamp.hal.zenoh.backend:ZenohBackend",
 }
 
 

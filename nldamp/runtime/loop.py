@@ -25,7 +25,7 @@ import numpy as np
 
 from nldamp._validate import positive, whole
 from nldamp.control.controller import ControlOutput, ForceController
-from nldamp.errors import BackendError, ConfigError, DeviceFault, SensorFault, StaleData
+from nldamp.errors import BackendError, ConfigError, DeviceFault, PeerLost, SensorFault, StaleData
 from nldamp.hal.base import ForceSensor, Robot
 from nldamp.hal.ft import TaskWrench, WrenchChain, planar_tool_pose
 from nldamp.model.base import DynamicsTerms, Vec
@@ -505,7 +505,9 @@ class ControlLoop:
     def _backend_fault(self, what: str, exc: BackendError) -> None:
         """A device failed; a DeviceFault (EMCY, lost heartbeat, bus-off …, latched by the backend
         too) brings its kind, joint and values into the record."""
-        if isinstance(exc, DeviceFault):
+        if isinstance(exc, PeerLost):
+            self._fault_once(FaultCode.PEER_LOST, f"{what}: {exc}")
+        elif isinstance(exc, DeviceFault):
             self._fault_once(FaultCode.BACKEND, f"{what}: {exc}", exc.joint, kind=exc.kind, **exc.values)
         else:
             self._fault_once(FaultCode.BACKEND, f"{what}: {exc}")

@@ -1,0 +1,1 @@
+"""Zenoh: the wire to a simulator process, the backend that drives it."""

@@ -1,0 +1,140 @@
+"""What goes over Zenoh between the controller and a simulator process: key expressions and
+payload layouts, version 1. Everything else in nldamp that speaks Zenoh uses these.
+
+Keys (``<robot>`` is the robot id, default ``arm``; one segment, no wildcards)::
+
+    nldamp/v1/<robot>/sim/step     queryable of the simulator: a Step request → a State reply
+    nldamp/v1/<robot>/sim/alive    the simulator's liveliness token (gone: the simulator is gone)
+
+Payloads are little-endian ``struct`` layouts, no pickle. A payload starts with the layout's
+magic byte and the version; a payload of another version, length or magic is refused (ZenohError
+naming what was expected), never guessed at.
+
+Step request (``MAGIC_STEP``): u8 magic, u8 version, u8 op, u8 n (joints), u32 seq, f64 t [s]
+(advance the world to t), f64 τ[n] [N m] (the torque written since the last request, NaN for
+"none": keep the held one), with op one of :class:`Op` — ``STEP`` (set τ if given, advance to t,
+sample), ``ENABLE`` (τ is the holding torque; brakes off), ``DISABLE`` (brakes on), ``TARE``
+(zero the simulated sensor).
+
+State reply (``MAGIC_STATE``): u8 magic, u8 version, u8 flags, u8 n, u32 seq (the request's),
+u64 joint sample sequence, f64 t [s], f64 q[n] [rad], f64 q̇[n] [rad/s], u64 sensor sequence, f64 F/T
+in the sensor frame [6] (N, N m); flags bit 0: the F/T sample is valid (bit clear: lost, the six
+values are NaN). An error reply is UTF-8 text starting with ``error:``.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+
+from nldamp.errors import BackendError, ConfigError
+
+VERSION = 1
+MAGIC_STEP = 0x53  # "S"
+MAGIC_STATE = 0x51  # "Q"
+MAX_JOINTS = 32
+_HEAD = struct.Struct("<BBBBId")
+_STATE_HEAD = struct.Struct("<BBBBIQd")
+_SENSOR_SEQ = struct.Struct("<Q")
+FT_VALID = 1
+
+
+class ZenohError(BackendError):
+    """A payload that is not what this version of the wire says (length, magic, version, values)."""
+
+
+class Op(enum.IntEnum):
+    STEP = 0
+    ENABLE = 1
+    DISABLE = 2
+    TARE = 3
+
+
+def key(robot: str, leaf: str) -> str:
+    """``nldamp/v1/<robot>/<leaf>``; the robot id is one plain key segment."""
+    if not robot or any(c in robot for c in "/*$?#") or robot.strip() != robot:
+        raise ConfigError(f"robot id must be one key segment without / * $ ? # or spaces, got {robot!r}")
+    return f"nldamp/v{VERSION}/{robot}/{leaf}"
+
+
+def step_key(robot: str) -> str:
+    return key(robot, "sim/step")
+
+
+def alive_key(robot: str) -> str:
+    return key(robot, "sim/alive")
+
+
+@dataclass(frozen=True)
+class Step:
+    op: Op
+    seq: int
+    t: float
+    tau: np.ndarray  #: (n,) [N m]; NaN entries: no new torque
+
+    def encode(self) -> bytes:
+        n = int(self.tau.shape[0])
+        return _HEAD.pack(MAGIC_STEP, VERSION, int(self.op), n, self.seq, self.t) + self.tau.astype("<f8").tobytes()
+
+
+def _check_head(name: str, data: bytes, magic: int, size: int) -> None:
+    if len(data) < size:
+        raise ZenohError(f"{name}: {len(data)} bytes, shorter than its {size}-byte header")
+    if data[0] != magic:
+        raise ZenohError(f"{name}: magic byte {data[0]:#04x}, expected {magic:#04x}")
+    if data[1] != VERSION:
+        raise ZenohError(f"{name}: wire version {data[1]}, this nldamp speaks version {VERSION}")
+
+
+def decode_step(data: bytes) -> Step:
+    _check_head("step request", data, MAGIC_STEP, _HEAD.size)
+    _, _, op, n, seq, t = _HEAD.unpack_from(data)
+    if not 1 <= n <= MAX_JOINTS or len(data) != _HEAD.size + 8 * n:
+        raise ZenohError(f"step request: {len(data)} bytes for {n} joints, expected {_HEAD.size + 8 * n}")
+    try:
+        kind = Op(op)
+    except ValueError:
+        raise ZenohError(f"step request: unknown op {op}, expected one of {[o.value for o in Op]}") from None
+    if not math.isfinite(t):
+        raise ZenohError(f"step request: time must be finite, got {t}")
+    tau = np.frombuffer(data, dtype="<f8", count=n, offset=_HEAD.size).astype(float)
+    if np.any(np.isinf(tau)):
+        raise ZenohError(f"step request: torque must be finite or NaN (none), got {tau.tolist()}")
+    return Step(kind, seq, t, tau)
+
+
+@dataclass(frozen=True)
+class State:
+    seq: int
+    joint_seq: int
+    t: float
+    q: np.ndarray
+    qd: np.ndarray
+    sensor_seq: int
+    wrench: np.ndarray | None  #: (6,) in the sensor frame, None if the sample was lost
+
+    def encode(self) -> bytes:
+        n = int(self.q.shape[0])
+        flags = FT_VALID if self.wrench is not None else 0
+        w = np.full(6, np.nan) if self.wrench is None else self.wrench
+        return (_STATE_HEAD.pack(MAGIC_STATE, VERSION, flags, n, self.seq, self.joint_seq, self.t)
+                + np.concatenate([self.q, self.qd]).astype("<f8").tobytes()
+                + _SENSOR_SEQ.pack(self.sensor_seq) + np.asarray(w, dtype="<f8").tobytes())
+
+
+def decode_state(data: bytes) -> State:
+    if data[:6] == b"error:":
+        raise ZenohError(f"the simulator refused the request: {data[6:].decode(errors='replace').strip()}")
+    _check_head("state reply", data, MAGIC_STATE, _STATE_HEAD.size)
+    _, _, flags, n, seq, joint_seq, t = _STATE_HEAD.unpack_from(data)
+    size = _STATE_HEAD.size + 16 * n + 8 + 48
+    if not 1 <= n <= MAX_JOINTS or len(data) != size:
+        raise ZenohError(f"state reply: {len(data)} bytes for {n} joints, expected {size}")
+    v = np.frombuffer(data, dtype="<f8", count=2 * n, offset=_STATE_HEAD.size).astype(float)
+    (sensor_seq,) = _SENSOR_SEQ.unpack_from(data, _STATE_HEAD.size + 16 * n)
+    w = np.frombuffer(data, dtype="<f8", count=6, offset=_STATE_HEAD.size + 16 * n + 8).astype(float)
+    return State(seq, joint_seq, t, v[:n], v[n:], sensor_seq, w if flags & FT_VALID else None)

@@ -1,0 +1,269 @@
+"""The simulator over Zenoh (nldamp.sim.zenoh_sim, `nldamp sim`) and the zenoh backend, on real Zenoh
+sessions with a loopback-only config (DESIGN §4): the wire, the contract, the paper scenario through a
+separate simulator process equal to the in-process run, the simulator dying, malformed requests."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nldamp.control import PRESETS
+from nldamp.errors import ConfigError
+from nldamp.hal import registry
+from nldamp.hal.base import ForceSensor, Robot
+from nldamp.hal.zenoh.backend import ZenohForceSensor, ZenohRobot
+from nldamp.hal.zenoh.session import loopback_config, open_session
+from nldamp.hal.zenoh.wire import MAGIC_STEP, Op, State, Step, ZenohError, decode_state, decode_step, step_key
+from nldamp.runtime.clock import LockstepClock
+from nldamp.runtime.loop import LoopState
+from nldamp.runtime.safety import FaultCode
+from nldamp.sim.plant import Plant
+from nldamp.sim.scenario import Scenario
+from nldamp.sim.sensor import SensorModel
+from nldamp.sim.session import MeasuredTrace, Session, backend_session, paper_loop
+from nldamp.sim.world import SimWorld
+from nldamp.sim.zenoh_sim import ZenohSim
+from tests.contract.contract import ForceSensorContract, RobotContract
+
+REPO = Path(__file__).resolve().parents[2]
+LAW = PRESETS["nonlinear_damping"]
+
+
+def _endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def _world(sc: Scenario | None = None) -> SimWorld:
+    sc = sc or Scenario()
+    return SimWorld(Plant(sc.arm, sc.workpiece, sc.q0, dt=sc.plant_dt), sensor=SensorModel())
+
+
+@dataclass
+class Server:
+    endpoint: str
+    world: SimWorld
+    sim: ZenohSim
+    session: object
+
+    def close(self) -> None:
+        self.sim.close()
+        self.session.close()  # type: ignore[attr-defined]
+
+
+@pytest.fixture
+def server() -> Iterator[Server]:
+    ep = _endpoint()
+    session = open_session(listen=ep)
+    world = _world()
+    s = Server(ep, world, ZenohSim(world, session), session)
+    yield s
+    s.close()
+
+
+def _open(ep: str, clock: LockstepClock, **kw: object) -> tuple[ZenohRobot, ZenohForceSensor]:
+    robot, sensor = registry.get("zenoh").open(clock=clock, connect=ep, **kw)
+    assert isinstance(robot, ZenohRobot) and isinstance(sensor, ZenohForceSensor)
+    return robot, sensor
+
+
+# ============================================================================================
+# the wire
+
+
+def test_step_and_state_round_trip_and_bad_payloads_are_refused() -> None:
+    step = Step(Op.STEP, 7, 0.125, np.array([1.0, np.nan, -3.0]))
+    back = decode_step(step.encode())
+    assert back.op is Op.STEP and back.seq == 7 and back.t == 0.125
+    assert np.array_equal(back.tau, step.tau, equal_nan=True)
+    state = State(7, 42, 0.1, np.array([0.1, 0.2, 0.3]), np.array([1.0, 2.0, 3.0]), 9, np.arange(6.0))
+    got = decode_state(state.encode())
+    assert got.joint_seq == 42 and got.sensor_seq == 9 and np.array_equal(got.wrench, np.arange(6.0))  # type: ignore[arg-type]
+    lost = decode_state(State(1, 1, 0.0, np.zeros(3), np.zeros(3), 0, None).encode())
+    assert lost.wrench is None
+    raw = step.encode()
+    for bad, message in ((raw[:10], "shorter than"), (bytes([0x00]) + raw[1:], "magic byte"),
+                         (raw[:1] + bytes([9]) + raw[2:], "wire version 9"), (raw + b"\0", "bytes for 3 joints"),
+                         (raw[:2] + bytes([7]) + raw[3:], "unknown op 7")):
+        with pytest.raises(ZenohError, match=message):
+            decode_step(bad)
+    with pytest.raises(ZenohError, match="refused the request: no"):
+        decode_state(b"error: no")
+    assert raw[0] == MAGIC_STEP
+
+
+def test_sessions_stay_on_loopback_unless_a_config_file_says_otherwise(tmp_path: Path) -> None:
+    cfg = loopback_config(listen="tcp/127.0.0.1:7447")
+    assert cfg["scouting"]["multicast"]["enabled"] is False and cfg["listen"]["endpoints"] == ["tcp/127.0.0.1:7447"]
+    with pytest.raises(ConfigError, match="not a loopback endpoint"):
+        loopback_config(connect="tcp/10.0.0.7:7447")
+    with pytest.raises(ConfigError, match="does not exist"):
+        open_session(config_file=str(tmp_path / "none.json5"))
+    with pytest.raises(ConfigError, match="one key segment"):
+        step_key("a/b")
+
+
+def test_a_malformed_request_is_refused_and_changes_nothing(server: Server) -> None:
+    session = open_session(connect=server.endpoint)
+    try:
+        alive = session.liveliness().get("nldamp/v1/arm/sim/alive", timeout=5.0)
+        assert list(alive), "the simulator is not seen"
+        q0 = server.world.plant.q.copy()
+        for payload in (b"garbage", Step(Op.STEP, 1, 1.0, np.array([1.0, 2.0])).encode(),
+                        Step(Op.STEP, 2, 1.0, np.array([1.0, np.nan, 2.0])).encode()):
+            for _ in range(10):  # the queryable's route may reach this session after its token
+                replies = list(session.get(step_key("arm"), payload=payload, timeout=0.5))
+                if replies and replies[0].ok is not None:
+                    break
+            assert replies and replies[0].ok is not None, replies
+            assert replies[0].ok.payload.to_bytes().startswith(b"error: ")
+        assert server.sim.stats.refused == 3 and np.array_equal(server.world.plant.q, q0)
+        assert server.world.plant.steps == 0
+    finally:
+        session.close()  # type: ignore[no-untyped-call]
+
+
+# ============================================================================================
+# the paper scenario through the simulator
+
+
+def test_lockstep_through_zenoh_is_the_in_process_run(server: Server) -> None:
+    sc = Scenario(duration=0.4)
+    clock = LockstepClock()
+    robot, sensor = _open(server.endpoint, clock, max_age=3.5e-3)
+    session = Session(sc, paper_loop(sc, LAW, robot, sensor, clock, 1000.0, ideal=True), clock, world=server.world)
+    got = session.run()
+    session.close()
+    t_z, _, w_z = server.world.trace()
+    ref_world = _world(sc)
+    clock2 = LockstepClock()
+    r2, s2 = registry.get("sim").open(world=ref_world, clock=clock2, max_age=3.5e-3)
+    ref = Session(sc, paper_loop(sc, LAW, r2, s2, clock2, 1000.0, ideal=True), clock2, world=ref_world)
+    expected = ref.run()
+    t_r, _, w_r = ref_world.trace()
+    assert np.array_equal(t_z, t_r) and np.allclose(w_z, w_r, atol=1e-9)
+    assert got.to_dict() == pytest.approx(expected.to_dict())
+
+
+def _sim_process(ep: str, *extra: str) -> subprocess.Popen[str]:
+    proc = subprocess.Popen([sys.executable, "-m", "nldamp.cli", "sim", "--listen", ep, "--ideal", *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    assert "ready" in line, (line, proc.stderr.read() if proc.poll() is not None and proc.stderr else "")
+    return proc
+
+
+def test_the_scenario_through_a_separate_simulator_process_matches_in_process() -> None:
+    ep = _endpoint()
+    proc = _sim_process(ep)
+    try:
+        sc = Scenario(duration=0.4)
+        clock = LockstepClock()
+        robot, sensor = _open(ep, clock, max_age=3.5e-3)
+        session = backend_session(sc, LAW, robot, sensor, clock, 1000.0, ideal=True)
+        got = session.run()
+        session.close()
+        assert not session.loop.report.faults
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    assert json.loads(out.splitlines()[-1])["refused"] == 0
+    world = _world(sc)
+    clock2 = LockstepClock()
+    r2, s2 = registry.get("sim").open(world=world, clock=clock2, max_age=3.5e-3)
+    trace = MeasuredTrace()
+    ref = Session(sc, paper_loop(sc, LAW, r2, s2, clock2, 1000.0, ideal=True, observer=trace), clock2, trace=trace)
+    expected = ref.run()
+    assert session.trace is not None
+    assert np.array_equal(np.array(session.trace.t), np.array(trace.t))
+    assert np.allclose(np.array(session.trace.w), np.array(trace.w), atol=1e-9)
+    assert got.to_dict() == pytest.approx(expected.to_dict())
+
+
+def test_the_simulator_dying_stops_the_arm_within_a_few_periods() -> None:
+    ep = _endpoint()
+    proc = _sim_process(ep)
+    try:
+        sc = Scenario(duration=1.0)
+        clock = LockstepClock()
+        robot, sensor = _open(ep, clock, max_age=3.5e-3, timeout=0.5)
+        session = backend_session(sc, LAW, robot, sensor, clock, 1000.0, ideal=True)
+        killed: list[int] = []
+
+        def kill_at_contact() -> bool:
+            if session.loop.report.cycles == 150 and not killed:
+                proc.kill()
+                proc.wait(timeout=10)
+                killed.append(session.loop.report.cycles)
+            return False
+
+        session.loop.run(sc.f_ref, duration=0.3, should_stop=kill_at_contact)
+        fault = session.loop.report.faults[0]
+        assert fault.code is FaultCode.PEER_LOST, fault
+        assert fault.cycle - killed[0] <= 5  # within a few periods
+        assert session.loop.state is LoopState.STOPPED
+        t0 = time.perf_counter()
+        session.close()  # with the peer gone: no error, no hang
+        assert time.perf_counter() - t0 < 5.0
+    finally:
+        proc.kill()
+        proc.wait(timeout=10)
+
+
+# ============================================================================================
+# the contract
+
+
+class _ZenohContract:
+    servers: list[Server]
+    devices: list[ZenohRobot | ZenohForceSensor]
+
+    @pytest.fixture(autouse=True)
+    def _servers(self) -> Iterator[None]:
+        self.servers, self.devices = [], []
+        yield
+        for d in self.devices:  # a contract test closes the device it checks; its partner is closed here
+            d.close()           # (a Zenoh session left open keeps the process from exiting)
+        for s in self.servers:
+            s.close()
+
+    def _open(self, max_age: float) -> tuple[ZenohRobot, ZenohForceSensor, LockstepClock]:
+        ep = _endpoint()
+        session = open_session(listen=ep)
+        world = _world()
+        self.servers.append(Server(ep, world, ZenohSim(world, session), session))
+        clock = LockstepClock()
+        robot, sensor = _open(ep, clock, max_age=max_age if math.isfinite(max_age) else 1e9, timeout=0.05)
+        self.devices += [robot, sensor]
+        return robot, sensor, clock
+
+    def _freeze(self, device: object) -> None:
+        self.servers[-1].sim.paused = True
+
+
+class TestZenohRobot(_ZenohContract, RobotContract):
+    def make_robot(self, max_age: float = math.inf) -> tuple[Robot, LockstepClock]:
+        robot, _, clock = self._open(max_age)
+        return robot, clock
+
+
+class TestZenohForceSensor(_ZenohContract, ForceSensorContract):
+    def make_sensor(self, max_age: float = math.inf) -> tuple[ForceSensor, LockstepClock]:
+        _, sensor, clock = self._open(max_age)
+        return sensor, clock
