@@ -3,7 +3,8 @@
 A queryable at ``nldamp/v1/<robot>/sim/step`` (:mod:`nldamp.hal.zenoh.wire`) owns a
 :class:`~nldamp.sim.world.SimWorld`: each Step request sets the torque written since the last one
 (applied from the world's current time, where the previous request left it), advances the world
-to the request's time, and replies with the joint state and the sensor sample there — the
+to the request's time (never back: a request for an earlier time is refused), and replies with
+the joint state and the sensor sample there — the
 in-process backend's semantics, so a lockstep run through this process reproduces the in-process
 run sample for sample. A liveliness token says the simulator is there; the controller safe-stops
 when it goes. Malformed requests get an ``error:`` reply and change nothing.
@@ -37,6 +38,7 @@ class ZenohSim:
         self.world = world
         self.stats = SimStats()
         self.paused = False  #: answer nothing (a hung simulator, for tests)
+        self._t = 0.0  #: the latest time a request asked for
         self._lock = threading.Lock()
         self._queryable = session.declare_queryable(step_key(robot), self._on_query)
         self._token = session.liveliness().declare_token(alive_key(robot))
@@ -59,6 +61,10 @@ class ZenohSim:
         w = self.world
         if step.tau.shape != (w.n_joints,):
             raise ZenohError(f"step request for {step.tau.shape[0]} joints; this arm has {w.n_joints}")
+        if step.t < self._t - 1e-9:
+            raise ZenohError(f"time goes backwards: the world is at {self._t:.6f} s, the request asks for "
+                             f"{step.t:.6f} s (another controller, or a restarted one: restart the simulator)")
+        self._t = max(self._t, step.t)
         if step.op is Op.ENABLE:
             if np.any(np.isnan(step.tau)):
                 raise ZenohError("enable needs a finite holding torque for every joint")
