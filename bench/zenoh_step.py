@@ -22,8 +22,8 @@ import textwrap
 import time
 
 import numpy as np
-
 from _machine import cpu_name
+
 from nldamp.control import PRESETS
 from nldamp.hal import registry
 from nldamp.hal.zenoh.backend import ZenohRobot
