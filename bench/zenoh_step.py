@@ -7,7 +7,8 @@ backend, measures one Step request's round trip (a joint-state + F/T reply after
 plant one 1 ms period: 10 RK4 steps of the 3-link arm) — median and p99 — and the steps per
 second. Reference in the same run: a bare Zenoh `get` round trip to a queryable in another process
 that answers a payload of the same size at once. Then the paper scenario (0.5 s, 1 kHz, exact
-sensor) through the ControlLoop over Zenoh against the in-process backend: wall time.
+sensor) through the ControlLoop over Zenoh against the in-process backend: wall time. Last, the
+telemetry publisher's cost per sample (what the loop pays per published cycle).
 """
 
 from __future__ import annotations
@@ -77,6 +78,35 @@ def bare_get(n: int, size: int) -> list[float]:
         proc.wait()
 
 
+def telemetry_cost(n: int) -> tuple[float, float]:
+    """(median s per publisher call with a subscriber in another session, median s to encode only)."""
+    from nldamp.hal.zenoh.telemetry import TelemetryPublisher, encode_telemetry, telemetry_key
+
+    session = sim_session(Scenario(duration=0.05), PRESETS["nonlinear_damping"], 1000.0)
+    rows: list[np.void] = []
+    session.loop.observer = lambda r: rows.append(r.copy())
+    session.run()
+    row = rows[-1]
+    ep = _endpoint()
+    pub_s, sub_s = open_session(listen=ep), open_session(connect=ep)
+    sub = sub_s.declare_subscriber(telemetry_key("arm"), lambda sample: None)
+    time.sleep(0.5)
+    pub = TelemetryPublisher(pub_s)
+    calls, enc = [], []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        pub(row)
+        t1 = time.perf_counter()
+        encode_telemetry(row)
+        enc.append(time.perf_counter() - t1)
+        calls.append(t1 - t0)
+    pub.close()
+    sub.undeclare()  # type: ignore[no-untyped-call]
+    sub_s.close()  # type: ignore[no-untyped-call]
+    pub_s.close()  # type: ignore[no-untyped-call]
+    return float(np.median(calls)), float(np.median(enc))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--steps", type=int, default=3000)
@@ -135,6 +165,9 @@ def main() -> None:
     finally:
         sim.send_signal(signal.SIGTERM)
         sim.wait(timeout=30)
+    put, enc = telemetry_cost(args.steps)
+    print(f"telemetry: one sample published (encode + put, congestion control drop) {put * 1e6:.1f} µs median, "
+          f"of which encoding {enc * 1e6:.1f} µs")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,78 @@
+"""Telemetry of the control loop over Zenoh: one sample every ``decimation`` cycles, never blocking.
+
+``TelemetryPublisher`` is a :class:`~nldamp.runtime.loop.ControlLoop` observer. It packs the
+cycle's ring-buffer row into the layout below and puts it on ``nldamp/v1/<robot>/telemetry`` with
+congestion control *drop*: a slow or stuck subscriber loses samples, the cycle never waits.
+
+Layout (version 1, little-endian): u8 magic 0x54, u8 version, u8 n (joints), u8 state code,
+u8 F/T status code, 3 pad bytes, u64 cycle, f64 t [s], f64 period error [s], f64 compute [s], then
+f64 arrays q[n], q̇[n], F_s raw[3], F_s filtered[3], F_r[3], ρ[3], p_r[3], τ[n]. NaN where the cycle
+had nothing (as in the ring buffer). :func:`decode_telemetry` reads it back.
+"""
+
+from __future__ import annotations
+
+import struct
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from nldamp._validate import whole
+from nldamp.hal.zenoh.wire import VERSION, ZenohError, key
+
+MAGIC = 0x54  # "T"
+_HEAD = struct.Struct("<BBBBB3xQddd")
+STATES = ("idle", "running", "stopping", "stopped")
+FT_STATUS = ("fresh", "rejected", "missing", "invalid")
+_ARRAYS = (("q", None), ("qd", None), ("f_raw", 3), ("f_meas", 3), ("f_ref", 3), ("rho", 3), ("p_r", 3),
+           ("tau", None))
+
+
+def telemetry_key(robot: str) -> str:
+    return key(robot, "telemetry")
+
+
+def encode_telemetry(row: np.void) -> bytes:
+    n = int(row["q"].shape[0])
+    head = _HEAD.pack(MAGIC, VERSION, n, STATES.index(str(row["state"])), FT_STATUS.index(str(row["ft"])),
+                      int(row["cycle"]), float(row["t"]), float(row["period_error"]), float(row["compute"]))
+    return head + np.concatenate([np.asarray(row[name], dtype="<f8").ravel() for name, _ in _ARRAYS]).tobytes()
+
+
+def decode_telemetry(data: bytes) -> dict[str, Any]:
+    if len(data) < _HEAD.size or data[0] != MAGIC or data[1] != VERSION:
+        raise ZenohError(f"not a version {VERSION} telemetry sample ({len(data)} bytes, starts {data[:2].hex()})")
+    _, _, n, state, ft, cycle, t, period_error, compute = _HEAD.unpack_from(data)
+    sizes = [n if size is None else size for _, size in _ARRAYS]
+    if len(data) != _HEAD.size + 8 * sum(sizes) or state >= len(STATES) or ft >= len(FT_STATUS):
+        raise ZenohError(f"telemetry sample of {len(data)} bytes does not fit {n} joints")
+    values = np.frombuffer(data, dtype="<f8", offset=_HEAD.size)
+    out: dict[str, Any] = {"cycle": cycle, "t": t, "period_error": period_error, "compute": compute,
+                           "state": STATES[state], "ft": FT_STATUS[ft]}
+    i = 0
+    for (name, _), size in zip(_ARRAYS, sizes, strict=True):
+        out[name] = values[i:i + size].copy()
+        i += size
+    return out
+
+
+class TelemetryPublisher:
+    """Observer: ``loop.observer = TelemetryPublisher(session, "arm", decimation=10)``."""
+
+    def __init__(self, session: zenoh.Session, robot: str = "arm", decimation: int = 1) -> None:
+        self.decimation = whole("decimation", decimation, 1)
+        self.published = 0
+        self._n = 0
+        self._pub = session.declare_publisher(telemetry_key(robot), congestion_control=zenoh.CongestionControl.DROP,
+                                              express=True)
+
+    def __call__(self, row: np.void) -> None:
+        self._n += 1
+        if self._n % self.decimation:
+            return
+        self._pub.put(encode_telemetry(row))
+        self.published += 1
+
+    def close(self) -> None:
+        self._pub.undeclare()  # type: ignore[no-untyped-call]
