@@ -54,8 +54,8 @@ class LoopConfig:
     """rate_hz: control rate; force_ramp: the largest rate of change of F_r [N/s, N m/s] (inf:
     a step); predict_delay: control the state predicted over the robot's actuation delay (a CST
     drive applies a torque one period late; without the prediction the inner loop at its gain cap
-    goes unstable, bench/can.py); ft_max_missing: periods without a usable F/T sample (missing, NaN/Inf) before a
-    fault — they are held, never read as zero; overrun_streak: deadlines missed in a row before
+    goes unstable, bench/canbus.py); ft_max_missing: periods without a usable F/T sample (missing,
+    NaN/Inf) before a fault — they are held, never read as zero; overrun_streak: deadlines missed in a row before
     a fault; history: cycles kept for fault records; tare_samples: F/T samples averaged into the
     chain's bias at start, with the drives still off and the tool out of contact (0: no tare)."""
 
