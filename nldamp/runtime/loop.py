@@ -15,6 +15,7 @@ import enum
 import gc
 import logging
 import math
+import queue
 import time
 from collections import deque
 from collections.abc import Callable
@@ -203,6 +204,8 @@ class ControlLoop:
         self._ramp: RateLimiter | None = None
         self._cycle = 0
         self.t_active = 0.0  #: clock time of the first cycle of the last run()
+        self.f_target = np.zeros(3)  #: the force reference F_r is ramped towards
+        self._commands: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
 
     # -- lifecycle -----------------------------------------------------------------------------
     def warm_up(self, q: Vec) -> None:
@@ -284,6 +287,33 @@ class ControlLoop:
         self.state = LoopState.RUNNING
         self._ramp = None
 
+    # -- commands from other threads (Zenoh, signals): run by the loop between two cycles --------
+    def submit(self, command: Callable[[], None]) -> None:
+        """Run ``command`` in the loop's thread before its next cycle (thread-safe)."""
+        self._commands.put(command)
+
+    def set_force_reference(self, f_ref: Vec) -> None:
+        """A new F_r (F_x, F_y, τ_z), checked against the limits (ConfigError with the reason);
+        the loop ramps to it from its next cycle."""
+        f = np.asarray(f_ref, dtype=float)
+        if f.shape != (3,) or not np.all(np.isfinite(f)):
+            raise ConfigError(f"force reference must be 3 finite values (F_x, F_y, τ_z), got {f_ref!r}")
+        if math.hypot(f[0], f[1]) > self.limits.max_force or abs(f[2]) > self.limits.max_moment:
+            raise ConfigError(f"force reference {f.tolist()} is above the limits (|F_xy| ≤ {self.limits.max_force:g} N,"
+                              f" |τ_z| ≤ {self.limits.max_moment:g} N m)")
+        self.submit(lambda: setattr(self, "f_target", f))
+
+    def _run_commands(self) -> None:
+        while True:
+            try:
+                command = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                command()
+            except BackendError as exc:  # e.g. a reset the drives refuse: the fault stays
+                log.error("command failed: %s", exc)
+
     def safe_stop(self, code: FaultCode, message: str, joint: int | None = None, **values: Any) -> None:
         """Latch a fault and begin the safe stop (also called from outside: commands, signals)."""
         fault = Fault(code, message, self.clock.now(), self._cycle, joint, values, self._history())
@@ -301,7 +331,7 @@ class ControlLoop:
             self.start()
         T = self.config.period
         n_cycles = cycles if cycles is not None else (None if duration is None else round(duration / T))
-        f_target = np.asarray(f_ref, dtype=float)
+        self.f_target = np.asarray(f_ref, dtype=float)
         gc_was_enabled = gc.isenabled()
         gc.freeze()   # what exists now is never scanned again
         gc.disable()  # young collections happen in the slack after a cycle, never inside one
@@ -312,7 +342,8 @@ class ControlLoop:
             while (n_cycles is None or k < n_cycles) and not (should_stop and should_stop()):
                 deadline = start + slot * T
                 self.clock.sleep_until(deadline)
-                self._one_cycle(deadline, f_target)
+                self._run_commands()
+                self._one_cycle(deadline, self.f_target)
                 k += 1
                 slot += 1
                 now = self.clock.now()

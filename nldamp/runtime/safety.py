@@ -36,6 +36,7 @@ class FaultCode(enum.StrEnum):
     OVERRUN_STREAK = "overrun_streak"    #: the loop missed its deadline too many times in a row
     BACKEND = "backend"                  #: a device reported a failure (EMCY, bus-off, heartbeat…)
     PEER_LOST = "peer_lost"              #: the simulator or another peer process disappeared
+    COMMAND = "command"                  #: a stop was commanded (disable over Zenoh, …)
     INTERNAL = "internal"                #: the loop itself raised: drives disabled at once
 
 

@@ -35,6 +35,7 @@ class ZenohLink:
         self.own_session = own_session
         self._querier = session.declare_querier(step_key(robot), timeout=timeout)
         self._alive = threading.Event()
+        self._lost = threading.Event()
         self._gone = False
         self._liveliness = session.liveliness().declare_subscriber(alive_key(robot), self._on_alive, history=True)
         self.seq = 0
@@ -46,9 +47,11 @@ class ZenohLink:
     def _on_alive(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
             self._alive.set()
+            self._lost.clear()
             self._gone = False
         else:
             self._gone = True
+            self._lost.set()
 
     def wait_alive(self, timeout: float) -> None:
         if not self._alive.wait(timeout):
@@ -66,8 +69,11 @@ class ZenohLink:
         replies = list(self._querier.get(payload=payload))
         if not replies:
             self.timeouts += 1
-            if self._gone:
-                raise PeerLost(f"the simulator of robot {self.robot!r} is gone")
+            # no reply at all: the simulator's route is gone, or it is hung; its token says which
+            # (a killed process's token goes with its connection, within milliseconds)
+            if self._gone or self._lost.wait(0.05):
+                raise PeerLost(f"the simulator of robot {self.robot!r} is gone (no reply, and its liveliness "
+                               f"token was withdrawn)")
             return None
         ok = replies[0].ok
         if ok is None:

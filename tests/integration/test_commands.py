@@ -1,0 +1,118 @@
+"""Commands over Zenoh to a running loop (nldamp.hal.zenoh.commands): checked, refused with a
+reason, or run by the loop between two cycles. Real sessions on loopback."""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from nldamp.control import PRESETS
+from nldamp.hal.zenoh.commands import CommandServer, command_key
+from nldamp.hal.zenoh.session import open_session
+from nldamp.runtime.loop import LoopState
+from nldamp.runtime.safety import FaultCode
+from nldamp.sim.scenario import Scenario
+from nldamp.sim.session import Session, sim_session
+
+
+def _endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+@dataclass
+class Running:
+    session: Session
+    server: CommandServer
+    ask: Callable[[object], dict[str, object]]
+    stop: threading.Event
+
+
+@pytest.fixture
+def running() -> Iterator[Running]:
+    ep = _endpoint()
+    a, b = open_session(listen=ep), open_session(connect=ep)
+    session = sim_session(Scenario(duration=30.0), PRESETS["nonlinear_damping"], 1000.0, ideal=True)
+    server = CommandServer(a, session.loop)
+    stop = threading.Event()
+
+    def paced() -> bool:  # lockstep, slowed to about real time so that commands land mid-run
+        time.sleep(0.0005)
+        return stop.is_set()
+
+    thread = threading.Thread(target=session.loop.run, args=(session.scenario.f_ref,),
+                              kwargs={"cycles": 60_000, "should_stop": paced}, daemon=True)
+    thread.start()
+
+    def ask(msg: object) -> dict[str, object]:
+        payload = msg if isinstance(msg, bytes) else json.dumps(msg).encode()
+        for _ in range(50):  # until the queryable's route reaches the client (no route: no reply at once)
+            replies = list(b.get(command_key("arm"), payload=payload, timeout=0.5))
+            if replies and replies[0].ok is not None:
+                return json.loads(replies[0].ok.payload.to_bytes())  # type: ignore[no-any-return]
+            time.sleep(0.1)
+        raise AssertionError("no reply")
+
+    try:
+        yield Running(session, server, ask, stop)
+    finally:
+        stop.set()
+        thread.join(timeout=30)
+        server.close()
+        b.close()  # type: ignore[no-untyped-call]
+        a.close()  # type: ignore[no-untyped-call]
+
+
+def _wait(cond: Callable[[], bool], timeout: float = 10.0) -> None:
+    end = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < end, "not reached"
+        time.sleep(0.01)
+
+
+def test_set_force_is_checked_then_ramped_to(running: Running) -> None:
+    loop = running.session.loop
+    new = running.session.scenario.f_ref * 1.5
+    assert running.ask({"command": "set_force", "force": new.tolist()}) == {"ok": True}
+    _wait(lambda: np.allclose(loop.f_target, new))
+    assert loop.state is LoopState.RUNNING
+
+
+@pytest.mark.parametrize(("msg", "reason"), [
+    ({"command": "set_force", "force": [0.0, -900.0, 0.0]}, "above the limits"),
+    ({"command": "set_force", "force": [0.0, "x", 0.0]}, "set_force needs force"),
+    ({"command": "set_force", "force": [0.0, 1.0]}, "set_force needs force"),
+    ({"command": "set_force", "force": [0.0, float("nan"), 0.0]}, "finite"),
+    ({"command": "fly"}, "unknown command 'fly'"),
+    ({"command": "disable", "now": True}, "takes no"),
+    (b"\xff\xfe", "a command is a JSON object"),
+    ([1, 2], "unknown command"),
+])
+def test_bad_commands_are_refused_with_a_reason_and_change_nothing(running: Running, msg: object,
+                                                                   reason: str) -> None:
+    loop = running.session.loop
+    _wait(lambda: loop.state is LoopState.RUNNING)
+    before = loop.f_target.copy()
+    reply = running.ask(msg)
+    assert reply["ok"] is False and reason in str(reply["reason"]), reply
+    time.sleep(0.05)
+    assert np.array_equal(loop.f_target, before) and loop.state is LoopState.RUNNING
+    assert running.server.refused >= 1  # a request sent while the route forms may be served twice
+
+
+def test_disable_stops_the_arm_and_reset_resumes(running: Running) -> None:
+    loop = running.session.loop
+    _wait(lambda: loop.state is LoopState.RUNNING and loop.report.cycles > 200)
+    assert running.ask({"command": "disable"}) == {"ok": True}
+    _wait(lambda: loop.state is LoopState.STOPPED)
+    assert loop.report.faults[-1].code is FaultCode.COMMAND and not loop.robot.enabled
+    assert running.ask({"command": "reset"}) == {"ok": True}
+    _wait(lambda: loop.state is LoopState.RUNNING and loop.robot.enabled)
