@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -249,6 +250,37 @@ def _open_session(args: argparse.Namespace, scenario: Scenario) -> Session:
         raise
 
 
+@contextlib.contextmanager
+def _zenoh_services(args: argparse.Namespace, session: Session) -> Iterator[None]:
+    """With --zenoh-listen: telemetry every --telemetry-every cycles and the command queryable."""
+    if not args.zenoh_listen:
+        yield
+        return
+    from nldamp.hal.zenoh.commands import CommandServer
+    from nldamp.hal.zenoh.session import open_session
+    from nldamp.hal.zenoh.telemetry import TelemetryPublisher
+
+    z = open_session(listen=args.zenoh_listen)
+    telemetry = TelemetryPublisher(z, args.robot, args.telemetry_every)
+    commands = CommandServer(z, session.loop, args.robot)
+    loop = session.loop
+    inner = loop.observer
+
+    def observe(row: np.void) -> None:
+        if inner is not None:
+            inner(row)
+        telemetry(row)
+
+    loop.observer = observe
+    try:
+        yield
+    finally:
+        loop.observer = inner
+        commands.close()
+        telemetry.close()
+        z.close()  # type: ignore[no-untyped-call]
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     import signal
 
@@ -267,7 +299,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         session = _open_session(args, scenario)
         try:
-            metrics = session.run(should_stop=lambda: bool(stop))  # SIGTERM: leave the loop, then close
+            with _zenoh_services(args, session):
+                metrics = session.run(should_stop=lambda: bool(stop))  # SIGTERM: leave the loop, then close
         finally:
             session.close()  # the safe state: drives disabled, backends closed
     finally:
@@ -441,10 +474,15 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--json", action="store_true",
                      help='print {"cycles", "overruns", "period_error_us", "compute_us", "metrics", "faults"} '
                           '(and "bus", the frame counters, with --backend can)')
+    run.add_argument("--zenoh-listen", default=None, metavar="ENDPOINT",
+                     help="serve telemetry and commands over Zenoh at this loopback endpoint "
+                          "(nldamp/v1/<robot>/telemetry and .../cmd)")
+    run.add_argument("--telemetry-every", type=_one_int("telemetry decimation"), default=10, metavar="N",
+                     help="with --zenoh-listen: publish every N-th cycle (default 10)")
     zopts = run.add_argument_group("--backend zenoh")
     zopts.add_argument("--connect", default=None, metavar="ENDPOINT",
                        help="the simulator's Zenoh endpoint (default tcp/127.0.0.1:7447)")
-    zopts.add_argument("--robot", default="arm", help="robot id in the key expressions (default arm)")
+    run.add_argument("--robot", default="arm", help="robot id in the Zenoh key expressions (default arm)")
     zopts.add_argument("--zenoh-config", default=None, metavar="FILE",
                        help="a Zenoh config file instead of the loopback-only default")
     can_opts = run.add_argument_group("--backend can")

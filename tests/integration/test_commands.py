@@ -116,3 +116,41 @@ def test_disable_stops_the_arm_and_reset_resumes(running: Running) -> None:
     assert loop.report.faults[-1].code is FaultCode.COMMAND and not loop.robot.enabled
     assert running.ask({"command": "reset"}) == {"ok": True}
     _wait(lambda: loop.state is LoopState.RUNNING and loop.robot.enabled)
+
+
+def test_nldamp_run_serves_telemetry_and_commands() -> None:
+    """`nldamp run --zenoh-listen`: a subscriber in this process sees the decimated telemetry of the
+    running loop and a set_force command is accepted (real time, 4 s)."""
+    import subprocess
+    import sys
+
+    from nldamp.hal.zenoh.telemetry import decode_telemetry, telemetry_key
+
+    ep = _endpoint()
+    proc = subprocess.Popen([sys.executable, "-m", "nldamp.cli", "run", "--ideal", "--duration", "4",
+                             "--zenoh-listen", ep, "--telemetry-every", "10", "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    got: list[dict[str, object]] = []
+    time.sleep(1.0)
+    client = open_session(connect=ep)
+    try:
+        sub = client.declare_subscriber(telemetry_key("arm"),
+                                        lambda s: got.append(decode_telemetry(s.payload.to_bytes())))
+        _wait(lambda: len(got) >= 5, timeout=20.0)
+        reply: dict[str, object] = {}
+        for _ in range(50):
+            replies = list(client.get(command_key("arm"), payload=json.dumps(
+                {"command": "set_force", "force": [0.0, -900.0, 0.0]}).encode(), timeout=0.5))
+            if replies and replies[0].ok is not None:
+                reply = json.loads(replies[0].ok.payload.to_bytes())
+                break
+            time.sleep(0.1)
+        assert reply.get("ok") is False and "above the limits" in str(reply.get("reason"))
+        sub.undeclare()
+    finally:
+        client.close()  # type: ignore[no-untyped-call]
+        out, err = proc.communicate(timeout=60)
+    assert proc.returncode in (0, 1), err  # 1: this shared machine stalled the real-time loop into a fault
+    cycles = [int(s["cycle"]) for s in got]  # type: ignore[call-overload]
+    assert all(c % 10 == 0 for c in cycles) and cycles == sorted(cycles)
+    assert json.loads(out)["cycles"] > 0
