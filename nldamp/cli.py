@@ -415,6 +415,16 @@ def cmd_can_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_device_args(p: argparse.ArgumentParser) -> None:
+    """The simulated arm's options of the device processes (`nldamp sim`, `nldamp can-sim`)."""
+    p.add_argument("--ideal", action="store_true", help="exact sensor (default: noise, bias, one sample late)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the simulated sensor noise")
+    p.add_argument("--gap", type=_number("gap [m]", 0.0), default=0.05, metavar="M",
+                   help="initial distance from tool tip to surface [m] (default 0.05)")
+    p.add_argument("--tilt", type=_number("tilt [rad]"), default=0.1, metavar="RAD",
+                   help="initial tool angle minus the surface normal angle [rad] (default 0.1)")
+
+
 def _add_can_args(p: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
     p.add_argument("--interface", default="socketcan",
                    help="python-can interface (default socketcan; virtual for in-process experiments)")
@@ -508,12 +518,7 @@ def build_parser() -> argparse.ArgumentParser:
     zs.add_argument("--robot", default="arm", help="robot id in the key expressions (default arm)")
     zs.add_argument("--zenoh-config", default=None, metavar="FILE",
                     help="a Zenoh config file instead of the loopback-only default")
-    zs.add_argument("--ideal", action="store_true", help="exact sensor (default: noise, bias, one sample late)")
-    zs.add_argument("--seed", type=int, default=0, help="seed of the simulated sensor noise")
-    zs.add_argument("--gap", type=_number("gap [m]", 0.0), default=0.05, metavar="M",
-                    help="initial distance from tool tip to surface [m] (default 0.05)")
-    zs.add_argument("--tilt", type=_number("tilt [rad]"), default=0.1, metavar="RAD",
-                    help="initial tool angle minus the surface normal angle [rad] (default 0.1)")
+    _add_device_args(zs)
     zs.set_defaults(func=cmd_sim)
 
     cs = sub.add_parser(
@@ -529,12 +534,7 @@ def build_parser() -> argparse.ArgumentParser:
     cs.add_argument("--lockstep", action="store_true",
                     help="device time moves with SYNC only (heartbeats and timeouts in SYNC periods): "
                          "pair with `nldamp run --lockstep` for a deterministic run on any machine")
-    cs.add_argument("--ideal", action="store_true", help="exact sensor (default: noise, bias, one sample late)")
-    cs.add_argument("--seed", type=int, default=0, help="seed of the simulated sensor noise")
-    cs.add_argument("--gap", type=_number("gap [m]", 0.0), default=0.05, metavar="M",
-                    help="initial distance from tool tip to surface [m] (default 0.05)")
-    cs.add_argument("--tilt", type=_number("tilt [rad]"), default=0.1, metavar="RAD",
-                    help="initial tool angle minus the surface normal angle [rad] (default 0.1)")
+    _add_device_args(cs)
     cs.add_argument("--duration", type=_number("duration [s]", 0.0), default=None, metavar="S",
                     help="stop after this much device time [s]")
     cs.set_defaults(func=cmd_can_sim)

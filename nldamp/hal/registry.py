@@ -31,6 +31,13 @@ class Backend(Protocol):
     def open(cls, **options: Any) -> tuple[Robot, ForceSensor]: ...
 
 
+def check_options(backend: str, options: dict[str, Any], known: set[str]) -> None:
+    """Refuse (ConfigError) options a backend does not take, naming the ones it does."""
+    unknown = set(options) - known
+    if unknown:
+        raise ConfigError(f"unknown {backend} backend option(s) {sorted(unknown)}; known: {sorted(known)}")
+
+
 def _load(target: str) -> Any:
     module, _, attr = target.partition(":")
     return getattr(importlib.import_module(module), attr)

@@ -43,6 +43,7 @@ from nldamp.hal.can.codec import (
 from nldamp.hal.can.config import CanConfig
 from nldamp.hal.can.master import CanMaster
 from nldamp.hal.can.setup import AtiInfo, DriveInfo, configure_drives, read_ati
+from nldamp.hal.registry import check_options
 from nldamp.model.base import Vec
 from nldamp.types import Clock, JointState, Wrench
 
@@ -183,9 +184,7 @@ class CanBackend:
     @classmethod
     def open(cls, **options: Any) -> tuple[CanRobot, CanForceSensor]:
         known = {"config", "clock", "interface", "channel", "bitrate", "bus", "max_age", "allow_overload"}
-        unknown = set(options) - known
-        if unknown:
-            raise ConfigError(f"unknown CAN backend option(s) {sorted(unknown)}; known: {sorted(known)}")
+        check_options("CAN", options, known)
         config, clock = options.get("config"), options.get("clock")
         if not isinstance(config, CanConfig) or clock is None:
             raise ConfigError("the can backend needs config=CanConfig(...) and clock=...")

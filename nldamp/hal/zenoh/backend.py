@@ -20,6 +20,7 @@ import zenoh
 
 from nldamp.errors import BackendError, ConfigError, PeerLost
 from nldamp.hal.base import ForceSensor, Robot
+from nldamp.hal.registry import check_options
 from nldamp.hal.zenoh.session import DEFAULT_ENDPOINT, open_session
 from nldamp.hal.zenoh.wire import Op, State, Step, ZenohError, alive_key, decode_state, step_key
 from nldamp.model.base import Vec
@@ -158,9 +159,7 @@ class ZenohBackend:
     @classmethod
     def open(cls, **options: Any) -> tuple[ZenohRobot, ZenohForceSensor]:
         known = {"clock", "connect", "robot", "n_joints", "timeout", "max_age", "zenoh_config", "session"}
-        unknown = set(options) - known
-        if unknown:
-            raise ConfigError(f"unknown Zenoh backend option(s) {sorted(unknown)}; known: {sorted(known)}")
+        check_options("Zenoh", options, known)
         clock = options.get("clock")
         if clock is None:
             raise ConfigError("the zenoh backend needs clock=")
