@@ -23,6 +23,7 @@ from nldamp.sim.scenario import Scenario, SimResult, simulate
 from nldamp.types import Clock
 
 if TYPE_CHECKING:
+    from nldamp.hal.base import ForceSensor, Robot
     from nldamp.hal.can.config import CanConfig
     from nldamp.sim.session import Session
 
@@ -218,30 +219,24 @@ def _open_session(args: argparse.Namespace, scenario: Scenario) -> Session:
         return sim_session(scenario, law, args.rate, lockstep=args.lockstep, ideal=args.ideal, seed=args.seed)
     from nldamp.hal import registry
 
+    period, _ = periods(scenario, args.rate)
+    robot: Robot
+    sensor: ForceSensor
     if args.backend == "zenoh":
         if not args.lockstep:
             raise NldampError("--backend zenoh runs in lockstep for now: add --lockstep (the simulator's real-time "
                               "mode is not built yet)")
-        period, _ = periods(scenario, args.rate)
-        lock = LockstepClock()
-        robot_z, sensor_z = registry.get("zenoh").open(clock=lock, connect=args.connect, robot=args.robot,
-                                                       n_joints=scenario.arm.n_joints, max_age=3.5 * period,
-                                                       zenoh_config=args.zenoh_config)
-        try:
-            return backend_session(scenario, law, robot_z, sensor_z, lock, args.rate, ideal=args.ideal)
-        except BaseException:
-            robot_z.close()
-            sensor_z.close()
-            raise
-
-    if not args.channel:
-        raise NldampError("--backend can needs --channel (the arm's bus, e.g. can0 or vcan0)")
-    period, _ = periods(scenario, args.rate)
-    clock: Clock = LockstepClock() if args.lockstep else RealTimeClock()
-    robot, sensor = registry.get("can").open(
-        config=_can_config(args, period, args.lockstep), clock=clock, interface=args.interface,
-        channel=args.channel.split(","), bitrate=args.bitrate,
-        allow_overload=args.allow_overload)
+        clock: Clock = LockstepClock()
+        robot, sensor = registry.get("zenoh").open(clock=clock, connect=args.connect, robot=args.robot,
+                                                   n_joints=scenario.arm.n_joints, max_age=3.5 * period,
+                                                   zenoh_config=args.zenoh_config)
+    else:
+        if not args.channel:
+            raise NldampError("--backend can needs --channel (the arm's bus, e.g. can0 or vcan0)")
+        clock = LockstepClock() if args.lockstep else RealTimeClock()
+        robot, sensor = registry.get("can").open(
+            config=_can_config(args, period, args.lockstep), clock=clock, interface=args.interface,
+            channel=args.channel.split(","), bitrate=args.bitrate, allow_overload=args.allow_overload)
     try:
         return backend_session(scenario, law, robot, sensor, clock, args.rate, ideal=args.ideal)
     except BaseException:
