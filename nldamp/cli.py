@@ -222,18 +222,15 @@ def _open_session(args: argparse.Namespace, scenario: Scenario) -> Session:
     period, _ = periods(scenario, args.rate)
     robot: Robot
     sensor: ForceSensor
-    if args.backend == "zenoh":
-        if not args.lockstep:
-            raise NldampError("--backend zenoh runs in lockstep for now: add --lockstep (the simulator's real-time "
-                              "mode is not built yet)")
-        clock: Clock = LockstepClock()
-        robot, sensor = registry.get("zenoh").open(clock=clock, connect=args.connect, robot=args.robot,
-                                                   n_joints=scenario.arm.n_joints, max_age=3.5 * period,
-                                                   zenoh_config=args.zenoh_config)
+    clock: Clock = LockstepClock() if args.lockstep else RealTimeClock()
+    if args.backend == "zenoh":  # in real time, on the simulator's ticks
+        robot, sensor = registry.get("zenoh").open(
+            clock=clock if args.lockstep else None, realtime=not args.lockstep, connect=args.connect,
+            robot=args.robot, n_joints=scenario.arm.n_joints, max_age=3.5 * period, zenoh_config=args.zenoh_config)
+        clock = robot.clock
     else:
         if not args.channel:
             raise NldampError("--backend can needs --channel (the arm's bus, e.g. can0 or vcan0)")
-        clock = LockstepClock() if args.lockstep else RealTimeClock()
         robot, sensor = registry.get("can").open(
             config=_can_config(args, period, args.lockstep), clock=clock, interface=args.interface,
             channel=args.channel.split(","), bitrate=args.bitrate, allow_overload=args.allow_overload)
@@ -345,15 +342,21 @@ def cmd_sim(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    sim = ZenohSim(world, session, args.robot)
+    rate = args.rate if args.realtime else None
+    try:
+        sim = ZenohSim(world, session, args.robot, rate=rate, hold_after=args.hold_after)
+    except BaseException:
+        session.close()  # type: ignore[no-untyped-call]
+        raise
+    mode = f"real time at {args.rate:g} Hz" if args.realtime else "lockstep"
     print(f"sim: robot {args.robot!r} ({scenario.arm.n_joints} joints) on {listen or args.zenoh_config}, "
-          f"lockstep: ready", flush=True)
+          f"{mode}: ready", flush=True)
     try:
         stop.wait()
     finally:
         sim.close()
         session.close()  # type: ignore[no-untyped-call]
-    print(json.dumps(sim.stats.__dict__), flush=True)
+    print(json.dumps(sim.stats.summary()), flush=True)
     return 0
 
 
@@ -502,12 +505,20 @@ def build_parser() -> argparse.ArgumentParser:
     run.set_defaults(func=cmd_run)
 
     zs = sub.add_parser(
-        "sim", help="serve the simulated arm over Zenoh (lockstep)",
-        description="The paper's arm in its own process: a Zenoh queryable that steps the plant to each "
-                    "request's time under the torque it carries and answers with the joint state and the "
-                    "F/T sample (lockstep; `nldamp run --backend zenoh --lockstep` drives it), and a "
-                    "liveliness token. Loopback only unless --zenoh-config says otherwise. Runs until "
+        "sim", help="serve the simulated arm over Zenoh (lockstep or real time)",
+        description="The paper's arm in its own process. Lockstep (default): a Zenoh queryable that steps "
+                    "the plant to each request's time under the torque it carries and answers with the joint "
+                    "state and the F/T sample (`nldamp run --backend zenoh --lockstep` drives it). --realtime: "
+                    "the plant advances with the wall clock, the state is published at --rate, torque "
+                    "commands apply as they arrive, and when they stop for --hold-after the arm holds a safe "
+                    "torque (gravity, damping) until enabled again (`nldamp run --backend zenoh`). A "
+                    "liveliness token in both. Loopback only unless --zenoh-config says otherwise. Runs until "
                     "SIGTERM/SIGINT, then prints its counters as JSON.")
+    zs.add_argument("--realtime", action="store_true", help="advance with the wall clock and publish the state")
+    zs.add_argument("--rate", type=_number("rate [Hz]", 0.0), default=1000.0, metavar="HZ",
+                    help="with --realtime: state samples per second (default 1000)")
+    zs.add_argument("--hold-after", type=_number("hold-after [s]", 0.0), default=0.01, metavar="S",
+                    help="with --realtime: hold the safe torque after this long without a command (default 0.01)")
     zs.add_argument("--listen", default=None, metavar="ENDPOINT",
                     help="where to listen (default tcp/127.0.0.1:7447)")
     zs.add_argument("--robot", default="arm", help="robot id in the key expressions (default arm)")

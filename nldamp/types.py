@@ -50,7 +50,9 @@ class Wrench:
 class Clock(Protocol):
     """Seconds on one monotonic time line shared by the loop and its backends.
 
-    Implementations: :class:`nldamp.runtime.clock.RealTimeClock` and ``LockstepClock``.
+    Implementations: :class:`nldamp.runtime.clock.RealTimeClock`, ``LockstepClock`` and
+    ``DeviceClock``; a clock paced by a device also has ``grid(t)``, the tick the loop's deadlines
+    start from.
     """
 
     def now(self) -> float: ...

@@ -1,4 +1,5 @@
-"""Clocks the control loop runs on: wall-clock real time, or lockstep simulated time.
+"""Clocks the control loop runs on: wall-clock real time, real time paced by a device's samples,
+or lockstep simulated time.
 
 Time is injected everywhere (backends, loop, supervisor), so tests never sleep for real.
 """
@@ -8,12 +9,14 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import logging
+import math
 import os
+import threading
 import time
 
 from nldamp.types import Clock
 
-__all__ = ["Clock", "LockstepClock", "RealTimeClock", "configure_realtime"]
+__all__ = ["Clock", "DeviceClock", "LockstepClock", "RealTimeClock", "configure_realtime"]
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +60,53 @@ class RealTimeClock:
             pass
 
 
+class DeviceClock:
+    """Real time whose ticks are a device's samples: the device is the clock master.
+
+    A robot's own controller box (Franka's FCI) or a SYNC producer sends its state every period
+    and takes the torque that answers it at its next tick. The backend calls :meth:`tick` with
+    the device time of every sample it receives; :meth:`now` is the latest tick's time plus the
+    wall time since it arrived (never going back), :meth:`sleep_until` returns once a sample at
+    or after the deadline has arrived, and :meth:`grid` puts the loop's deadlines on the ticks.
+    If no sample comes, :meth:`sleep_until` gives up ``patience`` seconds after the deadline and
+    the loop's staleness checks see the silence.
+    """
+
+    def __init__(self, patience: float = 3e-3) -> None:
+        self.patience = patience
+        self._cond = threading.Condition()
+        self._tick = -math.inf  #: device time of the latest sample [s]
+        self._wall = time.perf_counter()  #: when it arrived
+        self._last = -math.inf  #: the latest time now() returned
+
+    def tick(self, t: float) -> None:
+        with self._cond:
+            if t > self._tick:
+                self._tick, self._wall = t, time.perf_counter()
+                self._cond.notify_all()
+
+    def now(self) -> float:
+        with self._cond:
+            t = max(self._last, self._tick + (time.perf_counter() - self._wall))
+            self._last = t
+            return t
+
+    def grid(self, t: float) -> float:
+        """The tick time the loop's deadline grid starts from: the latest tick at or before ``t``."""
+        with self._cond:
+            return min(t, self._tick)
+
+    def sleep_until(self, deadline: float) -> None:
+        give_up = time.perf_counter() + max(0.0, deadline - self.now()) + self.patience
+        with self._cond:
+            while self._tick < deadline - _TICK_TOLERANCE:
+                left = give_up - time.perf_counter()
+                if left <= 0:
+                    return
+                self._cond.wait(left)
+
+
+_TICK_TOLERANCE = 1e-6  #: a tick this close before the deadline is the deadline's (float rounding)
 _SCHED_FIFO_DEFAULT = 80
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 

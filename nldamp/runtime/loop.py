@@ -336,7 +336,9 @@ class ControlLoop:
         gc.freeze()   # what exists now is never scanned again
         gc.disable()  # young collections happen in the slack after a cycle, never inside one
         try:
-            start = self.t_active = self.clock.now()
+            start = self.clock.now()
+            grid = getattr(self.clock, "grid", None)  # a device-paced clock: deadlines on its ticks
+            start = self.t_active = start if grid is None else float(grid(start))
             slot = 0  # deadlines are start + slot·T, never accumulated: no drift
             k = 0
             while (n_cycles is None or k < n_cycles) and not (should_stop and should_stop()):

@@ -4,7 +4,6 @@ reason, or run by the loop between two cycles. Real sessions on loopback."""
 from __future__ import annotations
 
 import json
-import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -20,12 +19,7 @@ from nldamp.runtime.loop import LoopState
 from nldamp.runtime.safety import FaultCode
 from nldamp.sim.scenario import Scenario
 from nldamp.sim.session import Session, sim_session
-
-
-def _endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+from tests.integration._zenoh import endpoint
 
 
 @dataclass
@@ -38,7 +32,7 @@ class Running:
 
 @pytest.fixture
 def running() -> Iterator[Running]:
-    ep = _endpoint()
+    ep = endpoint()
     a, b = open_session(listen=ep), open_session(connect=ep)
     session = sim_session(Scenario(duration=30.0), PRESETS["nonlinear_damping"], 1000.0, ideal=True)
     server = CommandServer(a, session.loop)
@@ -126,7 +120,7 @@ def test_nldamp_run_serves_telemetry_and_commands() -> None:
 
     from nldamp.hal.zenoh.telemetry import decode_telemetry, telemetry_key
 
-    ep = _endpoint()
+    ep = endpoint()
     proc = subprocess.Popen([sys.executable, "-m", "nldamp.cli", "run", "--ideal", "--duration", "4",
                              "--zenoh-listen", ep, "--telemetry-every", "10", "--json"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 
@@ -15,12 +14,7 @@ from nldamp.hal.zenoh.telemetry import TelemetryPublisher, decode_telemetry, enc
 from nldamp.hal.zenoh.wire import ZenohError
 from nldamp.sim.scenario import Scenario
 from nldamp.sim.session import sim_session
-
-
-def _endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+from tests.integration._zenoh import endpoint
 
 
 def test_a_cycle_row_round_trips_and_bad_samples_are_refused() -> None:
@@ -53,7 +47,7 @@ class _Collect:
 
 
 def _pair() -> tuple[object, object]:
-    ep = _endpoint()
+    ep = endpoint()
     pub = open_session(listen=ep)
     sub = open_session(connect=ep)
     return pub, sub

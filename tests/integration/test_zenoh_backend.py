@@ -6,11 +6,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import signal
-import socket
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -29,27 +25,14 @@ from nldamp.hal.zenoh.wire import MAGIC_STEP, Op, State, Step, ZenohError, decod
 from nldamp.runtime.clock import LockstepClock
 from nldamp.runtime.loop import LoopState
 from nldamp.runtime.safety import FaultCode
-from nldamp.sim.plant import Plant
 from nldamp.sim.scenario import Scenario
-from nldamp.sim.sensor import SensorModel
 from nldamp.sim.session import MeasuredTrace, Session, backend_session, paper_loop
 from nldamp.sim.world import SimWorld
 from nldamp.sim.zenoh_sim import ZenohSim
 from tests.contract.contract import ForceSensorContract, RobotContract
+from tests.integration._zenoh import endpoint, make_world, sim_process
 
-REPO = Path(__file__).resolve().parents[2]
 LAW = PRESETS["nonlinear_damping"]
-
-
-def _endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
-
-def _world(sc: Scenario | None = None) -> SimWorld:
-    sc = sc or Scenario()
-    return SimWorld(Plant(sc.arm, sc.workpiece, sc.q0, dt=sc.plant_dt), sensor=SensorModel())
 
 
 @dataclass
@@ -66,9 +49,9 @@ class Server:
 
 @pytest.fixture
 def server() -> Iterator[Server]:
-    ep = _endpoint()
+    ep = endpoint()
     session = open_session(listen=ep)
-    world = _world()
+    world = make_world()
     s = Server(ep, world, ZenohSim(world, session), session)
     yield s
     s.close()
@@ -150,7 +133,7 @@ def test_lockstep_through_zenoh_is_the_in_process_run(server: Server) -> None:
     got = session.run()
     session.close()
     t_z, _, w_z = server.world.trace()
-    ref_world = _world(sc)
+    ref_world = make_world(sc)
     clock2 = LockstepClock()
     r2, s2 = registry.get("sim").open(world=ref_world, clock=clock2, max_age=3.5e-3)
     ref = Session(sc, paper_loop(sc, LAW, r2, s2, clock2, 1000.0, ideal=True), clock2, world=ref_world)
@@ -160,19 +143,9 @@ def test_lockstep_through_zenoh_is_the_in_process_run(server: Server) -> None:
     assert got.to_dict() == pytest.approx(expected.to_dict())
 
 
-def _sim_process(ep: str, *extra: str) -> subprocess.Popen[str]:
-    proc = subprocess.Popen([sys.executable, "-m", "nldamp.cli", "sim", "--listen", ep, "--ideal", *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    assert proc.stdout is not None
-    line = proc.stdout.readline()
-    assert "ready" in line, (line, proc.stderr.read() if proc.poll() is not None and proc.stderr else "")
-    return proc
-
-
 def test_the_scenario_through_a_separate_simulator_process_matches_in_process() -> None:
-    ep = _endpoint()
-    proc = _sim_process(ep)
+    ep = endpoint()
+    proc = sim_process(ep)
     try:
         sc = Scenario(duration=0.4)
         clock = LockstepClock()
@@ -186,7 +159,7 @@ def test_the_scenario_through_a_separate_simulator_process_matches_in_process() 
         out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
     assert json.loads(out.splitlines()[-1])["refused"] == 0
-    world = _world(sc)
+    world = make_world(sc)
     clock2 = LockstepClock()
     r2, s2 = registry.get("sim").open(world=world, clock=clock2, max_age=3.5e-3)
     trace = MeasuredTrace()
@@ -199,8 +172,8 @@ def test_the_scenario_through_a_separate_simulator_process_matches_in_process() 
 
 
 def test_the_simulator_dying_stops_the_arm_within_a_few_periods() -> None:
-    ep = _endpoint()
-    proc = _sim_process(ep)
+    ep = endpoint()
+    proc = sim_process(ep)
     try:
         sc = Scenario(duration=1.0)
         clock = LockstepClock()
@@ -248,9 +221,9 @@ class _ZenohContract:
             s.close()
 
     def _open(self, max_age: float) -> tuple[ZenohRobot, ZenohForceSensor, LockstepClock]:
-        ep = _endpoint()
+        ep = endpoint()
         session = open_session(listen=ep)
-        world = _world()
+        world = make_world()
         self.servers.append(Server(ep, world, ZenohSim(world, session), session))
         clock = LockstepClock()
         robot, sensor = _open(ep, clock, max_age=max_age if math.isfinite(max_age) else 1e9, timeout=0.05)

@@ -1,18 +1,28 @@
-"""The Zenoh backend: a robot and a sensor served by a simulator process (``nldamp sim``), lockstep.
+"""The Zenoh backend: a robot and a sensor served by a simulator process (``nldamp sim``).
 
-``ZenohBackend.open(clock=…, connect="tcp/127.0.0.1:7447", robot="arm", n_joints=3)`` →
-(ZenohRobot, ZenohForceSensor) over one :class:`ZenohLink`. Each :meth:`ZenohRobot.read` is one
-Step request (:mod:`.wire`) carrying the torque written since the last one and the loop's time;
-the reply is the state there, which the sensor's next read returns too. The simulator's
-liveliness token is watched: once it is gone every read raises :class:`~nldamp.errors.PeerLost`
-(the loop's PEER_LOST safe stop). A request without a reply within ``timeout`` leaves the last
-state, which the staleness check then catches.
+``ZenohBackend.open(clock=…, connect="tcp/127.0.0.1:7447", robot="arm", n_joints=3,
+realtime=False)`` → (ZenohRobot, ZenohForceSensor) over one :class:`ZenohLink`.
+
+Lockstep: each :meth:`ZenohRobot.read` is one Step request (:mod:`.wire`) carrying the torque
+written since the last one and the loop's time; the reply is the state there, which the sensor's
+next read returns too. A request without a reply within ``timeout`` leaves the last state, which
+the staleness check then catches.
+
+Real time (``realtime=True``, against ``nldamp sim --realtime``): the simulator is the clock
+master. Its published States tick a :class:`~nldamp.runtime.clock.DeviceClock` (``robot.clock``,
+which the loop must run on: ``clock=`` is not taken), reads return the latest one, each write puts
+one torque command, which the simulator applies at its next tick: ``actuation_delay`` is one
+period, as with CiA 402 drives on CAN. A simulator that stops publishing goes stale.
+
+In both modes the simulator's liveliness token is watched: once it is gone every read raises
+:class:`~nldamp.errors.PeerLost` (the loop's PEER_LOST safe stop).
 """
 
 from __future__ import annotations
 
 import math
 import threading
+import time
 from typing import Any
 
 import numpy as np
@@ -22,8 +32,9 @@ from nldamp.errors import BackendError, ConfigError, PeerLost
 from nldamp.hal.base import ForceSensor, Robot
 from nldamp.hal.registry import check_options
 from nldamp.hal.zenoh.session import DEFAULT_ENDPOINT, open_session
-from nldamp.hal.zenoh.wire import Op, State, Step, ZenohError, alive_key, decode_state, step_key
+from nldamp.hal.zenoh.wire import Op, State, Step, ZenohError, alive_key, decode_state, state_key, step_key, torque_key
 from nldamp.model.base import Vec
+from nldamp.runtime.clock import DeviceClock
 from nldamp.types import Clock, JointState, Wrench
 
 
@@ -31,7 +42,7 @@ class ZenohLink:
     """The request/reply path to one simulated robot, shared by its robot and sensor."""
 
     def __init__(self, session: zenoh.Session, robot: str, n_joints: int, clock: Clock, timeout: float,
-                 own_session: bool = False) -> None:
+                 own_session: bool = False, realtime: bool = False) -> None:
         self.session, self.robot, self.n, self.clock = session, robot, n_joints, clock
         self.own_session = own_session
         self._querier = session.declare_querier(step_key(robot), timeout=timeout)
@@ -44,6 +55,48 @@ class ZenohLink:
         self.pending = np.full(n_joints, np.nan)  #: torque written since the last request
         self.timeouts = 0
         self.users = 0  #: the robot and the sensor: closed when both are
+        self.realtime = realtime
+        self.latest: State | None = None  #: real time: the latest state published
+        self.received = self.malformed = 0
+        if realtime:
+            self._states = session.declare_subscriber(state_key(robot), self._on_state)
+            self._torque = session.declare_publisher(torque_key(robot), express=True,
+                                                     congestion_control=zenoh.CongestionControl.DROP,
+                                                     priority=zenoh.Priority.REAL_TIME)
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        try:
+            state = decode_state(sample.payload.to_bytes())
+            if state.q.shape != (self.n,):
+                raise ZenohError(f"the simulator has {state.q.shape[0]} joints, this robot {self.n}")
+        except ZenohError:
+            self.malformed += 1
+            return
+        self.received += 1
+        self.latest = state  # one reference swap: the loop's thread reads it whole
+        if isinstance(self.clock, DeviceClock):
+            self.clock.tick(state.t)
+
+    def wait_state(self, timeout: float) -> None:
+        end = time.monotonic() + timeout
+        while self.latest is None:
+            if time.monotonic() > end:
+                raise BackendError(f"no state from the simulator of robot {self.robot!r} on {state_key(self.robot)} "
+                                   f"within {timeout:g} s: is it running in real time (`nldamp sim --realtime`)?")
+            time.sleep(0.005)
+
+    def put_torque(self, tau: Vec) -> None:
+        if self._gone:
+            raise PeerLost(f"the simulator of robot {self.robot!r} is gone (its liveliness token was withdrawn)")
+        self.seq += 1
+        self._torque.put(Step(Op.STEP, self.seq, self.clock.now(), tau).encode())
+
+    def latest_state(self) -> State:
+        if self._gone:
+            raise PeerLost(f"the simulator of robot {self.robot!r} is gone (its liveliness token was withdrawn)")
+        if self.latest is None:
+            raise BackendError("no state from the simulator yet")
+        return self.latest
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
@@ -88,6 +141,9 @@ class ZenohLink:
         return state
 
     def close(self) -> None:
+        if self.realtime:
+            self._states.undeclare()  # type: ignore[no-untyped-call]
+            self._torque.undeclare()  # type: ignore[no-untyped-call]
         self._liveliness.undeclare()  # type: ignore[no-untyped-call]
         self._querier.undeclare()  # type: ignore[no-untyped-call]
         if self.own_session:
@@ -98,15 +154,22 @@ class ZenohRobot(Robot):
     def __init__(self, link: ZenohLink, clock: Clock, max_age: float) -> None:
         super().__init__(link.n, clock, max_age)
         self.link = link
+        self.actuation_delay = 1 if link.realtime else 0
 
     def _read(self) -> JointState:
-        state = self.link.request(Op.STEP) or self.link.state
-        if state is None:
+        if self.link.realtime:
+            now = self.link.latest_state()
+            return JointState(now.q, now.qd, now.t, now.joint_seq)
+        got = self.link.request(Op.STEP) or self.link.state
+        if got is None:
             raise BackendError("no state from the simulator yet")
-        return JointState(state.q, state.qd, state.t, state.joint_seq)
+        return JointState(got.q, got.qd, got.t, got.joint_seq)
 
     def _write(self, tau: Vec) -> None:
-        self.link.pending = tau.copy()  # goes with the next request, applied from the world's time now
+        if self.link.realtime:
+            self.link.put_torque(tau)
+        else:
+            self.link.pending = tau.copy()  # goes with the next request, applied from the world's time now
 
     def _enable(self, hold: Vec) -> None:
         if self.link.request(Op.ENABLE, hold) is None:
@@ -128,6 +191,9 @@ class ZenohForceSensor(ForceSensor):
 
     def _read(self) -> Wrench | None:
         link = self.link
+        if link.realtime:
+            now = link.latest_state()
+            return None if now.wrench is None else Wrench(now.wrench, now.t, now.sensor_seq)
         if (link.state is None or self._taken == link.state.seq) and link.request(Op.STEP) is None:
             return None
         state = link.state
@@ -152,17 +218,24 @@ def _release(link: ZenohLink) -> None:
 
 class ZenohBackend:
     """``open(clock=…, connect=DEFAULT_ENDPOINT, robot="arm", n_joints=3, timeout=1.0, max_age=…,
-    zenoh_config=None, session=None)`` → (ZenohRobot, ZenohForceSensor); ``session`` hands in an
+    zenoh_config=None, session=None, realtime=False)`` → (ZenohRobot, ZenohForceSensor); ``session`` hands in an
     open Zenoh session the caller owns (tests), else one is opened (loopback only unless a Zenoh
     config file is given)."""
 
     @classmethod
     def open(cls, **options: Any) -> tuple[ZenohRobot, ZenohForceSensor]:
-        known = {"clock", "connect", "robot", "n_joints", "timeout", "max_age", "zenoh_config", "session"}
+        known = {"clock", "connect", "robot", "n_joints", "timeout", "max_age", "zenoh_config", "session",
+                 "realtime"}
         check_options("Zenoh", options, known)
         clock = options.get("clock")
-        if clock is None:
-            raise ConfigError("the zenoh backend needs clock=")
+        realtime = bool(options.get("realtime", False))
+        if realtime:
+            if clock is not None:
+                raise ConfigError("the zenoh backend in real time runs on the simulator's ticks (robot.clock): "
+                                  "do not pass clock=")
+            clock = DeviceClock()
+        elif clock is None:
+            raise ConfigError("the zenoh backend needs clock= (or realtime=True)")
         n = int(options.get("n_joints", 3))
         timeout = float(options.get("timeout", 1.0))
         if not timeout > 0:
@@ -171,9 +244,12 @@ class ZenohBackend:
         own = given is None
         session: zenoh.Session = given if given is not None else open_session(
             connect=options.get("connect") or DEFAULT_ENDPOINT, config_file=options.get("zenoh_config"))
-        link = ZenohLink(session, str(options.get("robot", "arm")), n, clock, timeout, own_session=own)
+        link = ZenohLink(session, str(options.get("robot", "arm")), n, clock, timeout, own_session=own,
+                         realtime=realtime)
         try:
             link.wait_alive(max(timeout, 2.0))
+            if link.realtime:
+                link.wait_state(max(timeout, 2.0))
         except BaseException:
             link.close()
             raise

@@ -4,7 +4,12 @@ payload layouts, version 1. Everything else in nldamp that speaks Zenoh uses the
 Keys (``<robot>`` is the robot id, default ``arm``; one segment, no wildcards)::
 
     nldamp/v1/<robot>/sim/step     queryable of the simulator: a Step request → a State reply
+                                   (real time: ENABLE, DISABLE and TARE only, applied at once)
     nldamp/v1/<robot>/sim/alive    the simulator's liveliness token (gone: the simulator is gone)
+    nldamp/v1/<robot>/sim/state    real time: the simulator publishes a State at its rate
+    nldamp/v1/<robot>/sim/torque   real time: the controller puts a Step (op STEP) per cycle
+    nldamp/v1/<robot>/telemetry    the control loop's telemetry (:mod:`.telemetry`)
+    nldamp/v1/<robot>/cmd          commands to the control loop, JSON (:mod:`.commands`)
 
 Payloads are little-endian ``struct`` layouts, no pickle. A payload starts with the layout's
 magic byte and the version; a payload of another version, length or magic is refused (ZenohError
@@ -16,7 +21,8 @@ Step request (``MAGIC_STEP``): u8 magic, u8 version, u8 op, u8 n (joints), u32 s
 sample), ``ENABLE`` (τ is the holding torque; brakes off), ``DISABLE`` (brakes on), ``TARE``
 (zero the simulated sensor).
 
-State reply (``MAGIC_STATE``): u8 magic, u8 version, u8 flags, u8 n, u32 seq (the request's),
+State reply (``MAGIC_STATE``): u8 magic, u8 version, u8 flags, u8 n, u32 seq (the request's; in
+real time the latest torque command applied, 0 before the first),
 u64 joint sample sequence, f64 t [s], f64 q[n] [rad], f64 q̇[n] [rad/s], u64 sensor sequence, f64 F/T
 in the sensor frame [6] (N, N m); flags bit 0: the F/T sample is valid (bit clear: lost, the six
 values are NaN). An error reply is UTF-8 text starting with ``error:``.
@@ -67,6 +73,14 @@ def step_key(robot: str) -> str:
 
 def alive_key(robot: str) -> str:
     return key(robot, "sim/alive")
+
+
+def state_key(robot: str) -> str:
+    return key(robot, "sim/state")
+
+
+def torque_key(robot: str) -> str:
+    return key(robot, "sim/torque")
 
 
 @dataclass(frozen=True)

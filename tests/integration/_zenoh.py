@@ -1,0 +1,40 @@
+"""What the Zenoh tests share: a free loopback endpoint, the scenario's world, a `nldamp sim` process."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+from nldamp.sim.plant import Plant
+from nldamp.sim.scenario import Scenario
+from nldamp.sim.sensor import SensorModel
+from nldamp.sim.world import SimWorld
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def endpoint() -> str:
+    """A loopback TCP endpoint on a port free right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def make_world(sc: Scenario | None = None) -> SimWorld:
+    """The scenario's plant with an exact sensor."""
+    sc = sc or Scenario()
+    return SimWorld(Plant(sc.arm, sc.workpiece, sc.q0, dt=sc.plant_dt), sensor=SensorModel())
+
+
+def sim_process(ep: str, *extra: str) -> subprocess.Popen[str]:
+    """`nldamp sim --listen EP --ideal …`, returned once it says it is ready."""
+    proc = subprocess.Popen([sys.executable, "-m", "nldamp.cli", "sim", "--listen", ep, "--ideal", *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    assert "ready" in line, (line, proc.stderr.read() if proc.poll() is not None and proc.stderr else "")
+    return proc

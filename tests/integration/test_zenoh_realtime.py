@@ -1,0 +1,178 @@
+"""The simulator's real-time mode (`nldamp sim --realtime`) and the zenoh backend on its ticks, on
+real Zenoh sessions with a loopback-only config: the safe torque when commands stop, mixed-up modes
+refused with a reason, a 1 kHz run through a separate simulator process with its statistics, the
+simulator dying. Wall-clock tests: they check behaviour and counters, never a timing threshold."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from nldamp.control import PRESETS
+from nldamp.errors import BackendError
+from nldamp.hal import registry
+from nldamp.hal.zenoh.backend import ZenohForceSensor, ZenohRobot
+from nldamp.hal.zenoh.session import open_session
+from nldamp.hal.zenoh.wire import Op, Step, decode_state, step_key
+from nldamp.runtime.clock import DeviceClock, LockstepClock
+from nldamp.runtime.loop import LoopState
+from nldamp.runtime.safety import FaultCode
+from nldamp.sim.scenario import Scenario
+from nldamp.sim.session import backend_session
+from nldamp.sim.world import SimWorld
+from nldamp.sim.zenoh_sim import ZenohSim
+from tests.integration._zenoh import REPO, endpoint, make_world, sim_process
+
+SC = Scenario()
+
+
+@pytest.fixture
+def realtime() -> Iterator[tuple[str, SimWorld, ZenohSim]]:
+    ep = endpoint()
+    session = open_session(listen=ep)
+    world = make_world()
+    sim = ZenohSim(world, session, rate=1000.0, hold_after=0.01)
+    yield ep, world, sim
+    sim.close()
+    session.close()  # type: ignore[no-untyped-call]
+
+
+def _open(ep: str, max_age: float = 1.0) -> tuple[ZenohRobot, ZenohForceSensor]:
+    robot, sensor = registry.get("zenoh").open(realtime=True, connect=ep, max_age=max_age)
+    assert isinstance(robot, ZenohRobot) and isinstance(sensor, ZenohForceSensor)
+    assert isinstance(robot.clock, DeviceClock)
+    return robot, sensor
+
+
+def _wait(cond: object, timeout: float = 5.0) -> None:
+    end = time.monotonic() + timeout
+    while not cond():  # type: ignore[operator]
+        assert time.monotonic() < end, "timed out"
+        time.sleep(0.005)
+
+
+def test_commands_stopping_make_the_simulator_hold_the_safe_torque_until_enabled(
+        realtime: tuple[str, SimWorld, ZenohSim]) -> None:
+    ep, world, sim = realtime
+    robot, sensor = _open(ep)
+    try:
+        hold = SC.arm.gravity(robot.read().q)
+        robot.enable(hold=hold)
+        clock = robot.clock
+        t = clock.now()
+        for _ in range(50):  # 50 periods of a torque that lifts the arm a little beyond gravity
+            t += 1e-3
+            clock.sleep_until(t)
+            js = robot.read()
+            robot.write(SC.arm.gravity(js.q) + 2.0)
+        _wait(lambda: sim.stats.torques >= 40)
+        assert not sim.holding
+        # the commands stop: within hold_after the simulator holds G(q) − D q̇ and the arm comes to rest
+        _wait(lambda: sim.holding)
+        assert sim.stats.holds == 1
+        time.sleep(1.0)
+        _, qd, _, _ = world.joint_state()
+        assert np.abs(qd).max() < 0.05
+        taken = sim.stats.torques
+        robot.write(SC.arm.gravity(robot.read().q) + 2.0)  # ignored while holding …
+        _wait(lambda: sim.stats.dropped >= 1)
+        assert sim.stats.torques == taken
+        q = robot.read().q
+        robot.disable()
+        robot.enable(hold=SC.arm.gravity(q))  # … until enabled again
+        robot.write(SC.arm.gravity(q))
+        _wait(lambda: sim.stats.torques == taken + 1)
+        assert sim.stats.holds in (1, 2)  # (2: the test's thread was away for hold_after since)
+    finally:
+        robot.close()
+        sensor.close()
+
+
+def test_mixed_up_modes_are_refused_with_a_reason(realtime: tuple[str, SimWorld, ZenohSim]) -> None:
+    ep, _, sim = realtime
+    # a lockstep step request to a real-time simulator
+    with open_session(connect=ep) as z:
+        replies: list[bytes] = []
+        for _ in range(100):  # until the route to the queryable exists
+            got = list(z.get(step_key("arm"), payload=Step(Op.STEP, 1, 0.5, np.zeros(3)).encode(), timeout=2.0))
+            if got:
+                replies = [r.ok.payload.to_bytes() for r in got if r.ok is not None]
+                break
+            time.sleep(0.05)
+        with pytest.raises(BackendError, match="real time"):
+            decode_state(replies[0])
+    assert sim.stats.refused == 1
+    # a real-time controller against a lockstep simulator: nothing is published
+    ep2 = endpoint()
+    with open_session(listen=ep2) as z2:
+        lockstep = ZenohSim(make_world(), z2)
+        try:
+            with pytest.raises(BackendError, match="real time"):
+                registry.get("zenoh").open(realtime=True, connect=ep2, timeout=0.5)
+            with pytest.raises(Exception, match="clock="):
+                registry.get("zenoh").open(realtime=True, connect=ep2, clock=LockstepClock())
+        finally:
+            lockstep.close()
+
+
+def test_a_real_time_run_at_1_khz_through_the_simulator_process_completes_with_its_statistics() -> None:
+    ep = endpoint()
+    proc = sim_process(ep, "--realtime", "--rate", "1000")
+    try:
+        run = subprocess.run([sys.executable, "-m", "nldamp.cli", "run", "--backend", "zenoh", "--connect", ep,
+                              "--ideal", "--duration", "0.3", "--json"], capture_output=True, text=True,
+                             cwd=REPO, timeout=120)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    assert run.returncode in (0, 1), run.stderr  # 1: the run ended in a safe stop, reported
+    report = json.loads(run.stdout)
+    assert report["cycles"] == 300
+    for key in ("period_error_us", "compute_us"):
+        assert set(report[key]) >= {"p50", "p99", "max"}
+    for fault in report["faults"]:  # on a loaded machine commands can miss their tick: a stop, never a hang
+        assert fault["code"] in {c.value for c in FaultCode}
+    assert proc.returncode == 0, err
+    sim = json.loads(out.splitlines()[-1])
+    assert sim["published"] >= 300 and sim["refused"] == 0
+    assert sim["torques"] + sim["dropped"] >= 250  # a torque command per cycle reached the simulator
+    assert set(sim["response_us"]) == {"p50", "p99", "max"}
+    if not report["faults"]:
+        assert report["metrics"]["contact_time_s"] is not None
+
+
+def test_the_real_time_simulator_dying_stops_the_arm_within_a_few_periods() -> None:
+    ep = endpoint()
+    # 500 Hz: a period's margin for this machine's Zenoh round trip (at 1 kHz commands can miss ticks)
+    proc = sim_process(ep, "--realtime", "--rate", "500")
+    try:
+        robot, sensor = _open(ep, max_age=3.5 / 500)
+        sc = Scenario(duration=1.0)
+        session = backend_session(sc, PRESETS["nonlinear_damping"], robot, sensor, robot.clock, 500.0, ideal=True)
+        killed: list[int] = []
+
+        def kill() -> bool:
+            if session.loop.report.cycles == 50 and not killed:
+                proc.kill()
+                proc.wait(timeout=10)
+                killed.append(session.loop.report.cycles)
+            return False
+
+        session.loop.run(sc.f_ref, duration=0.3, should_stop=kill)
+        fault = session.loop.report.faults[0]
+        assert killed, "the run ended before the simulator was killed"
+        assert fault.code in (FaultCode.PEER_LOST, FaultCode.JOINT_STALE), fault
+        assert fault.cycle - killed[0] <= 5  # within a few periods
+        assert session.loop.state is LoopState.STOPPED
+        session.close()
+    finally:
+        proc.kill()
+        proc.wait(timeout=10)
+

@@ -1,0 +1,52 @@
+"""DeviceClock: real time whose ticks are a device's samples (the zenoh backend in real time)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from nldamp.runtime.clock import DeviceClock
+
+
+def test_now_follows_the_ticks_and_the_wall_between_them_and_never_goes_back() -> None:
+    clock = DeviceClock()
+    clock.tick(5.0)
+    a = clock.now()
+    time.sleep(0.002)
+    b = clock.now()
+    assert 5.0 <= a < b < 5.5
+    clock.tick(5.001)  # a tick earlier than the wall estimate: time holds, never steps back
+    assert clock.now() >= b
+    clock.tick(4.0)  # an old sample: ignored
+    assert clock.now() >= b
+    assert clock.grid(clock.now()) == 5.001  # the loop's deadlines start on the latest tick
+
+
+def test_sleep_until_returns_once_the_tick_of_the_deadline_has_come() -> None:
+    clock = DeviceClock(patience=1.0)
+    clock.tick(1.0)
+    woke: list[float] = []
+
+    def loop() -> None:
+        clock.sleep_until(1.003)
+        woke.append(clock.now())
+
+    t = threading.Thread(target=loop)
+    t.start()
+    for tick in (1.001, 1.002):
+        time.sleep(0.01)
+        clock.tick(tick)
+        assert not woke  # ticks before the deadline do not wake it
+    clock.tick(1.003 - 1e-9)  # float rounding of the same tick time
+    t.join(timeout=2.0)
+    assert woke and woke[0] >= 1.003 - 1e-9
+
+
+def test_sleep_until_gives_up_when_the_device_falls_silent() -> None:
+    clock = DeviceClock(patience=0.02)
+    clock.tick(0.0)
+    t0 = time.perf_counter()
+    clock.sleep_until(0.01)  # no tick comes: back after the deadline plus the patience
+    waited = time.perf_counter() - t0
+    assert 0.02 <= waited < 1.0
+    clock.sleep_until(0.0)  # a deadline already met: at once
