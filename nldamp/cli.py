@@ -253,7 +253,7 @@ def _zenoh_services(args: argparse.Namespace, session: Session) -> Iterator[None
     from nldamp.hal.zenoh.telemetry import TelemetryPublisher
 
     z = open_session(listen=args.zenoh_listen)
-    telemetry = TelemetryPublisher(z, args.robot, args.telemetry_every)
+    telemetry = TelemetryPublisher(z, args.robot, args.telemetry_every, faults=session.loop.report.faults)
     commands = CommandServer(z, session.loop, args.robot)
     loop = session.loop
     inner = loop.observer
@@ -357,6 +357,72 @@ def cmd_sim(args: argparse.Namespace) -> int:
         sim.close()
         session.close()  # type: ignore[no-untyped-call]
     print(json.dumps(sim.stats.summary()), flush=True)
+    return 0
+
+
+def cmd_monitor(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from nldamp.hal.zenoh.session import DEFAULT_ENDPOINT, open_session
+    from nldamp.hal.zenoh.wire import key
+    from nldamp.runtime.monitor import Monitor
+    from nldamp.runtime.recording import Recorder
+
+    try:
+        from rich.console import Console
+        from rich.live import Live
+    except ImportError:
+        raise NldampError("nldamp monitor needs rich: pip install 'nldamp[monitor]'") from None
+    if args.robot != "*":
+        key(args.robot, "telemetry")  # a plain key segment, or a clear error
+    connect = args.connect or (None if args.zenoh_config else DEFAULT_ENDPOINT)
+    recorder = Recorder(args.record) if args.record else None
+    try:
+        session = open_session(connect=connect, config_file=args.zenoh_config)
+    except BaseException:
+        if recorder is not None:
+            recorder.close()
+        raise
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    monitor = Monitor(session, args.robot, recorder)
+    end = None if args.duration is None else time.monotonic() + args.duration
+    console = Console()
+    live = console.is_terminal and not args.plain
+    print(f"monitor: robot {args.robot} via {connect or args.zenoh_config}"
+          + (f", recording to {args.record}" if args.record else "") + ": ready", flush=True)
+    try:
+        if live:
+            with Live(monitor.table(), console=console, refresh_per_second=4) as view:
+                while not stop.wait(0.25) and (end is None or time.monotonic() < end):
+                    view.update(monitor.table())
+        else:
+            while not stop.wait(1.0) and (end is None or time.monotonic() < end):
+                print(json.dumps(monitor.summary()), flush=True)
+    finally:
+        monitor.close()
+        session.close()  # type: ignore[no-untyped-call]
+        if recorder is not None:
+            recorder.close()
+    print(json.dumps({"robots": monitor.summary(), "recorded": recorder.messages if recorder else 0}), flush=True)
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from nldamp.plots import recording_plots
+    from nldamp.runtime.recording import read_recording
+
+    recording = read_recording(args.file)
+    if not recording.robots:
+        raise NldampError(f"{args.file} holds no telemetry")
+    out = Path(args.out) if args.out else Path(args.file).with_suffix("")
+    for path in recording_plots(recording, out):
+        print(path)
+    if not recording.complete:
+        print(f"note: {args.file} has no footer (its recorder was killed): every flushed message was read",
+              file=sys.stderr)
     return 0
 
 
@@ -526,6 +592,32 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a Zenoh config file instead of the loopback-only default")
     _add_device_args(zs)
     zs.set_defaults(func=cmd_sim)
+
+    mon = sub.add_parser(
+        "monitor", help="watch the telemetry of one robot or many, and record it",
+        description="A live terminal view of force vs reference, ρ, the F/T status, the loop's timing and "
+                    "faults for one robot (--robot ID) or every robot reachable (default; through a zenohd "
+                    "router for many). --record FILE.mcap writes every message to an MCAP file (JSON with a "
+                    "schema: Foxglove opens it) that survives the monitor being killed. Runs until "
+                    "SIGTERM/SIGINT or --duration; without a terminal (or --plain) prints a JSON summary "
+                    "every second.")
+    mon.add_argument("--connect", default=None, metavar="ENDPOINT",
+                     help="the robot's --zenoh-listen or a router (default tcp/127.0.0.1:7447)")
+    mon.add_argument("--zenoh-config", default=None, metavar="FILE",
+                     help="a Zenoh config file instead of the loopback-only default (a router, TLS)")
+    mon.add_argument("--robot", default="*", help="robot id (default *: every robot)")
+    mon.add_argument("--record", default=None, metavar="FILE.mcap", help="record every message to this file")
+    mon.add_argument("--duration", type=_number("duration [s]", 0.0), default=None, metavar="S",
+                     help="stop after this many seconds")
+    mon.add_argument("--plain", action="store_true", help="JSON lines instead of the live table")
+    mon.set_defaults(func=cmd_monitor)
+
+    pl = sub.add_parser("plot", help="turn a recording into PNGs",
+                        description="One PNG per robot of an MCAP recording (`nldamp monitor --record`): "
+                                    "force vs reference, ρ, joint torques, loop timing, faults marked.")
+    pl.add_argument("file", metavar="FILE.mcap")
+    pl.add_argument("--out", default=None, metavar="DIR", help="where the PNGs go (default: FILE without .mcap)")
+    pl.set_defaults(func=cmd_plot)
 
     cs = sub.add_parser(
         "can-sim", help="serve simulated CiA 402 drives and an ATI sensor on a CAN bus",

@@ -107,3 +107,50 @@ def arm_snapshots(result: SimResult, out: Path, label: str,
     plt.close(fig)
     return path
 
+
+
+def recording_plots(recording: Any, out: Path) -> list[Path]:
+    """One PNG per robot of a recording (:func:`nldamp.runtime.recording.read_recording`): measured
+    force vs reference, the nonlinear damping ρ, the joint torques and the loop timing, faults marked."""
+    plt = _pyplot()
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for robot, r in recording.robots.items():
+        if not r.t.size:
+            continue
+        t = r.t - r.t[0]
+        fig, axes = plt.subplots(4, 1, figsize=(9, 10), sharex=True, constrained_layout=True)
+        for i, (name, color) in enumerate(zip(("F_x [N]", "F_y [N]", "τ_z [N m]"), ("tab:blue", "tab:orange",
+                                                                                     "tab:green"), strict=True)):
+            axes[0].plot(t, r.arrays["f_meas"][:, i], color=color, lw=1.1, label=f"{name} measured")
+            axes[0].plot(t, r.arrays["f_ref"][:, i], color=color, lw=0.9, ls="--", label=f"{name} reference")
+        axes[0].set_ylabel("wrench")
+        axes[0].legend(fontsize=7, ncol=3)
+        for i, name in enumerate(("x", "y", "φ")):
+            axes[1].plot(t, r.arrays["rho"][:, i], lw=1.0, label=f"ρ_{name}")
+        axes[1].set_ylabel("ρ [N s/m]")
+        axes[1].legend(fontsize=7)
+        for j in range(r.arrays["tau"].shape[1]):
+            axes[2].plot(t, r.arrays["tau"][:, j], lw=1.0, label=f"τ_{j + 1}")
+        axes[2].set_ylabel("τ [N m]")
+        axes[2].legend(fontsize=7)
+        timing = {"period error": "period_error", "compute": "compute"}
+        for label, key in timing.items():
+            axes[3].plot(t, r.scalars[key] * 1e6, lw=0.8, label=label)
+        axes[3].set_ylabel("[µs]")
+        axes[3].set_xlabel("t [s] from the first recorded sample")
+        axes[3].legend(fontsize=7)
+        for f in r.faults:
+            for ax in axes:
+                ax.axvline(f["t"] - r.t[0], color="red", lw=0.8)
+            axes[0].annotate(f["code"], (f["t"] - r.t[0], 0), color="red", fontsize=8, rotation=90,
+                             xycoords=("data", "axes fraction"), va="bottom")
+        for ax in axes:
+            ax.grid(alpha=0.3)
+        axes[0].set_title(f"robot {robot}: {r.t.size} samples" + (", recording cut short" if not recording.complete
+                                                                   else ""))
+        path = out / f"{robot}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths

@@ -295,13 +295,17 @@ class ControlLoop:
     def set_force_reference(self, f_ref: Vec) -> None:
         """A new F_r (F_x, F_y, τ_z), checked against the limits (ConfigError with the reason);
         the loop ramps to it from its next cycle."""
+        f = self._checked_reference(f_ref)
+        self.submit(lambda: setattr(self, "f_target", f))
+
+    def _checked_reference(self, f_ref: Vec) -> Vec:
         f = np.asarray(f_ref, dtype=float)
         if f.shape != (3,) or not np.all(np.isfinite(f)):
             raise ConfigError(f"force reference must be 3 finite values (F_x, F_y, τ_z), got {f_ref!r}")
         if math.hypot(f[0], f[1]) > self.limits.max_force or abs(f[2]) > self.limits.max_moment:
             raise ConfigError(f"force reference {f.tolist()} is above the limits (|F_xy| ≤ {self.limits.max_force:g} N,"
                               f" |τ_z| ≤ {self.limits.max_moment:g} N m)")
-        self.submit(lambda: setattr(self, "f_target", f))
+        return f
 
     def _run_commands(self) -> None:
         while True:
@@ -326,12 +330,14 @@ class ControlLoop:
     # -- the cycle -----------------------------------------------------------------------------
     def run(self, f_ref: Vec, duration: float | None = None, cycles: int | None = None,
             should_stop: Callable[[], bool] | None = None) -> LoopReport:
-        """Run cycles until ``duration`` [s] or ``cycles`` elapse or ``should_stop()`` is true."""
+        """Run cycles until ``duration`` [s] or ``cycles`` elapse or ``should_stop()`` is true; a
+        force reference above the limits is refused (ConfigError) before anything moves."""
+        f_target = self._checked_reference(f_ref)
         if self.state is LoopState.IDLE:
             self.start()
         T = self.config.period
         n_cycles = cycles if cycles is not None else (None if duration is None else round(duration / T))
-        self.f_target = np.asarray(f_ref, dtype=float)
+        self.f_target = f_target
         gc_was_enabled = gc.isenabled()
         gc.freeze()   # what exists now is never scanned again
         gc.disable()  # young collections happen in the slack after a cycle, never inside one

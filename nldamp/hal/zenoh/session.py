@@ -22,8 +22,9 @@ def loopback_config(listen: str | None = None, connect: str | None = None) -> di
                               f"needs a Zenoh config file (--zenoh-config), which says so on purpose")
     cfg: dict[str, Any] = {"mode": "peer", "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
                            "listen": {"endpoints": [listen] if listen else []}}
-    if connect:
-        cfg["connect"] = {"endpoints": [connect]}
+    if connect:  # retry soon: a monitor or controller started before its peer attaches within 0.1–1 s
+        cfg["connect"] = {"endpoints": [connect],
+                          "retry": {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}}
     return cfg
 
 

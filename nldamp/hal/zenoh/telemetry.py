@@ -2,7 +2,9 @@
 
 ``TelemetryPublisher`` is a :class:`~nldamp.runtime.loop.ControlLoop` observer. It packs the
 cycle's ring-buffer row into the layout below and puts it on ``nldamp/v1/<robot>/telemetry`` with
-congestion control *drop*: a slow or stuck subscriber loses samples, the cycle never waits.
+congestion control *drop*: a slow or stuck subscriber loses samples, the cycle never waits. Given
+the loop's fault list, it also puts each new fault — every one, whatever the decimation — on
+``nldamp/v1/<robot>/fault`` as JSON (:meth:`~nldamp.runtime.safety.Fault.to_dict`).
 
 Layout (version 1, little-endian): u8 magic 0x54, u8 version, u8 n (joints), u8 state code,
 u8 F/T status code, 3 pad bytes, u64 cycle, f64 t [s], f64 period error [s], f64 compute [s], then
@@ -12,6 +14,7 @@ had nothing (as in the ring buffer). :func:`decode_telemetry` reads it back.
 
 from __future__ import annotations
 
+import json
 import struct
 from typing import Any
 
@@ -20,6 +23,7 @@ import zenoh
 
 from nldamp._validate import whole
 from nldamp.hal.zenoh.wire import VERSION, ZenohError, key
+from nldamp.runtime.safety import Fault
 
 MAGIC = 0x54  # "T"
 _HEAD = struct.Struct("<BBBBB3xQddd")
@@ -31,6 +35,10 @@ _ARRAYS = (("q", None), ("qd", None), ("f_raw", 3), ("f_meas", 3), ("f_ref", 3),
 
 def telemetry_key(robot: str) -> str:
     return key(robot, "telemetry")
+
+
+def fault_key(robot: str) -> str:
+    return key(robot, "fault")
 
 
 def encode_telemetry(row: np.void) -> bytes:
@@ -58,21 +66,31 @@ def decode_telemetry(data: bytes) -> dict[str, Any]:
 
 
 class TelemetryPublisher:
-    """Observer: ``loop.observer = TelemetryPublisher(session, "arm", decimation=10)``."""
+    """Observer: ``loop.observer = TelemetryPublisher(session, "arm", decimation=10,
+    faults=loop.report.faults)``."""
 
-    def __init__(self, session: zenoh.Session, robot: str = "arm", decimation: int = 1) -> None:
+    def __init__(self, session: zenoh.Session, robot: str = "arm", decimation: int = 1,
+                 faults: list[Fault] | None = None) -> None:
         self.decimation = whole("decimation", decimation, 1)
         self.published = 0
         self._n = 0
+        self._faults = faults
+        self._sent_faults = 0 if faults is None else len(faults)
         self._pub = session.declare_publisher(telemetry_key(robot), congestion_control=zenoh.CongestionControl.DROP,
                                               express=True)
+        self._fault_pub = session.declare_publisher(fault_key(robot))
 
     def __call__(self, row: np.void) -> None:
         self._n += 1
+        if self._faults is not None and len(self._faults) > self._sent_faults:
+            for fault in self._faults[self._sent_faults:]:
+                self._fault_pub.put(json.dumps(fault.to_dict(), default=str).encode())
+            self._sent_faults = len(self._faults)
         if self._n % self.decimation:
             return
         self._pub.put(encode_telemetry(row))
         self.published += 1
 
     def close(self) -> None:
+        self._fault_pub.undeclare()  # type: ignore[no-untyped-call]
         self._pub.undeclare()  # type: ignore[no-untyped-call]

@@ -9,6 +9,7 @@ Keys (``<robot>`` is the robot id, default ``arm``; one segment, no wildcards)::
     nldamp/v1/<robot>/sim/state    real time: the simulator publishes a State at its rate
     nldamp/v1/<robot>/sim/torque   real time: the controller puts a Step (op STEP) per cycle
     nldamp/v1/<robot>/telemetry    the control loop's telemetry (:mod:`.telemetry`)
+    nldamp/v1/<robot>/fault        the control loop's faults, JSON, each once (:mod:`.telemetry`)
     nldamp/v1/<robot>/cmd          commands to the control loop, JSON (:mod:`.commands`)
 
 Payloads are little-endian ``struct`` layouts, no pickle. A payload starts with the layout's

@@ -1,0 +1,145 @@
+"""A live view of one robot's or many robots' telemetry (``nldamp monitor``), optionally recorded.
+
+:class:`Monitor` subscribes to ``nldamp/v1/<robot>/telemetry`` and ``…/fault`` (``robot="*"``: every
+robot the session can reach, e.g. through a ``zenohd`` router) and keeps, per robot, the latest
+sample, the samples lost on the way (gaps in the cycle count beyond the decimation), the period
+error and compute time of the recent cycles and the faults; :meth:`Monitor.table` draws them
+(``rich``). With a :class:`~nldamp.runtime.recording.Recorder` every message also goes to an MCAP file.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from nldamp.hal.zenoh.telemetry import decode_telemetry, fault_key, telemetry_key
+from nldamp.hal.zenoh.wire import VERSION, ZenohError
+from nldamp.runtime.recording import Recorder
+
+WINDOW = 500  #: recent samples the timing figures are taken over
+
+
+@dataclass
+class RobotView:
+    latest: dict[str, Any]
+    samples: int = 0
+    lost: int = 0  #: samples that never came (cycle gaps beyond the publisher's decimation)
+    step: int = 0  #: the decimation seen: the smallest cycle gap
+    period_error: deque[float] = field(default_factory=lambda: deque(maxlen=WINDOW))
+    compute: deque[float] = field(default_factory=lambda: deque(maxlen=WINDOW))
+    faults: list[dict[str, Any]] = field(default_factory=list)
+    received: float = field(default_factory=time.monotonic)
+
+
+def _robot_of(key: zenoh.KeyExpr) -> str:
+    return str(key).split("/")[2]  # nldamp/v1/<robot>/…
+
+
+class Monitor:
+    def __init__(self, session: zenoh.Session, robot: str = "*", recorder: Recorder | None = None) -> None:
+        self.recorder = recorder
+        self.robots: dict[str, RobotView] = {}
+        self.malformed = 0
+        self._lock = threading.Lock()
+        tel = f"nldamp/v{VERSION}/*/telemetry" if robot == "*" else telemetry_key(robot)
+        flt = f"nldamp/v{VERSION}/*/fault" if robot == "*" else fault_key(robot)
+        self._subs = [session.declare_subscriber(tel, self._on_telemetry),
+                      session.declare_subscriber(flt, self._on_fault)]
+
+    def _on_telemetry(self, sample: zenoh.Sample) -> None:
+        robot = _robot_of(sample.key_expr)
+        try:
+            msg = decode_telemetry(sample.payload.to_bytes())
+        except ZenohError:
+            with self._lock:
+                self.malformed += 1
+            return
+        with self._lock:
+            view = self.robots.get(robot)
+            if view is None:
+                view = self.robots[robot] = RobotView(msg)
+            else:
+                gap = msg["cycle"] - view.latest["cycle"]
+                if gap > 0:
+                    view.step = gap if view.step == 0 else min(view.step, gap)
+                    view.lost += max(0, gap // view.step - 1)
+                view.latest = msg
+            view.samples += 1
+            view.received = time.monotonic()
+            view.period_error.append(msg["period_error"])
+            view.compute.append(msg["compute"])
+            if self.recorder is not None:
+                self.recorder.telemetry(robot, msg)
+
+    def _on_fault(self, sample: zenoh.Sample) -> None:
+        robot = _robot_of(sample.key_expr)
+        try:
+            fault = json.loads(sample.payload.to_bytes())
+            if not isinstance(fault, dict) or "code" not in fault:
+                raise ValueError("not a fault record")
+        except ValueError:
+            with self._lock:
+                self.malformed += 1
+            return
+        with self._lock:
+            view = self.robots.setdefault(robot, RobotView({}))
+            view.faults.append(fault)
+            if self.recorder is not None:
+                self.recorder.fault(robot, fault)
+
+    def summary(self) -> dict[str, Any]:
+        with self._lock:
+            return {name: {"samples": v.samples, "lost": v.lost, "faults": [f["code"] for f in v.faults],
+                           "state": v.latest.get("state")} for name, v in sorted(self.robots.items())}
+
+    def table(self) -> Any:
+        """The live view: one row per robot (a ``rich`` Table)."""
+        from rich.table import Table
+
+        t = Table(title="nldamp telemetry", expand=True)
+        for col in ("robot", "state", "t [s]", "F_s (x, y, τ)", "F_r (x, y, τ)", "ρ (x, y, φ)", "F/T",
+                    "period err p50/p99 [µs]", "compute p50/p99 [µs]", "samples (lost)", "last fault"):
+            t.add_column(col, overflow="fold")
+        now = time.monotonic()
+        with self._lock:
+            for name, v in sorted(self.robots.items()):
+                m = v.latest
+                if not m:
+                    t.add_row(name, "?", *[""] * 8, _fault_text(v))
+                    continue
+                stale = now - v.received > 1.0
+                state = f"[red]{m['state']}[/red]" if m["state"] in ("stopping", "stopped") else m["state"]
+                t.add_row(name, state + (" [yellow](silent)[/yellow]" if stale else ""), f"{m['t']:.3f}",
+                          _vec(m["f_meas"]), _vec(m["f_ref"]), _vec(m["rho"], "{:.0f}"), m["ft"],
+                          _pct(v.period_error), _pct(v.compute), f"{v.samples} ({v.lost})", _fault_text(v))
+        return t
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()  # type: ignore[no-untyped-call]
+
+
+def _vec(a: np.ndarray, fmt: str = "{:+.2f}") -> str:
+    return ", ".join("—" if not np.isfinite(x) else fmt.format(x) for x in a)
+
+
+def _pct(values: deque[float]) -> str:
+    if not values:
+        return "—"
+    a = np.array(values) * 1e6
+    return f"{np.percentile(a, 50):.0f} / {np.percentile(a, 99):.0f}"
+
+
+def _fault_text(v: RobotView) -> str:
+    if not v.faults:
+        return "—"
+    f = v.faults[-1]
+    more = f" (+{len(v.faults) - 1})" if len(v.faults) > 1 else ""
+    return f"[red]{f['code']}[/red] at {f['t']:.3f} s: {f['message']}{more}"
