@@ -244,15 +244,18 @@ def _open_session(args: argparse.Namespace, scenario: Scenario) -> Session:
 
 @contextlib.contextmanager
 def _zenoh_services(args: argparse.Namespace, session: Session) -> Iterator[None]:
-    """With --zenoh-listen: telemetry every --telemetry-every cycles and the command queryable."""
-    if not args.zenoh_listen:
+    """With --zenoh-listen or --telemetry (then through --zenoh-config, e.g. a router): telemetry
+    every --telemetry-every cycles, faults, and the command queryable."""
+    if not (args.zenoh_listen or args.telemetry):
         yield
         return
     from nldamp.hal.zenoh.commands import CommandServer
     from nldamp.hal.zenoh.session import open_session
     from nldamp.hal.zenoh.telemetry import TelemetryPublisher
 
-    z = open_session(listen=args.zenoh_listen)
+    if args.telemetry and not args.zenoh_config:
+        raise NldampError("--telemetry publishes through --zenoh-config (a router); on loopback use --zenoh-listen")
+    z = open_session(listen=args.zenoh_listen, config_file=args.zenoh_config)
     telemetry = TelemetryPublisher(z, args.robot, args.telemetry_every, faults=session.loop.report.faults)
     commands = CommandServer(z, session.loop, args.robot)
     loop = session.loop
@@ -281,8 +284,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     scenario = Scenario(duration=args.duration, force=args.force, gap=args.gap, tilt=args.tilt)
     if args.backend != "can" and args.channel:
         raise NldampError("--channel belongs to --backend can")
-    if args.backend != "zenoh" and (args.connect or args.zenoh_config):
-        raise NldampError("--connect and --zenoh-config belong to --backend zenoh")
+    if args.backend != "zenoh" and args.connect:
+        raise NldampError("--connect belongs to --backend zenoh")
     notes = configure_realtime(cpu=args.cpu) if args.rt else []  # before the devices: mlockall takes time
     for note in notes:
         print(f"realtime: {note}", file=sys.stderr)
@@ -551,14 +554,17 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--zenoh-listen", default=None, metavar="ENDPOINT",
                      help="serve telemetry and commands over Zenoh at this loopback endpoint "
                           "(nldamp/v1/<robot>/telemetry and .../cmd)")
+    run.add_argument("--telemetry", action="store_true",
+                     help="serve telemetry and commands through --zenoh-config (a router, deploy/zenoh)")
     run.add_argument("--telemetry-every", type=_one_int("telemetry decimation"), default=10, metavar="N",
-                     help="with --zenoh-listen: publish every N-th cycle (default 10)")
+                     help="with --zenoh-listen or --telemetry: publish every N-th cycle (default 10)")
     zopts = run.add_argument_group("--backend zenoh")
     zopts.add_argument("--connect", default=None, metavar="ENDPOINT",
                        help="the simulator's Zenoh endpoint (default tcp/127.0.0.1:7447)")
     run.add_argument("--robot", default="arm", help="robot id in the Zenoh key expressions (default arm)")
-    zopts.add_argument("--zenoh-config", default=None, metavar="FILE",
-                       help="a Zenoh config file instead of the loopback-only default")
+    run.add_argument("--zenoh-config", default=None, metavar="FILE",
+                     help="a Zenoh config file for every Zenoh session of the run (the zenoh backend's, "
+                          "--telemetry's) instead of the loopback-only default")
     can_opts = run.add_argument_group("--backend can")
     _add_can_args(can_opts)
     can_opts.add_argument("--bitrate", type=_number("bitrate [bit/s]", 0.0), default=1_000_000, metavar="BIT/S",

@@ -242,8 +242,9 @@ class ZenohBackend:
             raise ConfigError(f"timeout must be > 0 s, got {timeout!r}")
         given = options.get("session")
         own = given is None
+        config_file = options.get("zenoh_config")  # its own endpoints, unless connect= is given too
         session: zenoh.Session = given if given is not None else open_session(
-            connect=options.get("connect") or DEFAULT_ENDPOINT, config_file=options.get("zenoh_config"))
+            connect=options.get("connect") or (None if config_file else DEFAULT_ENDPOINT), config_file=config_file)
         link = ZenohLink(session, str(options.get("robot", "arm")), n, clock, timeout, own_session=own,
                          realtime=realtime)
         try:

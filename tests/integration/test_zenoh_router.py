@@ -1,0 +1,191 @@
+"""deploy/zenoh: the router config with mTLS and access control, loaded by a real Zenoh router (the
+zenoh library is zenohd's runtime; only the listen endpoint and the certificate paths are replaced),
+certificates made by deploy/zenoh/make-certs.sh. Each role can do what it needs and nothing else."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from nldamp.control import PRESETS
+from nldamp.hal.zenoh.commands import CommandServer, command_key
+from nldamp.hal.zenoh.telemetry import TelemetryPublisher, decode_telemetry, telemetry_key
+from nldamp.sim.scenario import Scenario
+from nldamp.sim.session import Session, sim_session
+from tests.integration._zenoh import REPO, endpoint
+
+DEPLOY = REPO / "deploy" / "zenoh"
+ROLES = ("robot.nldamp", "sim.nldamp", "monitor.nldamp", "operator.nldamp", "intruder.nldamp")
+
+pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="make-certs.sh needs openssl")
+
+
+def _config(path: Path, **values: object) -> zenoh.Config:
+    cfg = zenoh.Config.from_file(str(path))
+    for key, value in values.items():
+        cfg.insert_json5(key, json.dumps(value))
+    return cfg
+
+
+@dataclass
+class Cell:
+    port: int
+    certs: Path
+    sessions: list[zenoh.Session]
+
+    def config(self, name: str) -> zenoh.Config:
+        """deploy/zenoh/client.json5 with ``name``'s certificate, for this cell's router."""
+        tls = "transport/link/tls/"
+        return _config(DEPLOY / "client.json5", **{
+            "connect/endpoints": [f"tls/localhost:{self.port}"],
+            tls + "root_ca_certificate": str(self.certs / "ca.pem"),
+            tls + "connect_certificate": str(self.certs / f"{name}.pem"),
+            tls + "connect_private_key": str(self.certs / f"{name}.key")})
+
+    def node(self, name: str) -> zenoh.Session:
+        z = zenoh.open(self.config(name))
+        self.sessions.append(z)
+        return z
+
+
+@pytest.fixture(scope="module")
+def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cell]:
+    certs = tmp_path_factory.mktemp("certs")
+    subprocess.run([str(DEPLOY / "make-certs.sh"), str(certs), "localhost", *ROLES], check=True,
+                   capture_output=True)
+    port = int(endpoint().rsplit(":", 1)[1])
+    tls = "transport/link/tls/"
+    router = zenoh.open(_config(DEPLOY / "router.json5", **{
+        "listen/endpoints": [f"tls/127.0.0.1:{port}"],
+        tls + "root_ca_certificate": str(certs / "ca.pem"),
+        tls + "listen_certificate": str(certs / "router.pem"),
+        tls + "listen_private_key": str(certs / "router.key")}))
+    c = Cell(port, certs, [])
+    yield c
+    for z in c.sessions:
+        z.close()  # type: ignore[no-untyped-call]
+    router.close()  # type: ignore[no-untyped-call]
+
+
+@pytest.fixture(scope="module")
+def robot(cell: Cell) -> Iterator[tuple[Session, TelemetryPublisher, CommandServer]]:
+    z = cell.node("robot.nldamp")
+    session = sim_session(Scenario(duration=0.05), PRESETS["nonlinear_damping"], 1000.0, ideal=True)
+    rows: list[np.void] = []
+    session.loop.observer = lambda row: rows.append(row.copy())
+    session.run()
+    pub = TelemetryPublisher(z, "arm")
+    server = CommandServer(z, session.loop, "arm")
+    pub.rows = rows  # type: ignore[attr-defined]
+    yield session, pub, server
+    server.close()
+    pub.close()
+
+
+def _received(cell: Cell, name: str, robot: tuple[Session, TelemetryPublisher, CommandServer],
+              wait: float) -> int:
+    z = cell.node(name)
+    got: list[bytes] = []
+    sub = z.declare_subscriber(telemetry_key("arm"), lambda s: got.append(s.payload.to_bytes()))
+    _, pub, _ = robot
+    end = time.monotonic() + wait
+    while time.monotonic() < end and not got:
+        for row in pub.rows:  # type: ignore[attr-defined]
+            pub(row)
+        time.sleep(0.05)
+    sub.undeclare()  # type: ignore[no-untyped-call]
+    return len(got)
+
+
+def _command(cell: Cell, name: str, tries: int) -> list[dict[str, object]]:
+    z = cell.node(name)
+    msg = json.dumps({"command": "set_force", "force": [0.0, -10.0, 0.0]}).encode()
+    for _ in range(tries):  # until the route exists (an empty reply list at once while it does not)
+        replies = [json.loads(r.ok.payload.to_bytes()) for r in z.get(command_key("arm"), payload=msg, timeout=1.0)
+                   if r.ok is not None]
+        if replies:
+            return replies
+        time.sleep(0.1)
+    return []
+
+
+def test_a_monitor_and_an_operator_read_the_robots_telemetry(cell: Cell, robot: tuple) -> None:
+    assert _received(cell, "monitor.nldamp", robot, wait=20.0) > 0
+    assert _received(cell, "operator.nldamp", robot, wait=20.0) > 0
+
+
+def test_an_operator_may_command_the_robot_and_a_monitor_may_not(cell: Cell, robot: tuple) -> None:
+    _, _, server = robot
+    assert _command(cell, "operator.nldamp", tries=100) == [{"ok": True}]
+    accepted = server.accepted
+    assert _command(cell, "monitor.nldamp", tries=10) == []  # denied at the router: never reaches the robot
+    assert server.accepted == accepted
+
+
+def test_a_certificate_the_policies_do_not_name_gets_nothing(cell: Cell, robot: tuple) -> None:
+    assert _received(cell, "intruder.nldamp", robot, wait=3.0) == 0
+    assert _command(cell, "intruder.nldamp", tries=10) == []
+
+
+def test_a_monitor_cannot_publish_telemetry(cell: Cell) -> None:
+    reader, fake = cell.node("operator.nldamp"), cell.node("monitor.nldamp")
+    got: list[bytes] = []
+    sub = reader.declare_subscriber(telemetry_key("ghost"), lambda s: got.append(s.payload.to_bytes()))
+    for _ in range(40):
+        fake.put(telemetry_key("ghost"), b"fake")
+        time.sleep(0.05)
+    sub.undeclare()  # type: ignore[no-untyped-call]
+    assert got == []
+
+
+def test_a_lockstep_run_through_the_router_with_the_robot_and_simulator_certificates(
+        cell: Cell, tmp_path: Path) -> None:
+    files = {}
+    for name in ("robot.nldamp", "sim.nldamp"):
+        files[name] = tmp_path / f"{name}.json5"
+        files[name].write_text(str(cell.config(name)))
+    got: list[bytes] = []  # and a monitor reads the run's telemetry through the router
+    watcher = cell.node("monitor.nldamp")
+    sub = watcher.declare_subscriber(telemetry_key("arm"), lambda s: got.append(s.payload.to_bytes()))
+    sim = subprocess.Popen([sys.executable, "-m", "nldamp.cli", "sim", "--ideal", "--zenoh-config",
+                            str(files["sim.nldamp"])], stdout=subprocess.PIPE, text=True, cwd=REPO)
+    try:
+        assert sim.stdout is not None and "ready" in sim.stdout.readline()
+        run = subprocess.run([sys.executable, "-m", "nldamp.cli", "run", "--backend", "zenoh", "--lockstep",
+                              "--ideal", "--duration", "0.2", "--json", "--zenoh-config", str(files["robot.nldamp"]),
+                              "--telemetry", "--telemetry-every", "1"],
+                             capture_output=True, text=True, cwd=REPO, timeout=120)
+    finally:
+        sim.terminate()
+        sim.communicate(timeout=30)
+    assert run.returncode == 0, run.stderr
+    report = json.loads(run.stdout)
+    assert report["cycles"] == 200 and report["faults"] == []
+    time.sleep(0.5)
+    sub.undeclare()  # type: ignore[no-untyped-call]
+    assert got and decode_telemetry(got[-1])["cycle"] > 0
+
+
+def test_a_node_without_a_certificate_of_the_cell_cannot_connect(cell: Cell, tmp_path: Path) -> None:
+    other = tmp_path / "other"
+    subprocess.run([str(DEPLOY / "make-certs.sh"), str(other), "localhost", "robot.nldamp"], check=True,
+                   capture_output=True)  # a valid-looking robot certificate from another CA
+    tls = "transport/link/tls/"
+    cfg = _config(DEPLOY / "client.json5", **{
+        "connect/endpoints": [f"tls/localhost:{cell.port}"], "connect/timeout_ms": 2000,
+        "connect/exit_on_failure": True,
+        tls + "root_ca_certificate": str(cell.certs / "ca.pem"),
+        tls + "connect_certificate": str(other / "robot.nldamp.pem"),
+        tls + "connect_private_key": str(other / "robot.nldamp.key")})
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(cfg).close()
