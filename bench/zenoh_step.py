@@ -7,8 +7,9 @@ backend, measures one Step request's round trip (a joint-state + F/T reply after
 plant one 1 ms period: 10 RK4 steps of the 3-link arm) — median and p99 — and the steps per
 second. Reference in the same run: a bare Zenoh `get` round trip to a queryable in another process
 that answers a payload of the same size at once. Then the paper scenario (0.5 s, 1 kHz, exact
-sensor) through the ControlLoop over Zenoh against the in-process backend: wall time. Last, the
-telemetry publisher's cost per sample (what the loop pays per published cycle).
+sensor) through the ControlLoop over Zenoh against the in-process backend: wall time. Then where
+the step's extra over a bare get goes (each piece timed in process), and last the telemetry
+publisher's cost per sample (what the loop pays per published cycle).
 """
 
 from __future__ import annotations
@@ -107,6 +108,51 @@ def telemetry_cost(n: int) -> tuple[float, float]:
     return float(np.median(calls)), float(np.median(enc))
 
 
+def breakdown(n: int) -> list[tuple[str, float]]:
+    """Median seconds of each piece a lockstep step adds to a bare get, timed in this process."""
+    from nldamp.hal.zenoh.wire import State, Step, decode_state, decode_step
+    from nldamp.sim.plant import Plant
+    from nldamp.sim.sensor import SensorModel
+    from nldamp.sim.world import SimWorld
+    from nldamp.sim.zenoh_sim import ZenohSim
+
+    sc = Scenario()
+    world = SimWorld(Plant(sc.arm, sc.workpiece, sc.q0, dt=sc.plant_dt), sensor=SensorModel(), record=False)
+    session = open_session()
+    sim = ZenohSim(world, session)
+    tau = sc.arm.gravity(np.array(sc.q0))
+    sim.apply(Step(Op.ENABLE, 0, 0.0, tau))
+
+    def timed(fn: object) -> float:
+        ts = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            fn()  # type: ignore[operator]
+            ts.append(time.perf_counter() - t0)
+        return float(np.median(ts))
+
+    k = [0]
+
+    def step() -> bytes:
+        k[0] += 1
+        return Step(Op.STEP, k[0], k[0] * 1e-3, tau).encode()
+
+    request = step()
+    reply = sim.apply(decode_step(step())).encode()
+    state = decode_state(reply)
+    q, qd, t, seq = world.joint_state()
+    out = [("client: encode the request", timed(step)),
+           ("client: decode the reply", timed(lambda: decode_state(reply))),
+           ("simulator: decode the request", timed(lambda: decode_step(request))),
+           ("simulator: set τ, advance the plant 1 ms (10 RK4 steps)",
+            timed(lambda: (world.set_torque(tau), world.advance_to(world.t + 1e-3)))),
+           ("simulator: joint state + F/T sample", timed(lambda: (world.joint_state(), world.sensor_sample()))),
+           ("simulator: encode the reply", timed(lambda: State(1, seq, t, q, qd, seq, state.wrench).encode()))]
+    sim.close()
+    session.close()  # type: ignore[no-untyped-call]
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--steps", type=int, default=3000)
@@ -139,6 +185,13 @@ def main() -> None:
               f" {args.steps / wall:,.0f} steps/s")
         print(f"reference: bare Zenoh get, same reply size, another process: {_stats(ref)}"
               f"  → step = {np.median(ts) / np.median(ref):.2f}× a bare get")
+        parts = breakdown(args.steps)
+        extra = (np.median(ts) - np.median(ref)) * 1e6
+        print(f"where the step's extra {extra:.0f} µs over a bare get goes (each piece's median, in process):")
+        for name, sec in parts:
+            print(f"  {name:<58} {sec * 1e6:6.1f} µs")
+        print(f"  {'sum (the rest: Python callback dispatch, GIL hand-offs in both processes)':<58} "
+              f"{sum(sec for _, sec in parts) * 1e6:6.1f} µs")
     finally:
         sim.send_signal(signal.SIGTERM)
         sim.wait(timeout=30)
