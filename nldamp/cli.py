@@ -255,25 +255,23 @@ def _zenoh_services(args: argparse.Namespace, session: Session) -> Iterator[None
 
     if args.telemetry and not args.zenoh_config:
         raise NldampError("--telemetry publishes through --zenoh-config (a router); on loopback use --zenoh-listen")
-    z = open_session(listen=args.zenoh_listen, config_file=args.zenoh_config)
-    telemetry = TelemetryPublisher(z, args.robot, args.telemetry_every, faults=session.loop.report.faults)
-    commands = CommandServer(z, session.loop, args.robot)
     loop = session.loop
     inner = loop.observer
+    with contextlib.ExitStack() as undo:  # each part closed, in reverse, however far the set-up got
+        z = open_session(listen=args.zenoh_listen, config_file=args.zenoh_config)
+        undo.callback(z.close)
+        telemetry = TelemetryPublisher(z, args.robot, args.telemetry_every, faults=loop.report.faults)
+        undo.callback(telemetry.close)
+        undo.callback(CommandServer(z, loop, args.robot).close)
 
-    def observe(row: np.void) -> None:
-        if inner is not None:
-            inner(row)
-        telemetry(row)
+        def observe(row: np.void) -> None:
+            if inner is not None:
+                inner(row)
+            telemetry(row)
 
-    loop.observer = observe
-    try:
+        loop.observer = observe
+        undo.callback(setattr, loop, "observer", inner)
         yield
-    finally:
-        loop.observer = inner
-        commands.close()
-        telemetry.close()
-        z.close()  # type: ignore[no-untyped-call]
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -380,35 +378,33 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     if args.robot != "*":
         key(args.robot, "telemetry")  # a plain key segment, or a clear error
     connect = args.connect or (None if args.zenoh_config else DEFAULT_ENDPOINT)
-    recorder = Recorder(args.record) if args.record else None
-    try:
-        session = open_session(connect=connect, config_file=args.zenoh_config)
-    except BaseException:
-        if recorder is not None:
-            recorder.close()
-        raise
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    monitor = Monitor(session, args.robot, recorder)
     end = None if args.duration is None else time.monotonic() + args.duration
-    console = Console()
-    live = console.is_terminal and not args.plain
-    print(f"monitor: robot {args.robot} via {connect or args.zenoh_config}"
-          + (f", recording to {args.record}" if args.record else "") + ": ready", flush=True)
-    try:
-        if live:
+    with contextlib.ExitStack() as undo:  # closed in reverse: the monitor, the session, the file
+        recorder = Recorder(args.record) if args.record else None
+        if recorder is not None:
+            undo.callback(recorder.close)
+        session = open_session(connect=connect, config_file=args.zenoh_config)
+        undo.callback(session.close)
+        monitor = Monitor(session, args.robot, recorder)
+        undo.callback(monitor.close)
+        console = Console()
+        print(f"monitor: robot {args.robot} via {connect or args.zenoh_config}"
+              + (f", recording to {args.record}" if args.record else "") + ": ready", flush=True)
+        if console.is_terminal and not args.plain:
             with Live(monitor.table(), console=console, refresh_per_second=4) as view:
                 while not stop.wait(0.25) and (end is None or time.monotonic() < end):
+                    monitor.flush()
                     view.update(monitor.table())
         else:
-            while not stop.wait(1.0) and (end is None or time.monotonic() < end):
-                print(json.dumps(monitor.summary()), flush=True)
-    finally:
-        monitor.close()
-        session.close()  # type: ignore[no-untyped-call]
-        if recorder is not None:
-            recorder.close()
+            ticks = 0
+            while not stop.wait(0.25) and (end is None or time.monotonic() < end):
+                monitor.flush()
+                ticks += 1
+                if ticks % 4 == 0:
+                    print(json.dumps(monitor.summary()), flush=True)
     print(json.dumps({"robots": monitor.summary(), "recorded": recorder.messages if recorder else 0}), flush=True)
     return 0
 
@@ -581,9 +577,10 @@ def build_parser() -> argparse.ArgumentParser:
         description="The paper's arm in its own process. Lockstep (default): a Zenoh queryable that steps "
                     "the plant to each request's time under the torque it carries and answers with the joint "
                     "state and the F/T sample (`nldamp run --backend zenoh --lockstep` drives it). --realtime: "
-                    "the plant advances with the wall clock, the state is published at --rate, torque "
-                    "commands apply as they arrive, and when they stop for --hold-after the arm holds a safe "
-                    "torque (gravity, damping) until enabled again (`nldamp run --backend zenoh`). A "
+                    "the plant advances with the wall clock and is the clock master: every tick (--rate) it "
+                    "publishes the state and applies the latest torque command for the next period; when "
+                    "commands stop for --hold-after the arm holds a safe torque (gravity, damping) until "
+                    "enabled again (`nldamp run --backend zenoh`). A "
                     "liveliness token in both. Loopback only unless --zenoh-config says otherwise. Runs until "
                     "SIGTERM/SIGINT, then prints its counters as JSON.")
     zs.add_argument("--realtime", action="store_true", help="advance with the wall clock and publish the state")

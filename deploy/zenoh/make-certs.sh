@@ -15,6 +15,11 @@ if [ $# -lt 3 ]; then
 fi
 dir=$1 host=$2
 shift 2
+for name in "$@"; do
+  case $name in
+    ca | router | *[!A-Za-z0-9._-]*) echo "$0: $name is not a usable identity (ca and router are taken)" >&2; exit 2 ;;
+  esac
+done
 mkdir -p "$dir"
 umask 077
 if [ ! -f "$dir/ca.pem" ]; then

@@ -56,8 +56,10 @@ class _Device:
         if self._closed:
             return
         try:
-            self._before_close()
-            self._close()
+            try:
+                self._before_close()
+            finally:
+                self._close()  # released even when the disable before it failed (a peer gone)
         finally:
             self._closed = True
 

@@ -48,8 +48,8 @@ class Monitor:
         self.robots: dict[str, RobotView] = {}
         self.malformed = 0
         self._lock = threading.Lock()
-        tel = f"nldamp/v{VERSION}/*/telemetry" if robot == "*" else telemetry_key(robot)
-        flt = f"nldamp/v{VERSION}/*/fault" if robot == "*" else fault_key(robot)
+        tel = telemetry_key(robot) if robot != "*" else f"nldamp/v{VERSION}/*/telemetry"  # key() takes no wildcard
+        flt = fault_key(robot) if robot != "*" else f"nldamp/v{VERSION}/*/fault"
         self._subs = [session.declare_subscriber(tel, self._on_telemetry),
                       session.declare_subscriber(flt, self._on_fault)]
 
@@ -65,6 +65,8 @@ class Monitor:
             view = self.robots.get(robot)
             if view is None:
                 view = self.robots[robot] = RobotView(msg)
+            elif not view.latest:  # its fault came first
+                view.latest = msg
             else:
                 gap = msg["cycle"] - view.latest["cycle"]
                 if gap > 0:
@@ -82,7 +84,8 @@ class Monitor:
         robot = _robot_of(sample.key_expr)
         try:
             fault = json.loads(sample.payload.to_bytes())
-            if not isinstance(fault, dict) or "code" not in fault:
+            if not (isinstance(fault, dict) and {"code", "message", "t"} <= set(fault)
+                    and isinstance(fault["t"], int | float)):
                 raise ValueError("not a fault record")
         except ValueError:
             with self._lock:
@@ -121,9 +124,17 @@ class Monitor:
                           _pct(v.period_error), _pct(v.compute), f"{v.samples} ({v.lost})", _fault_text(v))
         return t
 
+    def flush(self) -> None:
+        """Push what the recorder holds to the file (the CLI calls it a few times a second)."""
+        with self._lock:
+            if self.recorder is not None:
+                self.recorder.flush()
+
     def close(self) -> None:
         for s in self._subs:
             s.undeclare()  # type: ignore[no-untyped-call]
+        with self._lock:  # a callback still running finishes first; none records after this
+            self.recorder = None
 
 
 def _vec(a: np.ndarray, fmt: str = "{:+.2f}") -> str:
@@ -142,4 +153,6 @@ def _fault_text(v: RobotView) -> str:
         return "—"
     f = v.faults[-1]
     more = f" (+{len(v.faults) - 1})" if len(v.faults) > 1 else ""
-    return f"[red]{f['code']}[/red] at {f['t']:.3f} s: {f['message']}{more}"
+    from rich.markup import escape
+
+    return f"[red]{escape(str(f['code']))}[/red] at {f['t']:.3f} s: {escape(str(f['message']))}{more}"

@@ -5,9 +5,11 @@ with JSON messages and a JSON Schema, so Foxglove (or any MCAP reader) opens a f
 telemetry message is :func:`nldamp.hal.zenoh.telemetry.decode_telemetry`'s dict with arrays as
 lists and NaN as null; a fault message is :meth:`nldamp.runtime.safety.Fault.to_dict`.
 
-The writer does not chunk and flushes every ``flush_every`` seconds, so a recorder that is killed
-leaves a file whose every flushed message reads back (:func:`read_recording` stops at a torn last
-record); a recorder that is closed writes the summary and footer too.
+The writer does not chunk; it flushes after every fault, when a message comes ``flush_every``
+seconds after the last flush, and on :meth:`Recorder.flush` (which ``nldamp monitor`` calls four
+times a second, so silence loses nothing). A recorder that is killed leaves a file whose every
+flushed message reads back (:func:`read_recording` stops at a torn last record); a recorder that is
+closed writes the summary and footer too.
 """
 
 from __future__ import annotations
@@ -54,10 +56,15 @@ def _mcap() -> Any:
 
 
 def _jsonable(v: Any) -> Any:
+    """Plain JSON all the way down: arrays as lists, NaN and ±inf as null (JSON has neither)."""
     if isinstance(v, np.ndarray):
-        return [None if not math.isfinite(x) else float(x) for x in v.tolist()]
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
+        return [_jsonable(x) for x in v.tolist()]
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, float | np.floating):
+        return float(v) if math.isfinite(v) else None
     if isinstance(v, np.integer):
         return int(v)
     return v
@@ -91,13 +98,16 @@ class Recorder:
             channel = self._channels[kind, robot] = self._writer.register_channel(
                 topic=f"/nldamp/{robot}/{kind}", message_encoding="json", schema_id=self._schemas[kind])
         ns = time.time_ns() if stamp is None else int(stamp * 1e9)
-        data = json.dumps({"robot": robot, **{k: _jsonable(v) for k, v in msg.items()}}).encode()
+        data = json.dumps(_jsonable({"robot": robot, **msg}), allow_nan=False, default=str).encode()
         self._writer.add_message(channel_id=channel, log_time=ns, data=data, publish_time=ns, sequence=self.messages)
         self.messages += 1
-        now = time.monotonic()
-        if now - self._flushed >= self.flush_every:
+        if kind == "fault" or time.monotonic() - self._flushed >= self.flush_every:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self._closed:
             self._file.flush()
-            self._flushed = now
+            self._flushed = time.monotonic()
 
     def telemetry(self, robot: str, sample: dict[str, Any], stamp: float | None = None) -> None:
         """One decoded telemetry sample; ``stamp`` the receive time [s since the epoch], default now."""
@@ -160,11 +170,12 @@ def read_recording(path: str | Path) -> Recording:
                     complete = True
         except (McapError, EOFError, ValueError, IndexError) as exc:  # a torn tail: keep what came before
             if not rows and not faults:
-                raise ConfigError(f"{str(path)!r} is not a readable MCAP recording: {exc}") from exc
+                raise ConfigError(f"{str(path)!r} is not a readable MCAP recording: {type(exc).__name__} "
+                                  f"{exc}".rstrip()) from exc
     del mcap
     robots = {}
     for robot in sorted(set(rows) | set(faults)):
-        got = sorted(rows.get(robot, []), key=lambda m: m["cycle"])
+        got = rows.get(robot, [])  # in the order they arrived (a second run of the robot starts again at cycle 1)
         arrays = {name: np.array([[np.nan if v is None else v for v in m[name]] for m in got], dtype=float)
                   for name in _ARRAYS} if got else {}
         scalars = {k: np.array([np.nan if m[k] is None else m[k] for m in got], dtype=float)

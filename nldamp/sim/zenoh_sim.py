@@ -15,8 +15,9 @@ computed from (its time is the controller's, which :class:`~nldamp.runtime.clock
 keeps on the simulator's ticks), so it acts one period after that state, like a CiA 402 drive in
 cyclic synchronous torque; one that came too late for its tick is counted (``missed``). If no
 command comes for ``hold_after`` seconds while enabled, the simulator holds the safe torque
-G(q) − D q̇ — gravity carried, motion damped out, no push on the workpiece — and ignores torque
-commands until the next ENABLE, as a drive that lost its master waits to be enabled again.
+G(q) − D q̇ — gravity carried, motion damped out, no push on the workpiece —, says so in every
+state it publishes, and ignores torque commands until the next ENABLE, as a drive that lost its
+master waits to be enabled again. If the ticking thread fails, the liveliness token goes with it.
 ENABLE, DISABLE and TARE still come as Step requests on ``sim/step``, applied at once.
 
 Both modes declare a liveliness token; the controller safe-stops when it goes. Malformed requests
@@ -28,18 +29,32 @@ from __future__ import annotations
 import logging
 import math
 import threading
+from collections import deque
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import zenoh
 
 from nldamp._validate import positive
-from nldamp.hal.zenoh.wire import Op, State, Step, ZenohError, alive_key, decode_step, state_key, step_key, torque_key
+from nldamp.hal.zenoh.wire import (
+    Op,
+    State,
+    Step,
+    ZenohError,
+    alive_key,
+    decode_step,
+    realtime_publisher,
+    state_key,
+    step_key,
+    torque_key,
+)
 from nldamp.runtime.clock import RealTimeClock
 from nldamp.sim.world import SimWorld
 from nldamp.types import Clock
 
 log = logging.getLogger(__name__)
+
+RESPONSES = 100_000  #: response times kept for the statistics (100 s at 1 kHz)
 
 
 @dataclass
@@ -52,8 +67,9 @@ class SimStats:
     missed: int = 0  #: real time: ticks whose command had not come (the previous torque went on)
     late_ticks: int = 0  #: real time: ticks that woke more than a period late (the world caught up)
     holds: int = 0  #: real time: times the commands stopped and the safe torque was held
-    #: real time: wall time from publishing a state to the arrival of the command answering it [s]
-    response: list[float] = field(default_factory=list)
+    #: real time: wall time from publishing a state to the arrival of the command answering it [s],
+    #: the latest RESPONSES
+    response: deque[float] = field(default_factory=lambda: deque(maxlen=RESPONSES))
 
     def summary(self) -> dict[str, object]:
         out: dict[str, object] = {k: v for k, v in asdict(self).items() if k != "response"}
@@ -72,7 +88,7 @@ class ZenohSim:
                  hold_after: float = 0.01, damping: float = 5.0, clock: Clock | None = None) -> None:
         self.world = world
         self.stats = SimStats()
-        self.paused = False  #: answer nothing (a hung simulator, for tests)
+        self.paused = False  #: answer no step request (a hung lockstep simulator, for tests)
         self.realtime = rate is not None
         self.holding = False  #: real time: the safe torque is held (commands stopped)
         self._t = 0.0  #: lockstep: the latest time a request asked for
@@ -80,6 +96,7 @@ class ZenohSim:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._queryable = session.declare_queryable(step_key(robot), self._on_query)
+        self._token_gone = False
         if rate is not None:
             self.period = 1.0 / positive("rate [Hz]", rate)
             self.hold_after = positive("hold_after [s]", hold_after)
@@ -90,13 +107,12 @@ class ZenohSim:
             self._applied = 0  #: seq of the command applied over the current period (0: none yet)
             self._last_command = -math.inf  #: wall (self.clock) time it arrived
             self._published: dict[int, float] = {}  #: tick → when its state went out, for the response time
-            self._state_pub = session.declare_publisher(state_key(robot), express=True,
-                                                        congestion_control=zenoh.CongestionControl.DROP,
-                                                        priority=zenoh.Priority.REAL_TIME)
+            self._state_pub = realtime_publisher(session, state_key(robot))
             self._torque_sub = session.declare_subscriber(torque_key(robot), self._on_torque)
+        self._token = session.liveliness().declare_token(alive_key(robot))
+        if rate is not None:
             self._thread = threading.Thread(target=self._run, name="zenoh-sim", daemon=True)
             self._thread.start()
-        self._token = session.liveliness().declare_token(alive_key(robot))
 
     # -- requests (both modes) ---------------------------------------------------------------------
 
@@ -157,7 +173,7 @@ class ZenohSim:
     def _state(self, seq: int) -> State:
         q, qd, t, joint_seq = self.world.joint_state()
         values, _, sensor_seq = self.world.sensor_sample()
-        return State(seq, joint_seq, t, q, qd, sensor_seq, values)
+        return State(seq, joint_seq, t, q, qd, sensor_seq, values, self.holding)
 
     # -- real time ---------------------------------------------------------------------------------
 
@@ -189,21 +205,30 @@ class ZenohSim:
         return math.floor(t / self.period + 1e-6)
 
     def _run(self) -> None:
+        try:
+            self._ticks()
+        except Exception:
+            log.exception("the simulator's ticks failed: withdrawing its liveliness token")
+            self._token.undeclare()  # type: ignore[no-untyped-call]
+            self._token_gone = True
+
+    def _ticks(self) -> None:
         arm = self.world.plant.arm
-        k = math.floor(self.world.t / self.period + 1e-6)
+        k = self._tick_of(self.world.t)
         while not self._stop.is_set():
             k += 1
             self.clock.sleep_until(k * self.period)
             now = self.clock.now()
             if now > (k + 1) * self.period:
                 self.stats.late_ticks += 1
-                k = math.floor(now / self.period)  # catch up: the world does not run behind the wall
+                k = self._tick_of(now)  # catch up: the world does not run behind the wall
             with self._lock:
                 self.world.advance_to(k * self.period)  # under the torque taken at the previous tick
                 payload = self._state(self._applied).encode()
                 self.stats.published += 1
                 self._published[k] = self.clock.now()
-                self._published.pop(k - 100, None)
+                for old in [j for j in self._published if j < k - 100]:  # unanswered ticks
+                    del self._published[old]
                 if self._enabled and not self.holding:
                     if now - self._last_command > self.hold_after:
                         self.holding = True
@@ -221,7 +246,8 @@ class ZenohSim:
             self._state_pub.put(payload)
 
     def close(self) -> None:
-        self._token.undeclare()  # type: ignore[no-untyped-call]
+        if not self._token_gone:
+            self._token.undeclare()  # type: ignore[no-untyped-call]
         if self._thread is not None:
             self._stop.set()
             self._thread.join(timeout=2.0)

@@ -6,6 +6,8 @@ import os
 import socket
 import subprocess
 import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 from nldamp.sim.plant import Plant
@@ -38,3 +40,11 @@ def sim_process(ep: str, *extra: str) -> subprocess.Popen[str]:
     line = proc.stdout.readline()
     assert "ready" in line, (line, proc.stderr.read() if proc.poll() is not None and proc.stderr else "")
     return proc
+
+
+def wait_for(cond: Callable[[], bool], timeout: float = 10.0) -> None:
+    """Poll ``cond`` until it holds; fail after ``timeout`` s (a bound on a hang, not a measurement)."""
+    end = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < end, "not reached"
+        time.sleep(0.005)

@@ -19,7 +19,7 @@ from nldamp.runtime.loop import LoopState
 from nldamp.runtime.safety import FaultCode
 from nldamp.sim.scenario import Scenario
 from nldamp.sim.session import Session, sim_session
-from tests.integration._zenoh import endpoint
+from tests.integration._zenoh import endpoint, wait_for
 
 
 @dataclass
@@ -65,18 +65,11 @@ def running() -> Iterator[Running]:
         a.close()  # type: ignore[no-untyped-call]
 
 
-def _wait(cond: Callable[[], bool], timeout: float = 10.0) -> None:
-    end = time.monotonic() + timeout
-    while not cond():
-        assert time.monotonic() < end, "not reached"
-        time.sleep(0.01)
-
-
 def test_set_force_is_checked_then_ramped_to(running: Running) -> None:
     loop = running.session.loop
     new = running.session.scenario.f_ref * 1.5
     assert running.ask({"command": "set_force", "force": new.tolist()}) == {"ok": True}
-    _wait(lambda: np.allclose(loop.f_target, new))
+    wait_for(lambda: np.allclose(loop.f_target, new))
     assert loop.state is LoopState.RUNNING
 
 
@@ -93,7 +86,7 @@ def test_set_force_is_checked_then_ramped_to(running: Running) -> None:
 def test_bad_commands_are_refused_with_a_reason_and_change_nothing(running: Running, msg: object,
                                                                    reason: str) -> None:
     loop = running.session.loop
-    _wait(lambda: loop.state is LoopState.RUNNING)
+    wait_for(lambda: loop.state is LoopState.RUNNING)
     before = loop.f_target.copy()
     reply = running.ask(msg)
     assert reply["ok"] is False and reason in str(reply["reason"]), reply
@@ -104,12 +97,12 @@ def test_bad_commands_are_refused_with_a_reason_and_change_nothing(running: Runn
 
 def test_disable_stops_the_arm_and_reset_resumes(running: Running) -> None:
     loop = running.session.loop
-    _wait(lambda: loop.state is LoopState.RUNNING and loop.report.cycles > 200)
+    wait_for(lambda: loop.state is LoopState.RUNNING and loop.report.cycles > 200)
     assert running.ask({"command": "disable"}) == {"ok": True}
-    _wait(lambda: loop.state is LoopState.STOPPED)
+    wait_for(lambda: loop.state is LoopState.STOPPED)
     assert loop.report.faults[-1].code is FaultCode.COMMAND and not loop.robot.enabled
     assert running.ask({"command": "reset"}) == {"ok": True}
-    _wait(lambda: loop.state is LoopState.RUNNING and loop.robot.enabled)
+    wait_for(lambda: loop.state is LoopState.RUNNING and loop.robot.enabled)
 
 
 def test_nldamp_run_serves_telemetry_and_commands() -> None:
@@ -130,7 +123,7 @@ def test_nldamp_run_serves_telemetry_and_commands() -> None:
     try:
         sub = client.declare_subscriber(telemetry_key("arm"),
                                         lambda s: got.append(decode_telemetry(s.payload.to_bytes())))
-        _wait(lambda: len(got) >= 5, timeout=20.0)
+        wait_for(lambda: len(got) >= 5, timeout=20.0)
         reply: dict[str, object] = {}
         for _ in range(50):
             replies = list(client.get(command_key("arm"), payload=json.dumps(

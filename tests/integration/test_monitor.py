@@ -78,7 +78,10 @@ def test_a_recording_survives_the_monitor_being_killed_and_reads_back(
     pub = TelemetryPublisher(z, "arm")
     try:
         _publish_until_seen(proc, pub, rows)
-        time.sleep(0.5)  # past the recorder's flush interval
+        last = rows[-1].copy()
+        last["cycle"] = 999_999
+        pub(last)  # one more sample, then silence: the monitor's periodic flush writes it
+        time.sleep(1.0)
     finally:
         proc.kill()
         proc.wait(timeout=10)
@@ -86,7 +89,7 @@ def test_a_recording_survives_the_monitor_being_killed_and_reads_back(
     rec = read_recording(path)
     assert not rec.complete  # no footer: the monitor never got to close it
     arm = rec.robots["arm"]
-    assert arm.t.size > 0
+    assert arm.cycle[-1] == 999_999
     # what was recorded is what was published: the same cycle's values, NaN kept as NaN
     by_cycle = {int(r["cycle"]): decode_telemetry(encode_telemetry(r)) for r in rows}
     i = len(arm.cycle) // 2
@@ -178,3 +181,36 @@ def test_one_monitor_sees_many_robots_through_a_router(rows: list[np.void]) -> N
             pub.close()
         for z in (watcher, *robots.values(), router):
             z.close()  # type: ignore[no-untyped-call]
+
+
+def test_a_fault_before_any_telemetry_does_not_blind_the_monitor(rows: list[np.void],
+                                                                 publisher: tuple[str, zenoh.Session]) -> None:
+    ep, z = publisher
+    watcher = open_session(connect=ep)
+    monitor = Monitor(watcher)
+    faults: list[Fault] = [Fault(FaultCode.JOINT_STALE, "joint state is 4.0 ms old", 0.01, 10)]
+    pub = TelemetryPublisher(z, "arm", decimation=10, faults=faults)
+    try:
+        faults.append(Fault(FaultCode.COMMAND, "disable [commanded]", 0.02, 20))  # markup-like text too
+        deadline = time.monotonic() + 20
+        while "arm" not in monitor.summary():  # the faults alone first (again, until the route exists)
+            assert time.monotonic() < deadline
+            pub._send_faults()
+            pub._sent_faults = 0
+            time.sleep(0.05)
+        assert monitor.summary()["arm"]["samples"] == 0
+        pub._sent_faults = len(faults)
+        while monitor.summary()["arm"]["samples"] < 5:  # then the telemetry: counted, not lost
+            assert time.monotonic() < deadline, monitor.summary()
+            for row in rows[:50]:
+                pub(row)
+            time.sleep(0.05)
+        from rich.console import Console
+
+        console = Console(record=True, width=250)
+        console.print(monitor.table())
+        assert "disable [commanded]" in console.export_text()
+    finally:
+        monitor.close()
+        pub.close()
+        watcher.close()  # type: ignore[no-untyped-call]

@@ -28,7 +28,7 @@ from nldamp.sim.scenario import Scenario
 from nldamp.sim.session import backend_session
 from nldamp.sim.world import SimWorld
 from nldamp.sim.zenoh_sim import ZenohSim
-from tests.integration._zenoh import REPO, endpoint, make_world, sim_process
+from tests.integration._zenoh import REPO, endpoint, make_world, sim_process, wait_for
 
 SC = Scenario()
 
@@ -38,7 +38,7 @@ def realtime() -> Iterator[tuple[str, SimWorld, ZenohSim]]:
     ep = endpoint()
     session = open_session(listen=ep)
     world = make_world()
-    sim = ZenohSim(world, session, rate=1000.0, hold_after=0.01)
+    sim = ZenohSim(world, session, rate=1000.0, hold_after=0.2)  # clear of the test thread's stalls
     yield ep, world, sim
     sim.close()
     session.close()  # type: ignore[no-untyped-call]
@@ -49,13 +49,6 @@ def _open(ep: str, max_age: float = 1.0) -> tuple[ZenohRobot, ZenohForceSensor]:
     assert isinstance(robot, ZenohRobot) and isinstance(sensor, ZenohForceSensor)
     assert isinstance(robot.clock, DeviceClock)
     return robot, sensor
-
-
-def _wait(cond: object, timeout: float = 5.0) -> None:
-    end = time.monotonic() + timeout
-    while not cond():  # type: ignore[operator]
-        assert time.monotonic() < end, "timed out"
-        time.sleep(0.005)
 
 
 def test_commands_stopping_make_the_simulator_hold_the_safe_torque_until_enabled(
@@ -72,23 +65,25 @@ def test_commands_stopping_make_the_simulator_hold_the_safe_torque_until_enabled
             clock.sleep_until(t)
             js = robot.read()
             robot.write(SC.arm.gravity(js.q) + 2.0)
-        _wait(lambda: sim.stats.torques >= 40)
+        wait_for(lambda: sim.stats.torques >= 40)
         assert not sim.holding
-        # the commands stop: within hold_after the simulator holds G(q) − D q̇ and the arm comes to rest
-        _wait(lambda: sim.holding)
+        # the commands stop: after hold_after the simulator holds G(q) − D q̇ and the arm comes to rest
+        wait_for(lambda: sim.holding)
         assert sim.stats.holds == 1
         time.sleep(1.0)
         _, qd, _, _ = world.joint_state()
         assert np.abs(qd).max() < 0.05
+        with pytest.raises(BackendError, match="holds its safe torque"):  # the controller is told …
+            robot.read()
+        q = world.joint_state()[0]
         taken = sim.stats.torques
-        robot.write(SC.arm.gravity(robot.read().q) + 2.0)  # ignored while holding …
-        _wait(lambda: sim.stats.dropped >= 1)
+        robot.write(SC.arm.gravity(q) + 2.0)  # … and its torques are ignored …
+        wait_for(lambda: sim.stats.dropped >= 1)
         assert sim.stats.torques == taken
-        q = robot.read().q
         robot.disable()
         robot.enable(hold=SC.arm.gravity(q))  # … until enabled again
         robot.write(SC.arm.gravity(q))
-        _wait(lambda: sim.stats.torques == taken + 1)
+        wait_for(lambda: sim.stats.torques == taken + 1)
         assert sim.stats.holds in (1, 2)  # (2: the test's thread was away for hold_after since)
     finally:
         robot.close()
@@ -137,14 +132,16 @@ def test_a_real_time_run_at_1_khz_through_the_simulator_process_completes_with_i
     assert report["cycles"] == 300
     for key in ("period_error_us", "compute_us"):
         assert set(report[key]) >= {"p50", "p99", "max"}
-    for fault in report["faults"]:  # on a loaded machine commands can miss their tick: a stop, never a hang
-        assert fault["code"] in {c.value for c in FaultCode}
     assert proc.returncode == 0, err
     sim = json.loads(out.splitlines()[-1])
-    assert sim["published"] >= 300 and sim["refused"] == 0
-    assert sim["torques"] + sim["dropped"] >= 250  # a torque command per cycle reached the simulator
+    assert sim["published"] >= 300 and sim["refused"] == 0 and sim["holds"] == 0
+    assert sim["torques"] >= 250  # the commands of (nearly) every cycle reached the simulator and were taken
     assert set(sim["response_us"]) == {"p50", "p99", "max"}
-    if not report["faults"]:
+    if report["faults"]:
+        # this machine's round trip is most of a 1 ms period (README): a stop may follow commands that
+        # missed their ticks, never a run that kept to them
+        assert sim["missed"] > 0, report["faults"]
+    else:
         assert report["metrics"]["contact_time_s"] is not None
 
 
@@ -165,13 +162,15 @@ def test_the_real_time_simulator_dying_stops_the_arm_within_a_few_periods() -> N
                 killed.append(session.loop.report.cycles)
             return False
 
-        session.loop.run(sc.f_ref, duration=0.3, should_stop=kill)
-        fault = session.loop.report.faults[0]
+        try:
+            session.loop.run(sc.f_ref, duration=0.3, should_stop=kill)
+        finally:
+            session.close()
         assert killed, "the run ended before the simulator was killed"
+        fault = next(f for f in session.loop.report.faults if f.cycle >= killed[0])
         assert fault.code in (FaultCode.PEER_LOST, FaultCode.JOINT_STALE), fault
         assert fault.cycle - killed[0] <= 5  # within a few periods
         assert session.loop.state is LoopState.STOPPED
-        session.close()
     finally:
         proc.kill()
         proc.wait(timeout=10)

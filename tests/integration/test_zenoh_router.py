@@ -20,6 +20,7 @@ import zenoh
 from nldamp.control import PRESETS
 from nldamp.hal.zenoh.commands import CommandServer, command_key
 from nldamp.hal.zenoh.telemetry import TelemetryPublisher, decode_telemetry, telemetry_key
+from nldamp.hal.zenoh.wire import step_key
 from nldamp.sim.scenario import Scenario
 from nldamp.sim.session import Session, sim_session
 from tests.integration._zenoh import REPO, endpoint
@@ -37,6 +38,13 @@ def _config(path: Path, **values: object) -> zenoh.Config:
     return cfg
 
 
+def _tls(ca: Path, cert: Path, key: Path, side: str) -> dict[str, object]:
+    """The certificate paths of deploy/zenoh's configs, replaced; ``side`` listen or connect."""
+    tls = "transport/link/tls/"
+    return {tls + "root_ca_certificate": str(ca), tls + f"{side}_certificate": str(cert),
+            tls + f"{side}_private_key": str(key)}
+
+
 @dataclass
 class Cell:
     port: int
@@ -45,12 +53,9 @@ class Cell:
 
     def config(self, name: str) -> zenoh.Config:
         """deploy/zenoh/client.json5 with ``name``'s certificate, for this cell's router."""
-        tls = "transport/link/tls/"
         return _config(DEPLOY / "client.json5", **{
             "connect/endpoints": [f"tls/localhost:{self.port}"],
-            tls + "root_ca_certificate": str(self.certs / "ca.pem"),
-            tls + "connect_certificate": str(self.certs / f"{name}.pem"),
-            tls + "connect_private_key": str(self.certs / f"{name}.key")})
+            **_tls(self.certs / "ca.pem", self.certs / f"{name}.pem", self.certs / f"{name}.key", "connect")})
 
     def node(self, name: str) -> zenoh.Session:
         z = zenoh.open(self.config(name))
@@ -64,12 +69,9 @@ def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cell]:
     subprocess.run([str(DEPLOY / "make-certs.sh"), str(certs), "localhost", *ROLES], check=True,
                    capture_output=True)
     port = int(endpoint().rsplit(":", 1)[1])
-    tls = "transport/link/tls/"
     router = zenoh.open(_config(DEPLOY / "router.json5", **{
         "listen/endpoints": [f"tls/127.0.0.1:{port}"],
-        tls + "root_ca_certificate": str(certs / "ca.pem"),
-        tls + "listen_certificate": str(certs / "router.pem"),
-        tls + "listen_private_key": str(certs / "router.key")}))
+        **_tls(certs / "ca.pem", certs / "router.pem", certs / "router.key", "listen")}))
     c = Cell(port, certs, [])
     yield c
     for z in c.sessions:
@@ -138,18 +140,35 @@ def test_a_certificate_the_policies_do_not_name_gets_nothing(cell: Cell, robot: 
 
 
 def test_a_monitor_cannot_publish_telemetry(cell: Cell) -> None:
-    reader, fake = cell.node("operator.nldamp"), cell.node("monitor.nldamp")
+    reader, fake, real = cell.node("operator.nldamp"), cell.node("monitor.nldamp"), cell.node("robot.nldamp")
     got: list[bytes] = []
     sub = reader.declare_subscriber(telemetry_key("ghost"), lambda s: got.append(s.payload.to_bytes()))
     for _ in range(40):
         fake.put(telemetry_key("ghost"), b"fake")
+        real.put(telemetry_key("ghost"), b"real")  # the same key from a robot: it does arrive
         time.sleep(0.05)
     sub.undeclare()  # type: ignore[no-untyped-call]
-    assert got == []
+    assert b"real" in got and b"fake" not in got
 
 
-def test_a_lockstep_run_through_the_router_with_the_robot_and_simulator_certificates(
-        cell: Cell, tmp_path: Path) -> None:
+def test_a_robot_cannot_pose_as_a_simulator(cell: Cell) -> None:
+    driver = cell.node("robot.nldamp")
+    for name, robot in (("robot.nldamp", "fake"), ("sim.nldamp", "real")):
+        server = cell.node(name)
+        q = server.declare_queryable(step_key(robot), lambda query: query.reply(query.key_expr, b"state"))
+        replies: list[bytes] = []
+        for _ in range(20 if name == "sim.nldamp" else 10):  # until the route exists, if it may
+            replies = [r.ok.payload.to_bytes() for r in driver.get(step_key(robot), timeout=1.0) if r.ok]
+            if replies:
+                break
+            time.sleep(0.1)
+        q.undeclare()  # type: ignore[no-untyped-call]
+        assert replies == ([b"state"] if name == "sim.nldamp" else []), name
+
+
+@pytest.mark.parametrize("mode", [[], ["--realtime", "--rate", "500"]], ids=["lockstep", "realtime"])
+def test_a_run_through_the_router_with_the_robot_and_simulator_certificates(
+        cell: Cell, tmp_path: Path, mode: list[str]) -> None:
     files = {}
     for name in ("robot.nldamp", "sim.nldamp"):
         files[name] = tmp_path / f"{name}.json5"
@@ -158,10 +177,11 @@ def test_a_lockstep_run_through_the_router_with_the_robot_and_simulator_certific
     watcher = cell.node("monitor.nldamp")
     sub = watcher.declare_subscriber(telemetry_key("arm"), lambda s: got.append(s.payload.to_bytes()))
     sim = subprocess.Popen([sys.executable, "-m", "nldamp.cli", "sim", "--ideal", "--zenoh-config",
-                            str(files["sim.nldamp"])], stdout=subprocess.PIPE, text=True, cwd=REPO)
+                            str(files["sim.nldamp"]), *mode], stdout=subprocess.PIPE, text=True, cwd=REPO)
+    run_mode = ["--rate", "500"] if mode else ["--lockstep"]
     try:
         assert sim.stdout is not None and "ready" in sim.stdout.readline()
-        run = subprocess.run([sys.executable, "-m", "nldamp.cli", "run", "--backend", "zenoh", "--lockstep",
+        run = subprocess.run([sys.executable, "-m", "nldamp.cli", "run", "--backend", "zenoh", *run_mode,
                               "--ideal", "--duration", "0.2", "--json", "--zenoh-config", str(files["robot.nldamp"]),
                               "--telemetry", "--telemetry-every", "1"],
                              capture_output=True, text=True, cwd=REPO, timeout=120)
@@ -170,7 +190,7 @@ def test_a_lockstep_run_through_the_router_with_the_robot_and_simulator_certific
         sim.communicate(timeout=30)
     assert run.returncode == 0, run.stderr
     report = json.loads(run.stdout)
-    assert report["cycles"] == 200 and report["faults"] == []
+    assert report["cycles"] == (100 if mode else 200) and report["faults"] == []
     time.sleep(0.5)
     sub.undeclare()  # type: ignore[no-untyped-call]
     assert got and decode_telemetry(got[-1])["cycle"] > 0
@@ -180,12 +200,9 @@ def test_a_node_without_a_certificate_of_the_cell_cannot_connect(cell: Cell, tmp
     other = tmp_path / "other"
     subprocess.run([str(DEPLOY / "make-certs.sh"), str(other), "localhost", "robot.nldamp"], check=True,
                    capture_output=True)  # a valid-looking robot certificate from another CA
-    tls = "transport/link/tls/"
     cfg = _config(DEPLOY / "client.json5", **{
         "connect/endpoints": [f"tls/localhost:{cell.port}"], "connect/timeout_ms": 2000,
         "connect/exit_on_failure": True,
-        tls + "root_ca_certificate": str(cell.certs / "ca.pem"),
-        tls + "connect_certificate": str(other / "robot.nldamp.pem"),
-        tls + "connect_private_key": str(other / "robot.nldamp.key")})
+        **_tls(cell.certs / "ca.pem", other / "robot.nldamp.pem", other / "robot.nldamp.key", "connect")})
     with pytest.raises(zenoh.ZError):
         zenoh.open(cfg).close()

@@ -32,7 +32,18 @@ from nldamp.errors import BackendError, ConfigError, PeerLost
 from nldamp.hal.base import ForceSensor, Robot
 from nldamp.hal.registry import check_options
 from nldamp.hal.zenoh.session import DEFAULT_ENDPOINT, open_session
-from nldamp.hal.zenoh.wire import Op, State, Step, ZenohError, alive_key, decode_state, state_key, step_key, torque_key
+from nldamp.hal.zenoh.wire import (
+    Op,
+    State,
+    Step,
+    ZenohError,
+    alive_key,
+    decode_state,
+    realtime_publisher,
+    state_key,
+    step_key,
+    torque_key,
+)
 from nldamp.model.base import Vec
 from nldamp.runtime.clock import DeviceClock
 from nldamp.types import Clock, JointState, Wrench
@@ -60,22 +71,27 @@ class ZenohLink:
         self.received = self.malformed = 0
         if realtime:
             self._states = session.declare_subscriber(state_key(robot), self._on_state)
-            self._torque = session.declare_publisher(torque_key(robot), express=True,
-                                                     congestion_control=zenoh.CongestionControl.DROP,
-                                                     priority=zenoh.Priority.REAL_TIME)
+            self._torque = realtime_publisher(session, torque_key(robot))
+
+    def _check_joints(self, state: State) -> State:
+        if state.q.shape != (self.n,):
+            raise ZenohError(f"the simulator has {state.q.shape[0]} joints, this robot {self.n}")
+        return state
+
+    def _check_alive(self) -> None:
+        if self._gone:
+            raise PeerLost(f"the simulator of robot {self.robot!r} is gone (its liveliness token was withdrawn)")
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         try:
-            state = decode_state(sample.payload.to_bytes())
-            if state.q.shape != (self.n,):
-                raise ZenohError(f"the simulator has {state.q.shape[0]} joints, this robot {self.n}")
+            state = self._check_joints(decode_state(sample.payload.to_bytes()))
         except ZenohError:
             self.malformed += 1
             return
         self.received += 1
-        self.latest = state  # one reference swap: the loop's thread reads it whole
         if isinstance(self.clock, DeviceClock):
-            self.clock.tick(state.t)
+            self.clock.tick(state.t)  # before the state is seen: its time is the clock's
+        self.latest = state  # one reference swap: the loop's thread reads it whole
 
     def wait_state(self, timeout: float) -> None:
         end = time.monotonic() + timeout
@@ -86,16 +102,19 @@ class ZenohLink:
             time.sleep(0.005)
 
     def put_torque(self, tau: Vec) -> None:
-        if self._gone:
-            raise PeerLost(f"the simulator of robot {self.robot!r} is gone (its liveliness token was withdrawn)")
+        """One torque command, stamped with the time of the state it answers (the latest read)."""
+        self._check_alive()
         self.seq += 1
-        self._torque.put(Step(Op.STEP, self.seq, self.clock.now(), tau).encode())
+        answered = self.clock.now() if self.latest is None else self.latest.t
+        self._torque.put(Step(Op.STEP, self.seq, answered, tau).encode())
 
     def latest_state(self) -> State:
-        if self._gone:
-            raise PeerLost(f"the simulator of robot {self.robot!r} is gone (its liveliness token was withdrawn)")
+        self._check_alive()
         if self.latest is None:
             raise BackendError("no state from the simulator yet")
+        if self.latest.holding:
+            raise BackendError(f"the simulator of robot {self.robot!r} holds its safe torque: it had no torque "
+                               f"command for too long and takes none until enabled again")
         return self.latest
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
@@ -114,8 +133,7 @@ class ZenohLink:
 
     def request(self, op: Op, tau: Vec | None = None) -> State | None:
         """One Step; the reply's state, or None if none came within the timeout."""
-        if self._gone:
-            raise PeerLost(f"the simulator of robot {self.robot!r} is gone (its liveliness token was withdrawn)")
+        self._check_alive()
         self.seq += 1
         torque = self.pending if tau is None else tau
         payload = Step(op, self.seq, self.clock.now(), np.asarray(torque, dtype=float)).encode()
@@ -132,11 +150,9 @@ class ZenohLink:
         ok = replies[0].ok
         if ok is None:
             raise BackendError(f"the simulator answered with an error: {replies[0].err}")
-        state = decode_state(ok.payload.to_bytes())
+        state = self._check_joints(decode_state(ok.payload.to_bytes()))
         if state.seq != self.seq:
             raise ZenohError(f"reply to request {state.seq}, expected {self.seq}")
-        if state.q.shape != (self.n,):
-            raise ZenohError(f"the simulator has {state.q.shape[0]} joints, this robot {self.n}")
         self.state = state
         return state
 

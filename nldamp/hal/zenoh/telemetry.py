@@ -80,17 +80,21 @@ class TelemetryPublisher:
                                               express=True)
         self._fault_pub = session.declare_publisher(fault_key(robot))
 
-    def __call__(self, row: np.void) -> None:
-        self._n += 1
+    def _send_faults(self) -> None:
         if self._faults is not None and len(self._faults) > self._sent_faults:
             for fault in self._faults[self._sent_faults:]:
                 self._fault_pub.put(json.dumps(fault.to_dict(), default=str).encode())
             self._sent_faults = len(self._faults)
+
+    def __call__(self, row: np.void) -> None:
+        self._n += 1
+        self._send_faults()
         if self._n % self.decimation:
             return
         self._pub.put(encode_telemetry(row))
         self.published += 1
 
     def close(self) -> None:
+        self._send_faults()  # one raised after the last cycle (the loop aborting) too
         self._fault_pub.undeclare()  # type: ignore[no-untyped-call]
         self._pub.undeclare()  # type: ignore[no-untyped-call]

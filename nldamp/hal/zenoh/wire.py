@@ -26,7 +26,8 @@ State reply (``MAGIC_STATE``): u8 magic, u8 version, u8 flags, u8 n, u32 seq (th
 real time the latest torque command applied, 0 before the first),
 u64 joint sample sequence, f64 t [s], f64 q[n] [rad], f64 q̇[n] [rad/s], u64 sensor sequence, f64 F/T
 in the sensor frame [6] (N, N m); flags bit 0: the F/T sample is valid (bit clear: lost, the six
-values are NaN). An error reply is UTF-8 text starting with ``error:``.
+values are NaN); bit 1: the simulator holds its safe torque (commands stopped) and takes none.
+An error reply is UTF-8 text starting with ``error:``.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ import struct
 from dataclasses import dataclass
 
 import numpy as np
+import zenoh
 
 from nldamp.errors import BackendError, ConfigError
 
@@ -48,6 +50,7 @@ _HEAD = struct.Struct("<BBBBId")
 _STATE_HEAD = struct.Struct("<BBBBIQd")
 _SENSOR_SEQ = struct.Struct("<Q")
 FT_VALID = 1
+HOLDING = 2
 
 
 class ZenohError(BackendError):
@@ -66,6 +69,13 @@ def key(robot: str, leaf: str) -> str:
     if not robot or any(c in robot for c in "/*$?#") or robot.strip() != robot:
         raise ConfigError(f"robot id must be one key segment without / * $ ? # or spaces, got {robot!r}")
     return f"nldamp/v{VERSION}/{robot}/{leaf}"
+
+
+def realtime_publisher(session: zenoh.Session, key_expr: str) -> zenoh.Publisher:
+    """A publisher of a real-time stream (states, torques): sent at once, top priority, and dropped
+    rather than queued — a late state or torque is worth nothing."""
+    return session.declare_publisher(key_expr, express=True, congestion_control=zenoh.CongestionControl.DROP,
+                                     priority=zenoh.Priority.REAL_TIME)
 
 
 def step_key(robot: str) -> str:
@@ -131,10 +141,11 @@ class State:
     qd: np.ndarray
     sensor_seq: int
     wrench: np.ndarray | None  #: (6,) in the sensor frame, None if the sample was lost
+    holding: bool = False  #: real time: the simulator holds its safe torque
 
     def encode(self) -> bytes:
         n = int(self.q.shape[0])
-        flags = FT_VALID if self.wrench is not None else 0
+        flags = (FT_VALID if self.wrench is not None else 0) | (HOLDING if self.holding else 0)
         w = np.full(6, np.nan) if self.wrench is None else self.wrench
         return (_STATE_HEAD.pack(MAGIC_STATE, VERSION, flags, n, self.seq, self.joint_seq, self.t)
                 + np.concatenate([self.q, self.qd]).astype("<f8").tobytes()
@@ -152,4 +163,5 @@ def decode_state(data: bytes) -> State:
     v = np.frombuffer(data, dtype="<f8", count=2 * n, offset=_STATE_HEAD.size).astype(float)
     (sensor_seq,) = _SENSOR_SEQ.unpack_from(data, _STATE_HEAD.size + 16 * n)
     w = np.frombuffer(data, dtype="<f8", count=6, offset=_STATE_HEAD.size + 16 * n + 8).astype(float)
-    return State(seq, joint_seq, t, v[:n], v[n:], sensor_seq, w if flags & FT_VALID else None)
+    return State(seq, joint_seq, t, v[:n], v[n:], sensor_seq, w if flags & FT_VALID else None,
+                 bool(flags & HOLDING))
