@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import logging
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -25,6 +27,7 @@ from nldamp.types import Clock
 if TYPE_CHECKING:
     from nldamp.hal.base import ForceSensor, Robot
     from nldamp.hal.can.config import CanConfig
+    from nldamp.runtime.loop import ControlLoop
     from nldamp.sim.session import Session
 
 
@@ -256,28 +259,38 @@ def _zenoh_services(args: argparse.Namespace, session: Session) -> Iterator[None
     if args.telemetry and not args.zenoh_config:
         raise NldampError("--telemetry publishes through --zenoh-config (a router); on loopback use --zenoh-listen")
     loop = session.loop
-    inner = loop.observer
     with contextlib.ExitStack() as undo:  # each part closed, in reverse, however far the set-up got
         z = open_session(listen=args.zenoh_listen, config_file=args.zenoh_config)
         undo.callback(z.close)
         telemetry = TelemetryPublisher(z, args.robot, args.telemetry_every, faults=loop.report.faults)
         undo.callback(telemetry.close)
         undo.callback(CommandServer(z, loop, args.robot).close)
-
-        def observe(row: np.void) -> None:
-            if inner is not None:
-                inner(row)
-            telemetry(row)
-
-        loop.observer = observe
-        undo.callback(setattr, loop, "observer", inner)
+        undo.enter_context(_observing(loop, telemetry))
         yield
+
+
+@contextlib.contextmanager
+def _observing(loop: ControlLoop, observer: Callable[[np.void], None]) -> Iterator[None]:
+    """``observer`` sees every cycle too, after the loop's own observer, while inside."""
+    inner = loop.observer
+
+    def both(row: np.void) -> None:
+        if inner is not None:
+            inner(row)
+        observer(row)
+
+    loop.observer = both
+    try:
+        yield
+    finally:
+        loop.observer = inner
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     import signal
 
     from nldamp.runtime.clock import configure_realtime
+    from nldamp.runtime.notify import LoopNotifier, Notifier
 
     scenario = Scenario(duration=args.duration, force=args.force, gap=args.gap, tilt=args.tilt)
     if args.backend != "can" and args.channel:
@@ -289,15 +302,24 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"realtime: {note}", file=sys.stderr)
     stop: list[int] = []
     previous = signal.signal(signal.SIGTERM, lambda signum, _frame: stop.append(signum))
+    notifier = Notifier()  # systemd's, when run as its Type=notify service
+    if os.environ.get("JOURNAL_STREAM"):  # our output goes to the journal: give it the structure too
+        from nldamp.runtime.journal import JournalHandler
+
+        logging.getLogger().addHandler(JournalHandler())
     try:
         session = _open_session(args, scenario)
         try:
-            with _zenoh_services(args, session):
-                metrics = session.run(should_stop=lambda: bool(stop))  # SIGTERM: leave the loop, then close
+            with _zenoh_services(args, session), _observing(session.loop, LoopNotifier(notifier)):
+                # SIGTERM: leave the loop, then close
+                metrics = session.run(should_stop=lambda: bool(stop), until_stopped=args.until_stopped)
+            if stop:
+                notifier.stopping("SIGTERM: commanding the safe state, closing the backends")
         finally:
             session.close()  # the safe state: drives disabled, backends closed
     finally:
         signal.signal(signal.SIGTERM, previous)
+        notifier.close()
     report = session.loop.report
     payload = {**report.summary(), "metrics": metrics.to_dict()}
     bus = getattr(session.loop.robot, "master", None)
@@ -541,6 +563,10 @@ def build_parser() -> argparse.ArgumentParser:
                           "which a lockstep run then reproduces (default: a real sensor — noise, a bias tared "
                           "at start, one sample late — the Kalman filter, F_r ramped)")
     run.add_argument("--seed", type=int, default=0, help="seed of the simulated sensor noise")
+    run.add_argument("--until-stopped", action="store_true",
+                     help="run until SIGTERM (a service), not the scenario's --duration; with NOTIFY_SOCKET "
+                          "set (systemd, Type=notify) READY=1 at the first running cycle, WATCHDOG=1 from "
+                          "the cycles (WatchdogSec=), STOPPING=1 on SIGTERM")
     run.add_argument("--rt", action="store_true",
                      help="ask for SCHED_FIFO, mlockall (and --cpu affinity); refusals are reported")
     run.add_argument("--cpu", type=int, default=None, help="with --rt: pin the control thread to this CPU")

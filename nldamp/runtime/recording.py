@@ -55,14 +55,14 @@ def _mcap() -> Any:
     return mcap
 
 
-def _jsonable(v: Any) -> Any:
+def jsonable(v: Any) -> Any:
     """Plain JSON all the way down: arrays as lists, NaN and ±inf as null (JSON has neither)."""
     if isinstance(v, np.ndarray):
-        return [_jsonable(x) for x in v.tolist()]
+        return [jsonable(x) for x in v.tolist()]
     if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
+        return {str(k): jsonable(x) for k, x in v.items()}
     if isinstance(v, list | tuple):
-        return [_jsonable(x) for x in v]
+        return [jsonable(x) for x in v]
     if isinstance(v, float | np.floating):
         return float(v) if math.isfinite(v) else None
     if isinstance(v, np.integer):
@@ -98,7 +98,7 @@ class Recorder:
             channel = self._channels[kind, robot] = self._writer.register_channel(
                 topic=f"/nldamp/{robot}/{kind}", message_encoding="json", schema_id=self._schemas[kind])
         ns = time.time_ns() if stamp is None else int(stamp * 1e9)
-        data = json.dumps(_jsonable({"robot": robot, **msg}), allow_nan=False, default=str).encode()
+        data = json.dumps(jsonable({"robot": robot, **msg}), allow_nan=False, default=str).encode()
         self._writer.add_message(channel_id=channel, log_time=ns, data=data, publish_time=ns, sequence=self.messages)
         self.messages += 1
         if kind == "fault" or time.monotonic() - self._flushed >= self.flush_every:

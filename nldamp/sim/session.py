@@ -113,15 +113,18 @@ class Session:
     world: SimWorld | None = None
     trace: MeasuredTrace | None = None
 
-    def run(self, should_stop: Callable[[], bool] | None = None) -> ForceMetrics:
-        """Run the scenario's duration (or until ``should_stop()``) through the loop; metrics from
-        the loop's first cycle on (a tare before it takes time with the drives off)."""
-        self.loop.run(self.scenario.f_ref, duration=self.scenario.duration, should_stop=should_stop)
+    def run(self, should_stop: Callable[[], bool] | None = None, until_stopped: bool = False) -> ForceMetrics:
+        """Run the scenario's duration — or, ``until_stopped``, as long as ``should_stop()`` is
+        false (a service) — through the loop; metrics from the loop's first cycle on (a tare before
+        it takes time with the drives off)."""
+        self.loop.run(self.scenario.f_ref, duration=None if until_stopped else self.scenario.duration,
+                      should_stop=should_stop)
         t0 = self.loop.t_active
         if self.world is None:
             assert self.trace is not None
             return self.trace.metrics(self.scenario, t0)
-        self.world.advance_to(t0 + self.scenario.duration)  # the last period's plant steps
+        ran = self.loop.report.cycles * self.loop.config.period if until_stopped else self.scenario.duration
+        self.world.advance_to(t0 + ran)  # the last period's plant steps
         t, _, w = self.world.trace()
         keep = t >= t0 - 1e-12
         return trace_metrics(self.scenario, t[keep] - t0, w[keep])

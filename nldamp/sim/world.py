@@ -9,6 +9,7 @@ with the tool's weight, and corrupted by a :class:`~nldamp.sim.sensor.SensorMode
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
@@ -42,8 +43,9 @@ class SimWorld:
         self._w: list[Mat] = [plant.wrench[None, :]]
         self._sensor_off = np.zeros(6)
         #: injected faults, for tests and demos: "freeze" (the world stops: every sample goes
-        #: stale), "drop" (F/T samples lost), "nan" (F/T samples NaN), "spike" (±SPIKE on every
-        #: F/T sample, alternating in sign: a sensor that has gone bad)
+        #: stale), "hang" (the world blocks whoever advances it until the fault is removed: a
+        #: driver call that never returns), "drop" (F/T samples lost), "nan" (F/T samples NaN),
+        #: "spike" (±SPIKE on every F/T sample, alternating in sign: a sensor that has gone bad)
         self.inject: set[str] = set()
         self._spike_sign = 1.0
 
@@ -53,6 +55,8 @@ class SimWorld:
 
     def advance_to(self, t: float) -> None:
         """Advance whole plant steps up to time ``t`` [s] under the held torque (or the brakes)."""
+        while "hang" in self.inject:
+            time.sleep(1e-3)
         if "freeze" in self.inject:
             return
         target = math.floor(t / self.plant.dt + 1e-6)

@@ -1,0 +1,185 @@
+"""The service: deploy/nldamp.service checked by systemd's own tooling, and the sd_notify protocol
+of `nldamp run --until-stopped` against a real AF_UNIX datagram socket standing in for systemd."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import re
+import shutil
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from nldamp.control import PRESETS
+from nldamp.runtime.journal import JournalHandler
+from nldamp.runtime.notify import LoopNotifier, Notifier
+from nldamp.runtime.safety import Fault, FaultCode
+from nldamp.sim.scenario import Scenario
+from nldamp.sim.session import sim_session
+from tests.integration._zenoh import REPO, wait_for
+
+UNIT = REPO / "deploy" / "nldamp.service"
+analyze = pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="needs systemd-analyze (systemd)")
+
+
+def _unit_here(tmp_path: Path) -> Path:
+    """The unit with ExecStart pointing at this checkout's nldamp (verify checks that it exists)."""
+    nldamp = Path(sys.executable).with_name("nldamp")
+    unit = tmp_path / "nldamp.service"
+    unit.write_text(UNIT.read_text().replace("/opt/nldamp/venv/bin/nldamp", str(nldamp)))
+    return unit
+
+
+@analyze
+def test_systemd_analyze_verify_accepts_the_unit_without_a_warning(tmp_path: Path) -> None:
+    out = subprocess.run(["systemd-analyze", "verify", str(_unit_here(tmp_path))], capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout == "" and out.stderr == "", out.stderr
+
+
+@analyze
+def test_the_units_exposure_is_3_or_lower(tmp_path: Path) -> None:
+    out = subprocess.run(["systemd-analyze", "security", "--offline=yes", str(_unit_here(tmp_path))],
+                         capture_output=True, text=True)
+    level = re.search(r"Overall exposure level for nldamp\.service: ([0-9.]+)", out.stdout)
+    assert level, out.stdout + out.stderr
+    assert float(level.group(1)) <= 3.0, out.stdout
+
+
+@pytest.fixture
+def notify_socket(tmp_path: Path) -> Iterator[tuple[str, socket.socket]]:
+    path = str(tmp_path / "notify")
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(path)
+    sock.settimeout(0.05)
+    yield path, sock
+    sock.close()
+
+
+def _drain(sock: socket.socket, seconds: float) -> list[str]:
+    """Every datagram that comes within ``seconds``."""
+    got: list[str] = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        with contextlib.suppress(TimeoutError):
+            got.append(sock.recv(4096).decode())
+    return got
+
+
+def test_the_service_says_ready_pings_the_watchdog_and_says_stopping_on_sigterm(
+        notify_socket: tuple[str, socket.socket]) -> None:
+    path, sock = notify_socket
+    # lockstep: the cycles run as fast as they can, deterministic; the pings are timed by the wall
+    proc = subprocess.Popen([sys.executable, "-m", "nldamp.cli", "run", "--backend", "sim", "--until-stopped",
+                             "--lockstep", "--ideal", "--json"], cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE,
+                            text=True, env={"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "200000",
+                                            "PATH": "/usr/bin:/bin", "HOME": str(Path.home())})
+    try:
+        got: list[str] = []
+        deadline = time.monotonic() + 60
+        while not any("READY=1" in m for m in got):  # start-up: imports, the numba cache, enabling
+            assert time.monotonic() < deadline and proc.poll() is None, got
+            got += _drain(sock, 0.2)
+        assert "READY=1" in got[0] and "STATUS=running" in got[0]  # nothing before READY
+        pings = [m for m in _drain(sock, 1.0) if m == "WATCHDOG=1"]
+        assert len(pings) >= 3  # every half of the 200 ms interval, from the running loop
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+        tail = _drain(sock, 0.2)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    assert any(m.startswith("STOPPING=1") for m in tail), tail
+    assert '"cycles"' in out
+
+
+def test_a_stalled_loop_stops_pinging_the_watchdog(notify_socket: tuple[str, socket.socket]) -> None:
+    path, sock = notify_socket
+    session = sim_session(Scenario(duration=60.0), PRESETS["nonlinear_damping"], 1000.0, lockstep=False,
+                          ideal=True)
+    notifier = Notifier(environ={"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "100000"})
+    session.loop.observer = LoopNotifier(notifier)
+    stop = threading.Event()
+    runner = threading.Thread(target=session.run, kwargs={"should_stop": stop.is_set})
+    runner.start()
+    try:
+        wait_for(lambda: session.loop.report.cycles > 100, timeout=30)
+        before = _drain(sock, 0.5)
+        assert before.count("WATCHDOG=1") >= 3
+        session.world.inject.add("hang")  # type: ignore[union-attr]  # the loop's next read never returns …
+        time.sleep(0.05)
+        assert _drain(sock, 0.6) == []  # … and no ping comes
+        session.world.inject.discard("hang")  # type: ignore[union-attr]
+        assert _drain(sock, 0.5).count("WATCHDOG=1") >= 2  # the loop goes on, and so do the pings
+    finally:
+        session.world.inject.discard("hang")  # type: ignore[union-attr]
+        stop.set()
+        runner.join(timeout=30)
+        session.close()
+        notifier.close()
+
+
+def _fields(datagram: bytes) -> dict[str, str]:
+    """Parse the journal's native protocol (both forms) the way journald does."""
+    out, i = {}, 0
+    while i < len(datagram):
+        nl = datagram.index(b"\n", i)
+        line = datagram[i:nl]
+        if b"=" in line:
+            k, v = line.split(b"=", 1)
+            out[k.decode()] = v.decode()
+            i = nl + 1
+        else:
+            (size,) = struct.unpack_from("<Q", datagram, nl + 1)
+            out[line.decode()] = datagram[nl + 9:nl + 9 + size].decode()
+            i = nl + 9 + size + 1
+    return out
+
+
+def test_faults_reach_the_journal_with_their_code_joint_and_values(tmp_path: Path) -> None:
+    path = str(tmp_path / "journal")
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(path)
+    sock.settimeout(5.0)
+    handler = JournalHandler(address=path)
+    log = logging.getLogger("nldamp.runtime.safety")
+    log.addHandler(handler)
+    try:
+        Fault(FaultCode.TORQUE_LIMIT, "joint 2 torque saturated\nfor 40 cycles", 1.25, 1250, joint=1,
+              values={"tau": [1.0, 2.0, float("nan")]}).log()
+        got = _fields(sock.recv(65536))
+    finally:
+        log.removeHandler(handler)
+        handler.close()
+        sock.close()
+    assert got["PRIORITY"] == "3" and got["SYSLOG_IDENTIFIER"] == "nldamp"
+    assert "torque saturated\nfor 40 cycles" in got["MESSAGE"]  # the binary-safe form for a newline
+    assert got["NLDAMP_FAULT_CODE"] == "torque_limit" and got["NLDAMP_JOINT"] == "1"
+    assert json.loads(got["NLDAMP_VALUES"]) == {"tau": [1.0, 2.0, None]}  # plain JSON: NaN as null
+
+
+@pytest.mark.parametrize("bus", ["can0", "can1"])
+def test_the_network_files_bring_up_the_bus_at_the_plans_bit_rate_with_bus_off_restart(bus: str) -> None:
+    import configparser
+
+    from nldamp.cli import build_parser
+
+    ini = configparser.ConfigParser(strict=True, interpolation=None)
+    ini.optionxform = str  # type: ignore[assignment,method-assign]  # systemd's keys are case-sensitive
+    ini.read_string((REPO / "deploy" / f"80-{bus}.network").read_text())
+    assert ini["Match"]["Name"] == bus
+    rate = ini["CAN"]["BitRate"]
+    bits = float(rate[:-1]) * {"K": 1e3, "M": 1e6}[rate[-1]] if rate[-1] in "KM" else float(rate)
+    default = build_parser().parse_args(["run"]).bitrate  # what the bus plan assumes
+    assert bits == default
+    assert ini["CAN"]["RestartSec"].endswith("ms") and int(ini["CAN"]["RestartSec"][:-2]) > 0
