@@ -233,7 +233,7 @@ class ControlLoop:
             # the compiled kernels load before the first device read, not between two of them (a
             # CAN master's heartbeat only goes out with the reads)
             self.warm_up(np.zeros(self.robot.n_joints))
-            q = self.robot.read().q
+            q = self._first_state()
             if self.config.tare_samples:
                 self.tare(q, self.config.tare_samples)
             self._enable_holding(q)
@@ -241,6 +241,20 @@ class ControlLoop:
             self.robot.enable()
         self.state = LoopState.RUNNING
         self._ramp = None
+
+    def _first_state(self) -> Vec:
+        """The joint angles to start from: a fresh state, waiting up to 10 periods for one (a device
+        that ticks by itself may just have been late; one that stays stale fails the start)."""
+        t = self.clock.now()
+        for attempt in range(10):
+            try:
+                return self.robot.read().q
+            except StaleData:
+                if attempt == 9:
+                    raise
+                t += self.config.period
+                self.clock.sleep_until(t)
+        raise AssertionError("unreachable")
 
     def _enable_holding(self, q: Vec) -> None:
         """Enable the drives holding gravity at joint angles q: no drop when the brakes open."""

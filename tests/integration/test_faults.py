@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from nldamp.control import PRESETS
-from nldamp.errors import ConfigError
+from nldamp.errors import ConfigError, StaleData
 from nldamp.runtime.clock import LockstepClock
 from nldamp.runtime.loop import LoopConfig, LoopState
 from nldamp.runtime.safety import FaultCode, SafetyLimits
@@ -241,6 +241,29 @@ def test_a_stall_during_the_start_up_tare_skips_the_stale_sample() -> None:
     world.sensor_sample = stalling  # type: ignore[method-assign]
     _run(session, 0.5)
     assert session.loop.report.faults == [] and session.loop.state is LoopState.RUNNING
+
+
+def test_a_late_first_joint_state_is_waited_for_and_a_dead_one_fails_the_start() -> None:
+    session = _session()
+    world, clock = _world(session), session.clock
+    state = world.joint_state
+    calls = [0]
+
+    def late() -> tuple[np.ndarray, np.ndarray, float, int]:
+        calls[0] += 1
+        if calls[0] == 1:
+            clock.sleep_until(clock.now() + 4 * T)  # the device's first answer comes 4 ms late
+        return state()
+
+    world.joint_state = late  # type: ignore[method-assign]
+    _run(session, 0.1)
+    assert session.loop.report.faults == [] and session.loop.state is LoopState.RUNNING
+    dead = _session()
+    _world(dead).inject.add("freeze")
+    dead.clock.sleep_until(1.0)  # the frozen world's last state is a second old
+    with pytest.raises(StaleData):
+        dead.loop.start()
+    assert not dead.loop.robot.enabled  # nothing moved
 
 
 def test_an_exception_inside_the_loop_disables_the_drives_and_is_recorded() -> None:
