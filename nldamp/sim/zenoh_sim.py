@@ -26,6 +26,7 @@ and commands get an ``error:`` reply (requests) or are counted and dropped (comm
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import threading
@@ -48,6 +49,7 @@ from nldamp.hal.zenoh.wire import (
     step_key,
     torque_key,
 )
+from nldamp.model.base import ArmModel
 from nldamp.runtime.clock import RealTimeClock
 from nldamp.sim.world import SimWorld
 from nldamp.types import Clock
@@ -215,8 +217,23 @@ class ZenohSim:
     def _ticks(self) -> None:
         arm = self.world.plant.arm
         k = self._tick_of(self.world.t)
+        # as the control loop does: what exists now is never scanned again, and the young objects of
+        # each tick are collected in its slack, not whenever the allocator decides (a late tick)
+        gc_was_enabled = gc.isenabled()
+        gc.freeze()
+        gc.disable()
+        try:
+            self._tick_loop(k, arm)
+        finally:
+            gc.unfreeze()
+            if gc_was_enabled:
+                gc.enable()
+
+    def _tick_loop(self, k: int, arm: ArmModel) -> None:
         while not self._stop.is_set():
             k += 1
+            if self.clock.now() < (k - 0.5) * self.period:
+                gc.collect(0)
             self.clock.sleep_until(k * self.period)
             now = self.clock.now()
             if now > (k + 1) * self.period:
