@@ -27,6 +27,8 @@ from nldamp.types import Clock
 if TYPE_CHECKING:
     from nldamp.hal.base import ForceSensor, Robot
     from nldamp.hal.can.config import CanConfig
+    from nldamp.hal.zenoh.telemetry import TelemetryPublisher
+    from nldamp.runtime.config import RunConfig
     from nldamp.runtime.loop import ControlLoop
     from nldamp.sim.session import Session
 
@@ -219,7 +221,8 @@ def _open_session(args: argparse.Namespace, scenario: Scenario) -> Session:
 
     law = _law(args.controller, args)
     if args.backend == "sim":
-        return sim_session(scenario, law, args.rate, lockstep=args.lockstep, ideal=args.ideal, seed=args.seed)
+        return sim_session(scenario, law, args.rate, lockstep=args.lockstep, ideal=args.ideal, seed=args.seed,
+                           limits=args.limits)
     from nldamp.hal import registry
 
     period, _ = periods(scenario, args.rate)
@@ -238,7 +241,7 @@ def _open_session(args: argparse.Namespace, scenario: Scenario) -> Session:
             config=_can_config(args, period, args.lockstep), clock=clock, interface=args.interface,
             channel=args.channel.split(","), bitrate=args.bitrate, allow_overload=args.allow_overload)
     try:
-        return backend_session(scenario, law, robot, sensor, clock, args.rate, ideal=args.ideal)
+        return backend_session(scenario, law, robot, sensor, clock, args.rate, ideal=args.ideal, limits=args.limits)
     except BaseException:
         robot.close()
         sensor.close()
@@ -246,11 +249,11 @@ def _open_session(args: argparse.Namespace, scenario: Scenario) -> Session:
 
 
 @contextlib.contextmanager
-def _zenoh_services(args: argparse.Namespace, session: Session) -> Iterator[None]:
+def _zenoh_services(args: argparse.Namespace, session: Session) -> Iterator[TelemetryPublisher | None]:
     """With --zenoh-listen or --telemetry (then through --zenoh-config, e.g. a router): telemetry
     every --telemetry-every cycles, faults, and the command queryable."""
     if not (args.zenoh_listen or args.telemetry):
-        yield
+        yield None
         return
     from nldamp.hal.zenoh.commands import CommandServer
     from nldamp.hal.zenoh.session import open_session
@@ -266,7 +269,7 @@ def _zenoh_services(args: argparse.Namespace, session: Session) -> Iterator[None
         undo.callback(telemetry.close)
         undo.callback(CommandServer(z, loop, args.robot).close)
         undo.enter_context(_observing(loop, telemetry))
-        yield
+        yield telemetry
 
 
 @contextlib.contextmanager
@@ -286,13 +289,59 @@ def _observing(loop: ControlLoop, observer: Callable[[np.void], None]) -> Iterat
         loop.observer = inner
 
 
+def _from_config(args: argparse.Namespace) -> tuple[argparse.Namespace, RunConfig]:
+    """``nldamp run --config FILE``: the file's options (no other option beside it but --json)."""
+    from nldamp.runtime.config import load
+
+    defaults = vars(build_parser().parse_args(["run"]))
+    extra = sorted(k for k, v in vars(args).items() if k not in ("config", "json", "func") and v != defaults.get(k))
+    if extra:
+        flags = ", ".join("--" + x.replace("_", "-") for x in extra)
+        raise NldampError(f"with --config the file says it all; drop {flags}")
+    config = load(args.config)
+    options = config.options()
+    options.json, options.func, options.config = args.json, args.func, args.config
+    logging.getLogger().setLevel(config.get("logging", "level").upper())
+    return options, config
+
+
+def _reload(config: RunConfig, telemetry: TelemetryPublisher | None) -> RunConfig:
+    """SIGHUP: re-read the file; apply what can change safely (RELOADABLE), say what needs a restart."""
+    from nldamp.runtime.config import RELOADABLE, RunConfig, load
+
+    log = logging.getLogger("nldamp.cli")
+    try:
+        new = load(config.source)
+    except NldampError as exc:
+        log.error("reload refused, running on as before: %s", exc)
+        return config
+    changed = {(s, k) for s, keys in new.values.items() for k, v in keys.items() if config.values[s][k] != v}
+    if telemetry is not None and ("telemetry", "every") in changed:
+        telemetry.decimation = new.get("telemetry", "every")
+    logging.getLogger().setLevel(new.get("logging", "level").upper())
+    later = sorted(f"{s}.{k}" for s, k in changed - RELOADABLE)
+    if later:
+        log.warning("reloaded %s; these take a restart (nothing that moves the robot changes live): %s",
+                    config.source, ", ".join(later))
+    else:
+        log.warning("reloaded %s", config.source)
+    running = {s: dict(keys) for s, keys in config.values.items()}  # what the loop runs with from now on
+    for s, k in RELOADABLE:
+        running[s][k] = new.values[s][k]
+    return RunConfig(running, config.source)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     import signal
 
     from nldamp.runtime.clock import configure_realtime
     from nldamp.runtime.notify import LoopNotifier, Notifier
 
-    scenario = Scenario(duration=args.duration, force=args.force, gap=args.gap, tilt=args.tilt)
+    config = None
+    if args.config:
+        args, config = _from_config(args)
+    scenario = Scenario(arm=args.arm or Scenario().arm, duration=args.duration, force=args.force, gap=args.gap,
+                        tilt=args.tilt)
     if args.backend != "can" and args.channel:
         raise NldampError("--channel belongs to --backend can")
     if args.backend != "zenoh" and args.connect:
@@ -301,7 +350,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     for note in notes:
         print(f"realtime: {note}", file=sys.stderr)
     stop: list[int] = []
+    hup: list[int] = []
     previous = signal.signal(signal.SIGTERM, lambda signum, _frame: stop.append(signum))
+    previous_hup = signal.signal(signal.SIGHUP, lambda signum, _frame: hup.append(signum)) if config else None
     notifier = Notifier()  # systemd's, when run as its Type=notify service
     if os.environ.get("JOURNAL_STREAM"):  # our output goes to the journal: give it the structure too
         from nldamp.runtime.journal import JournalHandler
@@ -310,15 +361,23 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         session = _open_session(args, scenario)
         try:
-            with _zenoh_services(args, session), _observing(session.loop, LoopNotifier(notifier)):
-                # SIGTERM: leave the loop, then close
-                metrics = session.run(should_stop=lambda: bool(stop), until_stopped=args.until_stopped)
+            with _zenoh_services(args, session) as telemetry, _observing(session.loop, LoopNotifier(notifier)):
+                def should_stop() -> bool:  # between two cycles: SIGTERM leaves the loop, SIGHUP reloads
+                    nonlocal config
+                    if hup and config is not None:
+                        hup.clear()
+                        config = _reload(config, telemetry)
+                    return bool(stop)
+
+                metrics = session.run(should_stop=should_stop, until_stopped=args.until_stopped)
             if stop:
                 notifier.stopping("SIGTERM: commanding the safe state, closing the backends")
         finally:
             session.close()  # the safe state: drives disabled, backends closed
     finally:
         signal.signal(signal.SIGTERM, previous)
+        if previous_hup is not None:
+            signal.signal(signal.SIGHUP, previous_hup)
         notifier.close()
     report = session.loop.report
     payload = {**report.summary(), "metrics": metrics.to_dict()}
@@ -428,6 +487,25 @@ def cmd_monitor(args: argparse.Namespace) -> int:
                 if ticks % 4 == 0:
                     print(json.dumps(monitor.summary()), flush=True)
     print(json.dumps({"robots": monitor.summary(), "recorded": recorder.messages if recorder else 0}), flush=True)
+    return 0
+
+
+def cmd_config_check(args: argparse.Namespace) -> int:
+    from nldamp.runtime.config import load
+
+    config = load(args.file)
+    v = config.values
+    duration = v["task"]["duration"]
+    print(f"{args.file}: ok — robot {v['robot']['id']!r} ({config.arm.n_joints} joints), backend "
+          f"{v['backend']['kind']}, {v['controller']['preset']} at {v['loop']['rate']:g} Hz, "
+          f"F_r {v['task']['force']:g} N, " + ("until stopped" if duration == 0 else f"for {duration:g} s"))
+    return 0
+
+
+def cmd_config_example(args: argparse.Namespace) -> int:
+    from nldamp.runtime.config import example
+
+    print(example(args.backend), end="")
     return 0
 
 
@@ -549,6 +627,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run the paper's scenario through the ControlLoop — the loop that drives a robot — "
                     "on a backend, in real time (default) or lockstep, and print loop statistics, the "
                     "force metrics and any fault. Exit status 1 if a fault stopped the arm.")
+    run.add_argument("--config", default=None, metavar="FILE.toml",
+                     help="everything below from a TOML file (`nldamp config example`), checked before anything "
+                          "starts; SIGHUP reloads what can change live (telemetry rate, log level)")
     run.add_argument("--backend", choices=["sim", "can", "zenoh"], default="sim",
                      help="device backend: sim (default), the in-process simulator; can, CiA 402 drives and an "
                           "ATI sensor on SocketCAN (e.g. served by `nldamp can-sim`); zenoh, the simulator "
@@ -596,7 +677,19 @@ def build_parser() -> argparse.ArgumentParser:
                                             "half a period; 1 s with --lockstep)")
     can_opts.add_argument("--allow-overload", action="store_true",
                           help="run even if the bus plan's load is above 90 %%")
-    run.set_defaults(func=cmd_run)
+    run.set_defaults(func=cmd_run, arm=None, limits=None)
+
+    cfg = sub.add_parser("config", help="check a config file, or write an example",
+                         description="`nldamp config check FILE`: every problem of a `nldamp run --config` file, "
+                                     "each with its key, value and what is allowed (exit 2), or what it runs. "
+                                     "`nldamp config example [--backend sim|zenoh|can]`: a commented file.")
+    cfg_sub = cfg.add_subparsers(dest="config_command", required=True)
+    check = cfg_sub.add_parser("check", help="check a config file")
+    check.add_argument("file", metavar="FILE.toml")
+    check.set_defaults(func=cmd_config_check)
+    ex = cfg_sub.add_parser("example", help="print a commented config file")
+    ex.add_argument("--backend", choices=["sim", "zenoh", "can"], default="sim")
+    ex.set_defaults(func=cmd_config_example)
 
     zs = sub.add_parser(
         "sim", help="serve the simulated arm over Zenoh (lockstep or real time)",

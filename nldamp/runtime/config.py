@@ -1,0 +1,282 @@
+"""``nldamp run --config FILE``: the service's TOML file, checked before anything starts.
+
+One table per part — ``[robot]``, ``[backend]``, ``[zenoh]``, ``[can]``, ``[controller]``,
+``[task]``, ``[limits]``, ``[loop]``, ``[telemetry]``, ``[logging]`` — with the keys of
+:data:`SCHEMA` (each with its type, default, bounds and meaning). :func:`load` reads a file and
+returns a :class:`RunConfig` or raises one ConfigError listing *every* problem, each naming the
+key, the bad value and what is allowed; unknown tables and keys are errors. The file fills the
+same options as ``nldamp run``'s flags (:meth:`RunConfig.options`), so both run one path.
+:func:`example` writes a commented file for a backend (the ones in ``deploy/`` are its output).
+What a reload (SIGHUP) may change without a restart: :data:`RELOADABLE`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from nldamp.control.controller import PRESETS
+from nldamp.errors import ConfigError
+from nldamp.model.planar import PlanarArm
+from nldamp.runtime.safety import SafetyLimits
+
+
+@dataclass(frozen=True)
+class Key:
+    kind: str  #: str, bool, int, float, ints, floats, strs
+    default: Any  #: None: optional, absent unless given
+    help: str
+    dest: str | None = None  #: the `nldamp run` option it fills
+    choices: tuple[str, ...] = ()
+    low: float | None = None  #: lower bound of a number (each element of a list)
+    above: bool = False  #: the bound is strict
+    per_joint: bool = False  #: a list with one value per joint
+    hex: bool = False  #: written in hex in examples
+
+
+_LEVELS = ("debug", "info", "warning", "error")
+SCHEMA: dict[str, dict[str, Key]] = {
+    "robot": {
+        "id": Key("str", "arm", "robot id: one segment of the Zenoh key expressions", "robot"),
+        "model": Key("str", "planar", "arm model: a planar arm of point masses", choices=("planar",)),
+        "masses": Key("floats", [10.0, 8.0, 6.0], "point mass at the end of each link [kg]", low=0, above=True),
+        "lengths": Key("floats", [1.0, 0.8, 0.6], "link lengths [m]", low=0, above=True, per_joint=True),
+        "gravity": Key("float", 9.81, "gravity along −y of the base frame [m/s²]", low=0),
+    },
+    "backend": {
+        "kind": Key("str", "sim", "where the arm is", "backend", choices=("sim", "zenoh", "can")),
+        "ideal": Key("bool", False, "exact sensor, no filter, F_r stepped (simulation studies)", "ideal"),
+        "seed": Key("int", 0, "seed of the simulated sensor noise (sim)", "seed"),
+        "gap": Key("float", 0.05, "simulated workpiece: tool tip to surface at start [m] (sim)", "gap", low=0),
+        "tilt": Key("float", 0.1, "simulated workpiece: tool angle minus surface normal [rad] (sim)", "tilt"),
+    },
+    "zenoh": {
+        "connect": Key("str", "tcp/127.0.0.1:7447", "the simulator's endpoint (kind = zenoh)", "connect"),
+        "config": Key("str", "", "a Zenoh config file for every session (a router, mTLS: deploy/zenoh)",
+                      "zenoh_config"),
+    },
+    "can": {
+        "interface": Key("str", "socketcan", "python-can interface", "interface"),
+        "channels": Key("strs", ["can0"], "the buses, e.g. [\"can0\", \"can1\"]", "channel"),
+        "bitrate": Key("int", 1_000_000, "nominal bit rate, for the bus plan [bit/s]", "bitrate", low=0, above=True),
+        "nodes": Key("ints", [1, 2, 3], "CiA 402 node id of each joint's drive", "nodes", low=1, per_joint=True),
+        "joint_buses": Key("ints", None, "bus index of each joint (default all on the first)", "joint_buses", low=0,
+                           per_joint=True),
+        "sensor_bus": Key("int", 0, "bus index of the ATI sensor", "sensor_bus", low=0),
+        "ati_base": Key("int", 0x68, "ATI base CAN id (outside the CANopen ranges)", "ati_base", low=0, hex=True),
+        "response_timeout": Key("float", None, "seconds to wait for a cycle's frames (default half a period)",
+                                "response_timeout", low=0, above=True),
+        "allow_overload": Key("bool", False, "run even if the bus plan's load is above 90 %", "allow_overload"),
+    },
+    "controller": {
+        "preset": Key("str", "nonlinear_damping", "force law", "controller", choices=tuple(PRESETS)),
+        "ka": Key("floats", None, "K_Ap override, x, y, φ (> 0)", "ka", low=0, above=True),
+        "kv": Key("floats", None, "K_Vp override, x, y, φ (≥ 0)", "kv", low=0),
+        "alpha": Key("floats", None, "α override, x, y, φ (≥ 0)", "alpha", low=0),
+        "sigma": Key("floats", None, "σ override, x, y, φ (> 0)", "sigma", low=0, above=True),
+    },
+    "task": {
+        "force": Key("float", 20.0, "|F_r| along the surface normal [N]", "force", low=0, above=True),
+        "duration": Key("float", 0.0, "seconds to run; 0: until SIGTERM (the service)", low=0),
+    },
+    "limits": {
+        "max_force": Key("float", 150.0, "contact force |F_xy| that stops the arm [N]", low=0, above=True),
+        "max_moment": Key("float", 20.0, "contact moment |τ_z| that stops the arm [N m]", low=0, above=True),
+        "tau_max": Key("floats", [10_000.0] * 3, "joint torque limit [N m]", low=0, above=True, per_joint=True),
+        "qd_max": Key("floats", [5.0] * 3, "joint speed limit [rad/s]", low=0, above=True, per_joint=True),
+        "q_min": Key("floats", [-math.pi] * 3, "joint angle lower limit [rad]", per_joint=True),
+        "q_max": Key("floats", [math.pi] * 3, "joint angle upper limit [rad]", per_joint=True),
+        "stop_damping": Key("floats", [200.0, 100.0, 20.0], "joint damping of the safe stop [N m s/rad]", low=0,
+                            above=True, per_joint=True),
+    },
+    "loop": {
+        "rate": Key("float", 1000.0, "control rate [Hz]", "rate", low=0, above=True),
+        "lockstep": Key("bool", False, "simulated time instead of the wall clock (sim, zenoh, can-sim)", "lockstep"),
+        "rt": Key("bool", True, "SCHED_FIFO and mlockall for the control thread (refusals are logged)", "rt"),
+        "cpu": Key("int", None, "pin the control thread to this CPU", "cpu", low=0),
+    },
+    "telemetry": {
+        "enabled": Key("bool", False, "publish telemetry and serve commands over Zenoh"),
+        "listen": Key("str", "", "a loopback endpoint to serve them at; empty: through [zenoh] config"),
+        "every": Key("int", 10, "publish every N-th cycle", "telemetry_every", low=1),
+    },
+    "logging": {
+        "level": Key("str", "info", "log level", choices=_LEVELS),
+    },
+}
+#: what SIGHUP applies to a running service; anything else needs a restart
+RELOADABLE = {("telemetry", "every"), ("logging", "level")}
+
+
+@dataclass
+class RunConfig:
+    values: dict[str, dict[str, Any]]  #: every key, defaults filled in
+    source: str = "<config>"
+    arm: PlanarArm = field(init=False)
+    limits: SafetyLimits = field(init=False)
+
+    def __post_init__(self) -> None:
+        r, lim = self.values["robot"], self.values["limits"]
+        self.arm = PlanarArm(tuple(r["masses"]), tuple(r["lengths"]), r["gravity"])
+        self.limits = SafetyLimits.make(self.arm.n_joints, q_min=lim["q_min"], q_max=lim["q_max"],
+                                        qd_max=lim["qd_max"], tau_max=lim["tau_max"], max_force=lim["max_force"],
+                                        max_moment=lim["max_moment"], stop_damping=lim["stop_damping"])
+
+    def get(self, section: str, key: str) -> Any:
+        return self.values[section][key]
+
+    def options(self) -> argparse.Namespace:
+        """The `nldamp run` options this file sets (the dest of each key), plus arm and limits."""
+        out: dict[str, Any] = {}
+        for section, keys in SCHEMA.items():
+            for name, k in keys.items():
+                if k.dest is not None:
+                    out[k.dest] = self.values[section][name]
+        out["channel"] = ",".join(out["channel"]) if self.get("backend", "kind") == "can" else None
+        if self.get("backend", "kind") != "zenoh":
+            out["connect"] = None
+        out["zenoh_config"] = out["zenoh_config"] or None
+        duration = self.get("task", "duration")
+        out["until_stopped"] = duration == 0
+        out["duration"] = duration or 1.5  # (the scenario's, unused until stopped)
+        tel = self.values["telemetry"]
+        out["zenoh_listen"] = tel["listen"] or None if tel["enabled"] else None
+        out["telemetry"] = bool(tel["enabled"] and not tel["listen"])
+        out.update(arm=self.arm, limits=self.limits, json=False)
+        return argparse.Namespace(**out)
+
+
+def _check(where: str, k: Key, v: Any, n: int) -> str | None:
+    """The problem with value v of key k, or None."""
+    def bad(expected: str) -> str:
+        return f"{where}: expected {expected}, got {v!r}"
+
+    scalar: dict[str, type | tuple[type, ...]] = {"str": str, "bool": bool, "int": int, "float": (int, float)}
+    if k.kind in scalar:
+        if (isinstance(v, bool) and k.kind != "bool") or not isinstance(v, scalar[k.kind]):
+            return bad({"str": "a string", "bool": "true or false", "int": "an integer",
+                        "float": "a number"}[k.kind])
+        items: list[Any] = [v]
+    else:
+        lists: dict[str, type | tuple[type, ...]] = {"ints": int, "floats": (int, float), "strs": str}
+        item = lists[k.kind]
+        if not isinstance(v, list) or not v or any(isinstance(x, bool) or not isinstance(x, item) for x in v):
+            return bad({"ints": "a list of integers", "floats": "a list of numbers", "strs": "a list of strings"}
+                       [k.kind])
+        if k.per_joint and len(v) != n:
+            return f"{where}: expected {n} values (one per joint), got {len(v)}: {v!r}"
+        if k.kind == "floats" and not k.per_joint and k.dest in ("ka", "kv", "alpha", "sigma") and len(v) not in (1, 3):
+            return f"{where}: expected 1 value or 3 (x, y, φ), got {len(v)}: {v!r}"
+        items = v
+    if k.choices and v not in k.choices:
+        return f"{where}: {v!r} is not one of {', '.join(k.choices)}"
+    if k.kind in ("int", "float", "ints", "floats"):
+        for x in items:
+            x = float(x)
+            if not math.isfinite(x):
+                return bad("finite numbers")
+            if k.low is not None and (x <= k.low if k.above else x < k.low):
+                return bad(f"{'> ' if k.above else '≥ '}{k.low:g}")
+    return None
+
+
+def parse(data: dict[str, Any], source: str = "<config>") -> RunConfig:
+    """Check a TOML document's tables; a RunConfig, or ConfigError with every problem found."""
+    errors: list[str] = []
+    for section in data:
+        if section not in SCHEMA:
+            errors.append(f"[{section}]: unknown table (allowed: {', '.join(SCHEMA)})")
+        elif not isinstance(data[section], dict):
+            errors.append(f"{section}: expected a table [{section}], got {data[section]!r}")
+    masses = data.get("robot", {}).get("masses", SCHEMA["robot"]["masses"].default) if isinstance(
+        data.get("robot", {}), dict) else []
+    n = len(masses) if isinstance(masses, list) and masses else 3
+    values: dict[str, dict[str, Any]] = {}
+    for section, keys in SCHEMA.items():
+        given = data.get(section, {})
+        given = given if isinstance(given, dict) else {}
+        for name in given:
+            if name not in keys:
+                errors.append(f"{section}.{name}: unknown key (allowed: {', '.join(keys)})")
+        values[section] = {}
+        for name, k in keys.items():
+            if name in given:
+                problem = _check(f"{section}.{name}", k, given[name], n)
+                if problem:
+                    errors.append(problem)
+                values[section][name] = given[name]
+            else:
+                default = k.default
+                if isinstance(default, list) and k.per_joint and len(default) != n and section == "limits":
+                    default = [default[0] if name != "stop_damping" else 50.0] * n  # (an arm of another size)
+                values[section][name] = default
+    if not errors:
+        lim = values["limits"]
+        for i, (lo, hi) in enumerate(zip(lim["q_min"], lim["q_max"], strict=True)):
+            if lo >= hi:
+                errors.append(f"limits.q_min[{i}] = {lo!r} is not below limits.q_max[{i}] = {hi!r}")
+        if values["backend"]["kind"] == "can" and values["loop"]["lockstep"]:
+            errors.append("loop.lockstep: a real CAN bus runs in real time (lockstep needs `nldamp can-sim`): "
+                          "set it false, or leave it for can-sim")
+        if values["telemetry"]["enabled"] and not values["telemetry"]["listen"] and not values["zenoh"]["config"]:
+            errors.append("telemetry.enabled: needs telemetry.listen (a loopback endpoint) or zenoh.config (a router)")
+        listen = values["telemetry"]["listen"]
+        if listen and not listen.startswith(("tcp/127.", "tcp/[::1]", "tcp/localhost")):
+            errors.append(f"telemetry.listen: {listen!r} is not a loopback endpoint (tcp/127.0.0.1:PORT); other "
+                          f"networks go through zenoh.config")
+    if errors:
+        raise ConfigError(f"{source}: {len(errors)} problem{'s' if len(errors) > 1 else ''}:\n  " + "\n  ".join(errors))
+    return RunConfig(values, source)
+
+
+def load(path: str | Path) -> RunConfig:
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise ConfigError(f"cannot read the config {str(path)!r}: {exc.strerror}") from exc
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not TOML: {exc}") from exc
+    return parse(data, str(path))
+
+
+def _toml(k: Key, v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v, ensure_ascii=False)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml(k, x) for x in v) + "]"
+    if k.hex and isinstance(v, int):
+        return f"0x{v:02X}"
+    if isinstance(v, float):
+        return repr(float(np.round(v, 6)))
+    return repr(v)
+
+
+def example(backend: str = "sim") -> str:
+    """A commented config for ``backend`` (sim, zenoh, can) with every key at its default."""
+    if backend not in SCHEMA["backend"]["kind"].choices:
+        raise ConfigError(f"backend {backend!r} is not one of {', '.join(SCHEMA['backend']['kind'].choices)}")
+    override: dict[tuple[str, str], Any] = {("backend", "kind"): backend}
+    if backend == "can":
+        override[("loop", "cpu")] = 1
+    lines = [f"# nldamp run --config FILE — backend {backend}. Written by `nldamp config example --backend "
+             f"{backend}`;", "# checked by `nldamp config check FILE`. Keys left out take the defaults shown.", ""]
+    for section, keys in SCHEMA.items():
+        lines.append(f"[{section}]")
+        for name, k in keys.items():
+            v = override.get((section, name), k.default)
+            line = f"{name} = {_toml(k, v)}" if v is not None else f"# {name} = …"
+            lines.append(f"{line:<44} # {k.help}")
+        lines.append("")
+    return "\n".join(lines)

@@ -1,0 +1,131 @@
+"""`nldamp run --config FILE`: the examples in deploy/ are `nldamp config example`'s output and pass
+`config check`; bad files fail before anything starts, each problem named; a config run is the
+flags' run; its limits apply; SIGHUP reloads what may change live and says what needs a restart."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from nldamp.errors import ConfigError
+from nldamp.runtime.config import example, load, parse
+from tests.integration._zenoh import REPO, endpoint
+
+
+def _nldamp(*args: str, **kw: object) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "nldamp.cli", *args], capture_output=True, text=True, cwd=REPO,
+                          timeout=120, **kw)  # type: ignore[call-overload]
+
+
+@pytest.mark.parametrize("backend", ["sim", "zenoh", "can"])
+def test_the_examples_in_deploy_are_what_config_example_writes_and_pass_the_check(backend: str) -> None:
+    path = REPO / "deploy" / f"nldamp-{backend}.toml"
+    assert path.read_text() == example(backend) == _nldamp("config", "example", "--backend", backend).stdout
+    out = _nldamp("config", "check", str(path))
+    assert out.returncode == 0 and f"backend {backend}" in out.stdout, out.stderr
+    assert load(path).get("backend", "kind") == backend
+
+
+BAD = [  # (TOML, the message) — each fails with its key, its value and what is allowed
+    ("[nonsense]\nx = 1", "[nonsense]: unknown table (allowed: robot, backend"),
+    ("[robot]\nmass = [1.0]", "robot.mass: unknown key (allowed: id, model, masses"),
+    ("[robot]\nmodel = \"urdf\"", "robot.model: 'urdf' is not one of planar"),
+    ("[robot]\nlengths = [1.0, 0.8]", "robot.lengths: expected 3 values (one per joint), got 2"),
+    ("[backend]\nkind = \"ros\"", "backend.kind: 'ros' is not one of sim, zenoh, can"),
+    ("[controller]\nkv = [-20.0]", "controller.kv: expected ≥ 0, got [-20.0]"),
+    ("[controller]\nsigma = [0.3, 0.3]", "controller.sigma: expected 1 value or 3 (x, y, φ), got 2"),
+    ("[controller]\npreset = \"pid\"", "controller.preset: 'pid' is not one of high_damping"),
+    ("[task]\nforce = 0", "task.force: expected > 0, got 0"),
+    ("[task]\nforce = \"20 N\"", "task.force: expected a number, got '20 N'"),
+    ("[limits]\ntau_max = [100.0, 100.0]", "limits.tau_max: expected 3 values (one per joint), got 2"),
+    ("[limits]\nq_min = [0.0, 0.0, 0.0]\nq_max = [1.0, 0.0, 1.0]",
+     "limits.q_min[1] = 0.0 is not below limits.q_max[1]"),
+    ("[loop]\nrate = -1000", "loop.rate: expected > 0, got -1000"),
+    ("[loop]\nrt = \"yes\"", "loop.rt: expected true or false, got 'yes'"),
+    ("[backend]\nkind = \"can\"\n[loop]\nlockstep = true", "loop.lockstep: a real CAN bus runs in real time"),
+    ("[can]\nnodes = [1, 2]", "can.nodes: expected 3 values (one per joint), got 2"),
+    ("[can]\nchannels = []", "can.channels: expected a list of strings, got []"),
+    ("[telemetry]\nenabled = true", "telemetry.enabled: needs telemetry.listen (a loopback endpoint) or zenoh.config"),
+    ("[telemetry]\nenabled = true\nlisten = \"tcp/0.0.0.0:7448\"",
+     "telemetry.listen: 'tcp/0.0.0.0:7448' is not a loopback"),
+    ("[telemetry]\nevery = 0", "telemetry.every: expected ≥ 1, got 0"),
+    ("[logging]\nlevel = \"loud\"", "logging.level: 'loud' is not one of debug, info, warning, error"),
+]
+
+
+@pytest.mark.parametrize(("text", "message"), BAD, ids=[m.split(":")[0] for _, m in BAD])
+def test_a_bad_config_fails_with_its_key_value_and_what_is_allowed(text: str, message: str, tmp_path: Path) -> None:
+    with pytest.raises(ConfigError) as err:
+        parse(tomllib.loads(text), "bad.toml")
+    assert message in str(err.value)
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    out = _nldamp("config", "check", str(path))
+    assert out.returncode == 2 and message in out.stderr and out.stdout == ""
+
+
+def test_every_problem_is_reported_at_once_and_files_that_are_not_toml_are_refused(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError) as err:
+        parse(tomllib.loads("[task]\nforce = -1\n[loop]\nrate = 0\nspeed = 2"))
+    text = str(err.value)
+    assert "3 problems" in text and "task.force" in text and "loop.rate" in text and "loop.speed" in text
+    bad = tmp_path / "x.toml"
+    bad.write_text("[task\nforce = 1")
+    with pytest.raises(ConfigError, match="not TOML"):
+        load(bad)
+    with pytest.raises(ConfigError, match="cannot read"):
+        load(tmp_path / "missing.toml")
+
+
+def _config(tmp_path: Path, extra: str) -> Path:
+    path = tmp_path / "run.toml"
+    path.write_text(extra)
+    return path
+
+
+def test_a_config_run_is_the_flags_run_and_nothing_starts_beside_other_flags(tmp_path: Path) -> None:
+    path = _config(tmp_path, "[backend]\nideal = true\n[task]\nduration = 0.3\n[loop]\nlockstep = true\nrt = false\n")
+    got = _nldamp("run", "--config", str(path), "--json")
+    flags = _nldamp("run", "--backend", "sim", "--ideal", "--lockstep", "--duration", "0.3", "--json")
+    assert got.returncode == 0 and flags.returncode == 0, got.stderr
+    assert json.loads(got.stdout)["metrics"] == json.loads(flags.stdout)["metrics"]
+    both = _nldamp("run", "--config", str(path), "--rate", "500")
+    assert both.returncode == 2 and "drop --rate" in both.stderr
+
+
+def test_the_configs_limits_apply(tmp_path: Path) -> None:
+    path = _config(tmp_path, "[backend]\nideal = true\n[task]\nduration = 0.5\n[loop]\nlockstep = true\nrt = false\n"
+                             "[limits]\nmax_force = 30.0\n")  # the nonlinear controller's impact peaks at 58 N
+    got = _nldamp("run", "--config", str(path), "--json")
+    assert got.returncode == 1
+    assert [f["code"] for f in json.loads(got.stdout)["faults"]] == ["force_limit"]
+
+
+def test_sighup_reloads_the_telemetry_rate_and_log_level_and_says_what_needs_a_restart(tmp_path: Path) -> None:
+    base = f"[backend]\nideal = true\n[loop]\nrt = false\n[telemetry]\nenabled = true\nlisten = \"{endpoint()}\"\n"
+    path = _config(tmp_path, base + "every = 10\n")
+    proc = subprocess.Popen([sys.executable, "-m", "nldamp.cli", "run", "--config", str(path)], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(4.0)  # started and running (until stopped)
+        assert proc.poll() is None
+        path.write_text(base.replace("[loop]", "[controller]\npreset = \"high_damping\"\n[loop]") + "every = 2\n")
+        proc.send_signal(signal.SIGHUP)
+        time.sleep(1.0)
+        path.write_text("[task]\nforce = -5\n")  # a broken file: refused, the service runs on
+        proc.send_signal(signal.SIGHUP)
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode in (0, 1), err
+    assert "these take a restart (nothing that moves the robot changes live): controller.preset" in err
+    assert "reload refused, running on as before" in err and "task.force" in err
