@@ -222,7 +222,7 @@ def _open_session(args: argparse.Namespace, scenario: Scenario) -> Session:
     law = _law(args.controller, args)
     if args.backend == "sim":
         return sim_session(scenario, law, args.rate, lockstep=args.lockstep, ideal=args.ideal, seed=args.seed,
-                           limits=args.limits)
+                           limits=args.limits, model=args.model)
     from nldamp.hal import registry
 
     period, _ = periods(scenario, args.rate)
@@ -241,7 +241,8 @@ def _open_session(args: argparse.Namespace, scenario: Scenario) -> Session:
             config=_can_config(args, period, args.lockstep), clock=clock, interface=args.interface,
             channel=args.channel.split(","), bitrate=args.bitrate, allow_overload=args.allow_overload)
     try:
-        return backend_session(scenario, law, robot, sensor, clock, args.rate, ideal=args.ideal, limits=args.limits)
+        return backend_session(scenario, law, robot, sensor, clock, args.rate, ideal=args.ideal, limits=args.limits,
+                               model=args.model)
     except BaseException:
         robot.close()
         sensor.close()
@@ -677,7 +678,7 @@ def build_parser() -> argparse.ArgumentParser:
                                             "half a period; 1 s with --lockstep)")
     can_opts.add_argument("--allow-overload", action="store_true",
                           help="run even if the bus plan's load is above 90 %%")
-    run.set_defaults(func=cmd_run, arm=None, limits=None)
+    run.set_defaults(func=cmd_run, arm=None, limits=None, model=None)
 
     cfg = sub.add_parser("config", help="check a config file, or write an example",
                          description="`nldamp config check FILE`: every problem of a `nldamp run --config` file, "

@@ -63,13 +63,16 @@ class PinocchioArm(TermsModel):
         return cls(model, "tool")
 
     @classmethod
-    def from_urdf(cls, path: str, tool_frame: str) -> PinocchioArm:
-        """An arm from a URDF file; the planar task uses the tool frame's x, y and yaw."""
+    def from_urdf(cls, path: str, tool_frame: str, gravity: Vec | None = None) -> PinocchioArm:
+        """An arm from a URDF file; the planar task uses the tool frame's x, y and yaw. ``gravity``
+        [m/s²] in the base frame (URDF has none; Pinocchio's default is −9.81 along z)."""
         _require_pin()
         try:
             model = pin.buildModelFromUrdf(path)
         except (OSError, ValueError, RuntimeError) as exc:
             raise ModelError(f"cannot load URDF {path!r}: {exc}") from exc
+        if gravity is not None:
+            model.gravity.linear = np.asarray(gravity, dtype=float)
         return cls(model, tool_frame)
 
     @property

@@ -23,7 +23,8 @@ from typing import Any
 import numpy as np
 
 from nldamp.control.controller import PRESETS
-from nldamp.errors import ConfigError
+from nldamp.errors import ConfigError, NldampError
+from nldamp.model.base import ArmModel
 from nldamp.model.planar import PlanarArm
 from nldamp.runtime.safety import SafetyLimits
 
@@ -45,8 +46,12 @@ _LEVELS = ("debug", "info", "warning", "error")
 SCHEMA: dict[str, dict[str, Key]] = {
     "robot": {
         "id": Key("str", "arm", "robot id: one segment of the Zenoh key expressions", "robot"),
-        "model": Key("str", "planar", "arm model: a planar arm of point masses", choices=("planar",)),
-        "masses": Key("floats", [10.0, 8.0, 6.0], "point mass at the end of each link [kg]", low=0, above=True),
+        "model": Key("str", "planar", "the controller's arm model: planar (closed form, from masses and lengths) "
+                     "or urdf (Pinocchio)", choices=("planar", "urdf")),
+        "urdf": Key("str", "", "model = urdf: the URDF file (joints about its base z: the planar task)"),
+        "tool_frame": Key("str", "tool", "model = urdf: the frame whose x, y, yaw are the task"),
+        "masses": Key("floats", [10.0, 8.0, 6.0], "point mass at the end of each link [kg] (also the simulated arm "
+                      "and the task's start pose with model = urdf)", low=0, above=True),
         "lengths": Key("floats", [1.0, 0.8, 0.6], "link lengths [m]", low=0, above=True, per_joint=True),
         "gravity": Key("float", 9.81, "gravity along −y of the base frame [m/s²]", low=0),
     },
@@ -121,10 +126,23 @@ class RunConfig:
     source: str = "<config>"
     arm: PlanarArm = field(init=False)
     limits: SafetyLimits = field(init=False)
+    model: ArmModel | None = field(init=False)  #: the controller's model if not the planar arm (urdf)
 
     def __post_init__(self) -> None:
         r, lim = self.values["robot"], self.values["limits"]
         self.arm = PlanarArm(tuple(r["masses"]), tuple(r["lengths"]), r["gravity"])
+        self.model = None
+        if r["model"] == "urdf":
+            from nldamp.model.pinocchio_arm import PinocchioArm
+
+            try:
+                g = np.array([0.0, -r["gravity"], 0.0])
+                self.model = PinocchioArm.from_urdf(r["urdf"], r["tool_frame"], gravity=g)
+            except NldampError as exc:
+                raise ConfigError(f"{self.source}: robot.urdf: {exc}") from exc
+            if self.model.n_joints != self.arm.n_joints:
+                raise ConfigError(f"{self.source}: robot.urdf: {self.model.n_joints} joints, robot.masses "
+                                  f"{self.arm.n_joints}")
         self.limits = SafetyLimits.make(self.arm.n_joints, q_min=lim["q_min"], q_max=lim["q_max"],
                                         qd_max=lim["qd_max"], tau_max=lim["tau_max"], max_force=lim["max_force"],
                                         max_moment=lim["max_moment"], stop_damping=lim["stop_damping"])
@@ -149,7 +167,7 @@ class RunConfig:
         tel = self.values["telemetry"]
         out["zenoh_listen"] = tel["listen"] or None if tel["enabled"] else None
         out["telemetry"] = bool(tel["enabled"] and not tel["listen"])
-        out.update(arm=self.arm, limits=self.limits, json=False)
+        out.update(arm=self.arm, limits=self.limits, model=self.model, json=False)
         return argparse.Namespace(**out)
 
 
@@ -222,6 +240,8 @@ def parse(data: dict[str, Any], source: str = "<config>") -> RunConfig:
         for i, (lo, hi) in enumerate(zip(lim["q_min"], lim["q_max"], strict=True)):
             if lo >= hi:
                 errors.append(f"limits.q_min[{i}] = {lo!r} is not below limits.q_max[{i}] = {hi!r}")
+        if values["robot"]["model"] == "urdf" and not values["robot"]["urdf"]:
+            errors.append("robot.urdf: model = urdf needs the URDF file's path")
         if values["backend"]["kind"] == "can" and values["loop"]["lockstep"]:
             errors.append("loop.lockstep: a real CAN bus runs in real time (lockstep needs `nldamp can-sim`): "
                           "set it false, or leave it for can-sim")

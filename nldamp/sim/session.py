@@ -61,18 +61,21 @@ def make_loop(robot: Robot, sensor: ForceSensor, model: ArmModel, law: ForceLaw,
 
 def paper_loop(scenario: Scenario, law: ForceLaw, robot: Robot, sensor: ForceSensor, clock: Clock,
                rate_hz: float, ideal: bool = False, force_ramp: float | None = None,
-               observer: Callable[[np.void], None] | None = None, limits: SafetyLimits | None = None) -> ControlLoop:
+               observer: Callable[[np.void], None] | None = None, limits: SafetyLimits | None = None,
+               model: ArmModel | None = None) -> ControlLoop:
     """The loop of the paper scenario on any backend's devices.
 
     ideal: no filter, F_r stepped, no tare — the settings of ``nldamp simulate --rate``; else the
     Kalman filter, F_r ramped and the sensor tared at start. limits: default :func:`paper_limits`.
+    model: the controller's arm model (default the scenario's closed-form arm; e.g. a URDF one).
     """
     period, _ = periods(scenario, rate_hz)
     ramp = force_ramp if force_ramp is not None else (math.inf if ideal else LoopConfig.force_ramp)
     config = LoopConfig(rate_hz=1.0 / period, force_ramp=ramp, tare_samples=0 if ideal else 100)
     filt: TaskFilter = PassThrough(3) if ideal else WrenchKalman(KalmanParams(period=period))
-    loop = make_loop(robot, sensor, scenario.arm, law, scenario_inner_gains(scenario, config.rate_hz).gains, clock,
-                     config, limits or paper_limits(scenario.arm.n_joints), filt)
+    inner = scenario_inner_gains(scenario, config.rate_hz).gains
+    loop = make_loop(robot, sensor, model or scenario.arm, law, inner, clock, config,
+                     limits or paper_limits(scenario.arm.n_joints), filt)
     loop.observer = observer
     return loop
 
@@ -137,16 +140,18 @@ class Session:
 
 
 def backend_session(scenario: Scenario, law: ForceLaw, robot: Robot, sensor: ForceSensor, clock: Clock,
-                    rate_hz: float, ideal: bool = False, limits: SafetyLimits | None = None) -> Session:
+                    rate_hz: float, ideal: bool = False, limits: SafetyLimits | None = None,
+                    model: ArmModel | None = None) -> Session:
     """The paper scenario on a backend's devices, measured by its sensor."""
     trace = MeasuredTrace()
-    loop = paper_loop(scenario, law, robot, sensor, clock, rate_hz, ideal, observer=trace, limits=limits)
+    loop = paper_loop(scenario, law, robot, sensor, clock, rate_hz, ideal, observer=trace, limits=limits,
+                      model=model)
     return Session(scenario, loop, clock, trace=trace)
 
 
 def sim_session(scenario: Scenario, law: ForceLaw, rate_hz: float, lockstep: bool = True,
                 ideal: bool = False, force_ramp: float | None = None, seed: int = 0,
-                limits: SafetyLimits | None = None) -> Session:
+                limits: SafetyLimits | None = None, model: ArmModel | None = None) -> Session:
     """The paper scenario through the in-process backend.
 
     ideal: the sensor reads the contact wrench exactly, no filter, F_r stepped — the settings of
@@ -161,5 +166,5 @@ def sim_session(scenario: Scenario, law: ForceLaw, rate_hz: float, lockstep: boo
     world = SimWorld(plant, sensor=sensor_model)
     # stale after more than 3 periods (3.5: clear of rounding at exactly 3)
     robot, sensor = registry.get("sim").open(world=world, clock=clock, max_age=3.5 * period)
-    loop = paper_loop(scenario, law, robot, sensor, clock, rate_hz, ideal, force_ramp, limits=limits)
+    loop = paper_loop(scenario, law, robot, sensor, clock, rate_hz, ideal, force_ramp, limits=limits, model=model)
     return Session(scenario, loop, clock, world=world)

@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from nldamp.errors import ConfigError
+from nldamp.model.planar import PAPER_ARM, PlanarArm
 from nldamp.runtime.config import example, load, parse
 from tests.integration._zenoh import REPO, endpoint
 
@@ -35,8 +36,8 @@ def test_the_examples_in_deploy_are_what_config_example_writes_and_pass_the_chec
 
 BAD = [  # (TOML, the message) — each fails with its key, its value and what is allowed
     ("[nonsense]\nx = 1", "[nonsense]: unknown table (allowed: robot, backend"),
-    ("[robot]\nmass = [1.0]", "robot.mass: unknown key (allowed: id, model, masses"),
-    ("[robot]\nmodel = \"urdf\"", "robot.model: 'urdf' is not one of planar"),
+    ("[robot]\nmass = [1.0]", "robot.mass: unknown key (allowed: id, model, urdf, tool_frame, masses"),
+    ("[robot]\nmodel = \"sdf\"", "robot.model: 'sdf' is not one of planar, urdf"),
     ("[robot]\nlengths = [1.0, 0.8]", "robot.lengths: expected 3 values (one per joint), got 2"),
     ("[backend]\nkind = \"ros\"", "backend.kind: 'ros' is not one of sim, zenoh, can"),
     ("[controller]\nkv = [-20.0]", "controller.kv: expected ≥ 0, got [-20.0]"),
@@ -129,3 +130,39 @@ def test_sighup_reloads_the_telemetry_rate_and_log_level_and_says_what_needs_a_r
     assert proc.returncode in (0, 1), err
     assert "these take a restart (nothing that moves the robot changes live): controller.preset" in err
     assert "reload refused, running on as before" in err and "task.force" in err
+
+
+def _urdf(arm: PlanarArm) -> str:
+    """The planar point-mass arm as a URDF: joints about z, each mass at its link's end, a tool frame."""
+    links, joints, parent, offset = ['<link name="base"/>'], [], "base", 0.0
+    zero = 'ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"'
+    for i, (m, ln) in enumerate(zip(arm.masses, arm.lengths, strict=True), start=1):
+        links.append(f'<link name="link{i}"><inertial><origin xyz="{ln} 0 0"/><mass value="{m}"/>'
+                     f'<inertia {zero}/></inertial></link>')
+        joints.append(f'<joint name="joint{i}" type="revolute"><parent link="{parent}"/><child link="link{i}"/>'
+                      f'<origin xyz="{offset} 0 0"/><axis xyz="0 0 1"/>'
+                      f'<limit lower="-3.14" upper="3.14" effort="1e4" velocity="5"/></joint>')
+        parent, offset = f"link{i}", ln
+    links.append('<link name="tool"/>')
+    joints.append(f'<joint name="tool_joint" type="fixed"><parent link="{parent}"/><child link="tool"/>'
+                  f'<origin xyz="{offset} 0 0"/></joint>')
+    return '<?xml version="1.0"?>\n<robot name="paper_arm">\n' + "\n".join(links + joints) + "\n</robot>\n"
+
+
+def test_a_urdf_arm_through_pinocchio_runs_as_the_closed_form_one(tmp_path: Path) -> None:
+    pytest.importorskip("pinocchio")
+    urdf = tmp_path / "arm.urdf"
+    urdf.write_text(_urdf(PAPER_ARM))
+    common = "[backend]\nideal = true\n[task]\nduration = 0.3\n[loop]\nlockstep = true\nrt = false\n"
+    runs = []
+    for robot in ("", f'[robot]\nmodel = "urdf"\nurdf = "{urdf}"\ntool_frame = "tool"\n'):
+        got = _nldamp("run", "--config", str(_config(tmp_path, robot + common)), "--json")
+        assert got.returncode == 0, got.stderr
+        runs.append(json.loads(got.stdout)["metrics"])
+    assert runs[1] == pytest.approx(runs[0], rel=1e-9)
+    with pytest.raises(ConfigError, match=r"robot\.urdf: cannot load URDF"):
+        parse(tomllib.loads(f'[robot]\nmodel = "urdf"\nurdf = "{tmp_path / "none.urdf"}"'))
+    with pytest.raises(ConfigError, match="tool frame 'tcp' not in the model"):
+        parse(tomllib.loads(f'[robot]\nmodel = "urdf"\nurdf = "{urdf}"\ntool_frame = "tcp"'))
+    with pytest.raises(ConfigError, match=r"robot\.urdf: model = urdf needs the URDF file's path"):
+        parse(tomllib.loads('[robot]\nmodel = "urdf"'))
