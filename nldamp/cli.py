@@ -347,8 +347,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise NldampError("--channel belongs to --backend can")
     if args.backend != "zenoh" and args.connect:
         raise NldampError("--connect belongs to --backend zenoh")
-    notes = configure_realtime(cpu=args.cpu) if args.rt else []  # before the devices: mlockall takes time
-    for note in notes:
+    # mlockall before the devices (it takes time a CAN master's heartbeat cannot wait); SCHED_FIFO and
+    # the CPU after every session is open, for this thread alone: threads inherit the policy of the
+    # thread that starts them, and Zenoh's and python-can's must not run at real-time priority
+    for note in configure_realtime(priority=None, lock_memory=True) if args.rt else []:
         print(f"realtime: {note}", file=sys.stderr)
     stop: list[int] = []
     hup: list[int] = []
@@ -363,6 +365,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         session = _open_session(args, scenario)
         try:
             with _zenoh_services(args, session) as telemetry, _observing(session.loop, LoopNotifier(notifier)):
+                for note in configure_realtime(cpu=args.cpu, lock_memory=False) if args.rt else []:
+                    print(f"realtime: {note}", file=sys.stderr)
+
                 def should_stop() -> bool:  # between two cycles: SIGTERM leaves the loop, SIGHUP reloads
                     nonlocal config
                     if hup and config is not None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import os
 import re
 import shutil
 import signal
@@ -26,7 +27,7 @@ from nldamp.runtime.notify import LoopNotifier, Notifier
 from nldamp.runtime.safety import Fault, FaultCode
 from nldamp.sim.scenario import Scenario
 from nldamp.sim.session import sim_session
-from tests.integration._zenoh import REPO, wait_for
+from tests.integration._zenoh import REPO, endpoint, wait_for
 
 UNIT = REPO / "deploy" / "nldamp.service"
 analyze = pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="needs systemd-analyze (systemd)")
@@ -183,3 +184,26 @@ def test_the_network_files_bring_up_the_bus_at_the_plans_bit_rate_with_bus_off_r
     default = build_parser().parse_args(["run"]).bitrate  # what the bus plan assumes
     assert bits == default
     assert ini["CAN"]["RestartSec"].endswith("ms") and int(ini["CAN"]["RestartSec"][:-2]) > 0
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_FIFO needs root or LimitRTPRIO (the unit's)")
+def test_only_the_control_thread_runs_at_real_time_priority(tmp_path: Path) -> None:
+    proc = subprocess.Popen([sys.executable, "-m", "nldamp.cli", "run", "--backend", "sim", "--until-stopped",
+                             "--ideal", "--rt", "--zenoh-listen", endpoint()], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        policies: dict[str, list[int]] = {}
+        deadline = time.monotonic() + 60
+        while "fifo" not in policies:  # once the loop runs: its thread has asked for SCHED_FIFO
+            assert time.monotonic() < deadline and proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+            time.sleep(0.2)
+            policies = {}
+            for task in Path(f"/proc/{proc.pid}/task").iterdir():
+                policy = os.sched_getscheduler(int(task.name))
+                policies.setdefault("fifo" if policy == os.SCHED_FIFO else "other", []).append(int(task.name))
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert policies["fifo"] == [proc.pid]  # the main (control) thread alone …
+    assert len(policies["other"]) >= 3  # … not Zenoh's runtime threads, nor the rest
