@@ -711,8 +711,9 @@ def build_parser() -> argparse.ArgumentParser:
     zs.add_argument("--realtime", action="store_true", help="advance with the wall clock and publish the state")
     zs.add_argument("--rate", type=_number("rate [Hz]", 0.0), default=1000.0, metavar="HZ",
                     help="with --realtime: state samples per second (default 1000)")
-    zs.add_argument("--hold-after", type=_number("hold-after [s]", 0.0), default=0.01, metavar="S",
-                    help="with --realtime: hold the safe torque after this long without a command (default 0.01)")
+    zs.add_argument("--hold-after", type=_number("hold-after [s]", 0.0), default=0.1, metavar="S",
+                    help="with --realtime: hold the safe torque after this long without a command (default 0.1, "
+                         "as a CiA 402 drive's 3 missed heartbeats of 50 ms)")
     zs.add_argument("--listen", default=None, metavar="ENDPOINT",
                     help="where to listen (default tcp/127.0.0.1:7447)")
     zs.add_argument("--robot", default="arm", help="robot id in the key expressions (default arm)")

@@ -87,7 +87,7 @@ class ZenohSim:
     time at ``rate`` [Hz] (see the module docstring; ``damping`` D [N m s/rad] of the safe torque)."""
 
     def __init__(self, world: SimWorld, session: zenoh.Session, robot: str = "arm", rate: float | None = None,
-                 hold_after: float = 0.01, damping: float = 5.0, clock: Clock | None = None) -> None:
+                 hold_after: float = 0.1, damping: float = 5.0, clock: Clock | None = None) -> None:
         self.world = world
         self.stats = SimStats()
         self.paused = False  #: answer no step request (a hung lockstep simulator, for tests)
