@@ -9,11 +9,12 @@ import logging
 import math
 import os
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -306,30 +307,50 @@ def _from_config(args: argparse.Namespace) -> tuple[argparse.Namespace, RunConfi
     return options, config
 
 
-def _reload(config: RunConfig, telemetry: TelemetryPublisher | None) -> RunConfig:
-    """SIGHUP: re-read the file; apply what can change safely (RELOADABLE), say what needs a restart."""
-    from nldamp.runtime.config import RELOADABLE, RunConfig, load
+class _Reloader:
+    """SIGHUP: a thread of normal priority re-reads and checks the file (the control thread must not
+    parse TOML between two cycles); the loop then applies what can change live (RELOADABLE) — the
+    telemetry rate, the log level — and the rest waits for a restart, said in the log."""
 
-    log = logging.getLogger("nldamp.cli")
-    try:
-        new = load(config.source)
-    except NldampError as exc:
-        log.error("reload refused, running on as before: %s", exc)
-        return config
-    changed = {(s, k) for s, keys in new.values.items() for k, v in keys.items() if config.values[s][k] != v}
-    if telemetry is not None and ("telemetry", "every") in changed:
-        telemetry.decimation = new.get("telemetry", "every")
-    logging.getLogger().setLevel(new.get("logging", "level").upper())
-    later = sorted(f"{s}.{k}" for s, k in changed - RELOADABLE)
-    if later:
-        log.warning("reloaded %s; these take a restart (nothing that moves the robot changes live): %s",
-                    config.source, ", ".join(later))
-    else:
-        log.warning("reloaded %s", config.source)
-    running = {s: dict(keys) for s, keys in config.values.items()}  # what the loop runs with from now on
-    for s, k in RELOADABLE:
-        running[s][k] = new.values[s][k]
-    return RunConfig(running, config.source)
+    def __init__(self, config: RunConfig) -> None:
+        self.config = config
+        self._pending: dict[tuple[str, str], Any] | None = None
+        self._lock = threading.Lock()
+
+    def request(self, *_: object) -> None:  # the signal handler
+        threading.Thread(target=self._load, name="nldamp-reload", daemon=True).start()
+
+    def _load(self) -> None:
+        from nldamp.runtime.config import RELOADABLE, load
+
+        log = logging.getLogger("nldamp.cli")
+        try:
+            new = load(self.config.source)
+        except Exception as exc:  # any: a reload must never reach the loop
+            log.error("reload refused, running on as before: %s", exc)
+            return
+        with self._lock:
+            running = self.config.values
+            changed = {(s, k) for s, keys in new.values.items() for k, v in keys.items() if running[s][k] != v}
+            self._pending = {sk: new.values[sk[0]][sk[1]] for sk in RELOADABLE}
+        later = sorted(f"{s}.{k}" for s, k in changed - RELOADABLE)
+        if later:
+            log.warning("reloaded %s; these take a restart (nothing that moves the robot changes live): %s",
+                        self.config.source, ", ".join(later))
+        else:
+            log.warning("reloaded %s", self.config.source)
+
+    def apply(self, telemetry: TelemetryPublisher | None) -> None:
+        """In the loop's thread, between cycles: cheap."""
+        if self._pending is None:
+            return
+        with self._lock:
+            pending, self._pending = self._pending, None
+            for (s, k), v in pending.items():
+                self.config.values[s][k] = v
+        if telemetry is not None:
+            telemetry.decimation = pending["telemetry", "every"]
+        logging.getLogger().setLevel(str(pending["logging", "level"]).upper())
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -350,29 +371,30 @@ def cmd_run(args: argparse.Namespace) -> int:
     # mlockall before the devices (it takes time a CAN master's heartbeat cannot wait); SCHED_FIFO and
     # the CPU after every session is open, for this thread alone: threads inherit the policy of the
     # thread that starts them, and Zenoh's and python-can's must not run at real-time priority
-    for note in configure_realtime(priority=None, lock_memory=True) if args.rt else []:
-        print(f"realtime: {note}", file=sys.stderr)
+    if args.rt:
+        configure_realtime(priority=None, lock_memory=True)  # (each note logged)
     stop: list[int] = []
-    hup: list[int] = []
     previous = signal.signal(signal.SIGTERM, lambda signum, _frame: stop.append(signum))
-    previous_hup = signal.signal(signal.SIGHUP, lambda signum, _frame: hup.append(signum)) if config else None
+    reloader = _Reloader(config) if config is not None else None
+    previous_hup = signal.signal(signal.SIGHUP, reloader.request) if reloader is not None else None
     notifier = Notifier()  # systemd's, when run as its Type=notify service
     if os.environ.get("JOURNAL_STREAM"):  # our output goes to the journal: give it the structure too
         from nldamp.runtime.journal import JournalHandler
 
         logging.getLogger().addHandler(JournalHandler())
+    elif not logging.getLogger().handlers:
+        logging.basicConfig(stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s",
+                            level=logging.getLogger().level)
     try:
         session = _open_session(args, scenario)
         try:
             with _zenoh_services(args, session) as telemetry, _observing(session.loop, LoopNotifier(notifier)):
-                for note in configure_realtime(cpu=args.cpu, lock_memory=False) if args.rt else []:
-                    print(f"realtime: {note}", file=sys.stderr)
+                if args.rt:
+                    configure_realtime(cpu=args.cpu, lock_memory=False)
 
-                def should_stop() -> bool:  # between two cycles: SIGTERM leaves the loop, SIGHUP reloads
-                    nonlocal config
-                    if hup and config is not None:
-                        hup.clear()
-                        config = _reload(config, telemetry)
+                def should_stop() -> bool:  # between two cycles: SIGTERM leaves the loop, a reload applies
+                    if reloader is not None:
+                        reloader.apply(telemetry)
                     return bool(stop)
 
                 metrics = session.run(should_stop=should_stop, until_stopped=args.until_stopped)

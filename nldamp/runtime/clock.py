@@ -121,7 +121,8 @@ def configure_realtime(priority: int | None = _SCHED_FIFO_DEFAULT, cpu: int | No
     notes: list[str] = []
     if priority is not None:
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            # RESET_ON_FORK: a thread this one starts later runs at normal priority, not at ours
+            os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
             notes.append(f"SCHED_FIFO priority {priority} for the control thread")
         except (PermissionError, OSError) as exc:
             notes.append(f"SCHED_FIFO refused ({exc.strerror or exc}); running with normal priority")

@@ -39,6 +39,7 @@ class Key:
     low: float | None = None  #: lower bound of a number (each element of a list)
     above: bool = False  #: the bound is strict
     per_joint: bool = False  #: a list with one value per joint
+    high: float | None = None  #: upper bound (inclusive)
     hex: bool = False  #: written in hex in examples
 
 
@@ -59,8 +60,6 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "kind": Key("str", "sim", "where the arm is", "backend", choices=("sim", "zenoh", "can")),
         "ideal": Key("bool", False, "exact sensor, no filter, F_r stepped (simulation studies)", "ideal"),
         "seed": Key("int", 0, "seed of the simulated sensor noise (sim)", "seed"),
-        "gap": Key("float", 0.05, "simulated workpiece: tool tip to surface at start [m] (sim)", "gap", low=0),
-        "tilt": Key("float", 0.1, "simulated workpiece: tool angle minus surface normal [rad] (sim)", "tilt"),
     },
     "zenoh": {
         "connect": Key("str", "tcp/127.0.0.1:7447", "the simulator's endpoint (kind = zenoh)", "connect"),
@@ -71,11 +70,13 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "interface": Key("str", "socketcan", "python-can interface", "interface"),
         "channels": Key("strs", ["can0"], "the buses, e.g. [\"can0\", \"can1\"]", "channel"),
         "bitrate": Key("int", 1_000_000, "nominal bit rate, for the bus plan [bit/s]", "bitrate", low=0, above=True),
-        "nodes": Key("ints", [1, 2, 3], "CiA 402 node id of each joint's drive", "nodes", low=1, per_joint=True),
+        "nodes": Key("ints", [1, 2, 3], "CiA 402 node id of each joint's drive", "nodes", low=1, per_joint=True,
+                     high=127),
         "joint_buses": Key("ints", None, "bus index of each joint (default all on the first)", "joint_buses", low=0,
                            per_joint=True),
         "sensor_bus": Key("int", 0, "bus index of the ATI sensor", "sensor_bus", low=0),
-        "ati_base": Key("int", 0x68, "ATI base CAN id (outside the CANopen ranges)", "ati_base", low=0, hex=True),
+        "ati_base": Key("int", 0x68, "ATI base CAN id (outside the CANopen ranges)", "ati_base", low=0, hex=True,
+                        high=0x7F),
         "response_timeout": Key("float", None, "seconds to wait for a cycle's frames (default half a period)",
                                 "response_timeout", low=0, above=True),
         "allow_overload": Key("bool", False, "run even if the bus plan's load is above 90 %", "allow_overload"),
@@ -89,6 +90,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
     "task": {
         "force": Key("float", 20.0, "|F_r| along the surface normal [N]", "force", low=0, above=True),
+        "tilt": Key("float", 0.1, "the surface normal is at φ(q0) − tilt [rad]: the direction of F_r on every backend",
+                    "tilt"),
+        "gap": Key("float", 0.05, "tool tip to surface at the start pose [m] (the simulators' workpiece)", "gap",
+                   low=0, above=True),
         "duration": Key("float", 0.0, "seconds to run; 0: until SIGTERM (the service)", low=0),
     },
     "limits": {
@@ -104,7 +109,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "loop": {
         "rate": Key("float", 1000.0, "control rate [Hz]", "rate", low=0, above=True),
         "lockstep": Key("bool", False, "simulated time instead of the wall clock (sim, zenoh, can-sim)", "lockstep"),
-        "rt": Key("bool", True, "SCHED_FIFO and mlockall for the control thread (refusals are logged)", "rt"),
+        "rt": Key("bool", False, "SCHED_FIFO and mlockall for the control thread (refusals are logged)", "rt"),
         "cpu": Key("int", None, "pin the control thread to this CPU", "cpu", low=0),
     },
     "telemetry": {
@@ -200,8 +205,11 @@ def _check(where: str, k: Key, v: Any, n: int) -> str | None:
             x = float(x)
             if not math.isfinite(x):
                 return bad("finite numbers")
-            if k.low is not None and (x <= k.low if k.above else x < k.low):
-                return bad(f"{'> ' if k.above else '≥ '}{k.low:g}")
+            too_low = k.low is not None and (x <= k.low if k.above else x < k.low)
+            if too_low or (k.high is not None and x > k.high):
+                low = "" if k.low is None else f"{'> ' if k.above else '≥ '}{k.low:g}"
+                high = "" if k.high is None else f"≤ {k.high:g}"
+                return bad(" and ".join(b for b in (low, high) if b))
     return None
 
 
@@ -235,36 +243,78 @@ def parse(data: dict[str, Any], source: str = "<config>") -> RunConfig:
                 if isinstance(default, list) and k.per_joint and len(default) != n and section == "limits":
                     default = [default[0] if name != "stop_damping" else 50.0] * n  # (an arm of another size)
                 values[section][name] = default
-    if not errors:
-        lim = values["limits"]
+    bad = {e.split(":")[0].split("[")[0] for e in errors}  # keys already wrong: no cross-checks on them
+
+    def ok(*keys: str) -> bool:
+        return not any(k in bad for k in keys)
+
+    lim = values["limits"]
+    if ok("limits.q_min", "limits.q_max"):
         for i, (lo, hi) in enumerate(zip(lim["q_min"], lim["q_max"], strict=True)):
             if lo >= hi:
                 errors.append(f"limits.q_min[{i}] = {lo!r} is not below limits.q_max[{i}] = {hi!r}")
-        if values["robot"]["model"] == "urdf" and not values["robot"]["urdf"]:
-            errors.append("robot.urdf: model = urdf needs the URDF file's path")
-        if values["backend"]["kind"] == "can" and values["loop"]["lockstep"]:
-            errors.append("loop.lockstep: a real CAN bus runs in real time (lockstep needs `nldamp can-sim`): "
-                          "set it false, or leave it for can-sim")
-        if values["telemetry"]["enabled"] and not values["telemetry"]["listen"] and not values["zenoh"]["config"]:
-            errors.append("telemetry.enabled: needs telemetry.listen (a loopback endpoint) or zenoh.config (a router)")
-        listen = values["telemetry"]["listen"]
-        if listen and not listen.startswith(("tcp/127.", "tcp/[::1]", "tcp/localhost")):
-            errors.append(f"telemetry.listen: {listen!r} is not a loopback endpoint (tcp/127.0.0.1:PORT); other "
-                          f"networks go through zenoh.config")
+    if ok("robot.model", "robot.urdf") and values["robot"]["model"] == "urdf" and not values["robot"]["urdf"]:
+        errors.append("robot.urdf: model = urdf needs the URDF file's path")
+    if ok("backend.kind", "loop.lockstep") and values["backend"]["kind"] == "can" and values["loop"]["lockstep"]:
+        errors.append("loop.lockstep: a real CAN bus runs in real time (lockstep needs `nldamp can-sim`): "
+                      "set it false, or leave it for can-sim")
+    tel = values["telemetry"]
+    if tel["enabled"] is True and not tel["listen"] and not values["zenoh"]["config"]:
+        errors.append("telemetry.enabled: needs telemetry.listen (a loopback endpoint) or zenoh.config (a router)")
+    if tel["enabled"] is True and isinstance(tel["listen"], str) and tel["listen"] and not any(
+            tel["listen"].startswith(p) for p in ("tcp/127.", "tcp/[::1]:", "tcp/localhost:")):
+        errors.append(f"telemetry.listen: {tel['listen']!r} is not a loopback endpoint (tcp/127.0.0.1:PORT); other "
+                      f"networks go through zenoh.config")
+    zc = values["zenoh"]["config"]
+    if ok("zenoh.config") and zc and not Path(zc).is_file():
+        errors.append(f"zenoh.config: no file {zc!r}")
+    if not errors:
+        errors += _build_errors(values)
     if errors:
         raise ConfigError(f"{source}: {len(errors)} problem{'s' if len(errors) > 1 else ''}:\n  " + "\n  ".join(errors))
     return RunConfig(values, source)
 
 
+def _build_errors(values: dict[str, dict[str, Any]]) -> list[str]:
+    """What the run would refuse although every key is well-formed: build what it builds, devices aside."""
+    from nldamp.hal.zenoh.wire import key
+    from nldamp.sim.scenario import Scenario, periods
+
+    errors: list[str] = []
+    r, task, loop = values["robot"], values["task"], values["loop"]
+    try:
+        key(r["id"], "telemetry")
+    except ConfigError as exc:
+        errors.append(f"robot.id: {exc}")
+    try:
+        sc = Scenario(arm=PlanarArm(tuple(r["masses"]), tuple(r["lengths"]), r["gravity"]), gap=task["gap"],
+                      tilt=task["tilt"], force=task["force"], duration=task["duration"] or 1.5)
+        periods(sc, loop["rate"])
+    except ConfigError as exc:
+        errors.append(f"robot/task/loop: {exc}")
+    if values["backend"]["kind"] == "can":
+        from nldamp.hal.can.busplan import Bus
+        from nldamp.hal.can.config import EXAMPLE_SCALE, AtiConfig, CanConfig
+
+        can = values["can"]
+        try:
+            CanConfig.make(can["nodes"], EXAMPLE_SCALE, buses=can["joint_buses"], period=1.0 / loop["rate"],
+                           sensor=AtiConfig(base=can["ati_base"]), sensor_bus=can["sensor_bus"],
+                           response_timeout=can["response_timeout"]).plan(
+                [Bus(ch, can["bitrate"]) for ch in can["channels"]], allow_overload=can["allow_overload"])
+        except (ConfigError, TypeError, ValueError) as exc:
+            errors.append(f"can: {exc}")
+    return errors
+
+
 def load(path: str | Path) -> RunConfig:
     p = Path(path)
     try:
-        text = p.read_text()
+        with p.open("rb") as f:
+            data = tomllib.load(f)
     except OSError as exc:
         raise ConfigError(f"cannot read the config {str(path)!r}: {exc.strerror}") from exc
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: not TOML: {exc}") from exc
     return parse(data, str(path))
 
@@ -288,8 +338,9 @@ def example(backend: str = "sim") -> str:
     if backend not in SCHEMA["backend"]["kind"].choices:
         raise ConfigError(f"backend {backend!r} is not one of {', '.join(SCHEMA['backend']['kind'].choices)}")
     override: dict[tuple[str, str], Any] = {("backend", "kind"): backend}
-    if backend == "can":
-        override[("loop", "cpu")] = 1
+    if backend == "can":  # 3 joints + the sensor at 1 kHz need two 1 Mbit/s buses (README: 71 | 69 %)
+        override.update({("can", "channels"): ["can0", "can1"], ("can", "joint_buses"): [0, 0, 1],
+                         ("can", "sensor_bus"): 1, ("loop", "rt"): True, ("loop", "cpu"): 1})
     lines = [f"# nldamp run --config FILE — backend {backend}. Written by `nldamp config example --backend "
              f"{backend}`;", "# checked by `nldamp config check FILE`. Keys left out take the defaults shown.", ""]
     for section, keys in SCHEMA.items():

@@ -40,7 +40,9 @@ class JournalHandler(logging.Handler):
     def __init__(self, address: str = JOURNAL_SOCKET, identifier: str = "nldamp") -> None:
         super().__init__()
         self.address, self.identifier = address, identifier
-        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+        # non-blocking: faults are logged from the control thread; a full journal drops a record, never waits
+        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC | socket.SOCK_NONBLOCK)
+        self.dropped = 0
 
     def emit(self, record: logging.LogRecord) -> None:
         try:
@@ -54,6 +56,8 @@ class JournalHandler(logging.Handler):
                 if value is not None:
                     fields[key] = value if isinstance(value, str) else json.dumps(jsonable(value), default=str)
             self._sock.sendto(encode_fields(fields), self.address)
+        except BlockingIOError:
+            self.dropped += 1
         except Exception:
             self.handleError(record)
 

@@ -32,7 +32,8 @@ class Notifier:
         self.address = None if not address else ("\0" + address[1:] if address.startswith("@") else address)
         self._sock: socket.socket | None = None
         if self.address is not None:
-            self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+            # non-blocking: the loop's thread sends the pings; a full queue drops one, never waits
+            self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC | socket.SOCK_NONBLOCK)
         usec = env.get("WATCHDOG_USEC")
         pid = env.get("WATCHDOG_PID")
         mine = pid is None or pid == str(os.getpid())

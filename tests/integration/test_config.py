@@ -110,27 +110,63 @@ def test_the_configs_limits_apply(tmp_path: Path) -> None:
 
 
 def test_sighup_reloads_the_telemetry_rate_and_log_level_and_says_what_needs_a_restart(tmp_path: Path) -> None:
-    base = f"[backend]\nideal = true\n[loop]\nrt = false\n[telemetry]\nenabled = true\nlisten = \"{endpoint()}\"\n"
+    import socket
+    import threading
+
+    import zenoh
+
+    from nldamp.hal.zenoh.session import open_session
+    from nldamp.hal.zenoh.telemetry import decode_telemetry, telemetry_key
+
+    ep = endpoint()
+    base = f"[backend]\nideal = true\n[telemetry]\nenabled = true\nlisten = \"{ep}\"\n"
     path = _config(tmp_path, base + "every = 10\n")
+    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    notify.bind(str(tmp_path / "notify"))
+    notify.settimeout(120)
     proc = subprocess.Popen([sys.executable, "-m", "nldamp.cli", "run", "--config", str(path)], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={"NOTIFY_SOCKET": str(tmp_path / "notify"), "PATH": "/usr/bin:/bin"})
+    err: list[str] = []
+    reader = threading.Thread(target=lambda: err.extend(proc.stderr or []), daemon=True)
+    reader.start()
+    cycles: list[int] = []
+    z = open_session(connect=ep)
+    sub = z.declare_subscriber(telemetry_key("arm"), lambda s: cycles.append(decode_telemetry(
+        s.payload.to_bytes())["cycle"]))
+
+    def wait(what: object, timeout: float = 30.0) -> None:
+        end = time.monotonic() + timeout
+        while not what():  # type: ignore[operator]
+            assert time.monotonic() < end and proc.poll() is None, "".join(err)
+            time.sleep(0.02)
+
     try:
-        time.sleep(4.0)  # started and running (until stopped)
-        assert proc.poll() is None
-        path.write_text(base.replace("[loop]", "[controller]\npreset = \"high_damping\"\n[loop]") + "every = 2\n")
+        assert notify.recv(4096).startswith(b"READY=1")  # running
+        wait(lambda: len(cycles) >= 5)
+        assert all(b - a == 10 for a, b in zip(cycles[-4:], cycles[-3:], strict=False))
+        path.write_text(base.replace("[telemetry]", "[controller]\npreset = \"high_damping\"\n[telemetry]")
+                        + "every = 2\n[logging]\nlevel = \"debug\"\n")
         proc.send_signal(signal.SIGHUP)
-        time.sleep(1.0)
+        wait(lambda: any("reloaded" in line for line in err))
+        n = len(cycles)
+        wait(lambda: len(cycles) >= n + 5)
+        assert all(b - a == 2 for a, b in zip(cycles[-4:], cycles[-3:], strict=False))  # the new rate, live
         path.write_text("[task]\nforce = -5\n")  # a broken file: refused, the service runs on
         proc.send_signal(signal.SIGHUP)
-        time.sleep(1.0)
+        wait(lambda: any("reload refused" in line for line in err))
         proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=30)
+        proc.wait(timeout=30)
     finally:
         proc.kill()
-    assert proc.returncode in (0, 1), err
-    assert "these take a restart (nothing that moves the robot changes live): controller.preset" in err
-    assert "reload refused, running on as before" in err and "task.force" in err
-
+        sub.undeclare()  # type: ignore[no-untyped-call]
+        z.close()  # type: ignore[no-untyped-call]
+        notify.close()
+    reader.join(timeout=5)
+    text = "".join(err)
+    assert "these take a restart (nothing that moves the robot changes live): controller.preset" in text
+    assert "running on as before" in text and "task.force" in text
+    del zenoh
 
 def _urdf(arm: PlanarArm) -> str:
     """The planar point-mass arm as a URDF: joints about z, each mass at its link's end, a tool frame."""

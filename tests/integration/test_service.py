@@ -118,7 +118,7 @@ def test_a_stalled_loop_stops_pinging_the_watchdog(notify_socket: tuple[str, soc
         before = _drain(sock, 0.5)
         assert before.count("WATCHDOG=1") >= 3
         session.world.inject.add("hang")  # type: ignore[union-attr]  # the loop's next read never returns …
-        time.sleep(0.05)
+        _drain(sock, 0.1)  # (a ping sent just before it took hold)
         assert _drain(sock, 0.6) == []  # … and no ping comes
         session.world.inject.discard("hang")  # type: ignore[union-attr]
         assert _drain(sock, 0.5).count("WATCHDOG=1") >= 2  # the loop goes on, and so do the pings
@@ -186,6 +186,16 @@ def test_the_network_files_bring_up_the_bus_at_the_plans_bit_rate_with_bus_off_r
     assert ini["CAN"]["RestartSec"].endswith("ms") and int(ini["CAN"]["RestartSec"][:-2]) > 0
 
 
+def _policies(pid: int) -> dict[str, list[int]]:
+    """The process's threads by scheduling policy: fifo or other."""
+    out: dict[str, list[int]] = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        with contextlib.suppress(ProcessLookupError):  # (a thread that just ended)
+            policy = os.sched_getscheduler(int(task.name)) & ~os.SCHED_RESET_ON_FORK
+            out.setdefault("fifo" if policy == os.SCHED_FIFO else "other", []).append(int(task.name))
+    return out
+
+
 @pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_FIFO needs root or LimitRTPRIO (the unit's)")
 def test_only_the_control_thread_runs_at_real_time_priority(tmp_path: Path) -> None:
     proc = subprocess.Popen([sys.executable, "-m", "nldamp.cli", "run", "--backend", "sim", "--until-stopped",
@@ -195,12 +205,11 @@ def test_only_the_control_thread_runs_at_real_time_priority(tmp_path: Path) -> N
         policies: dict[str, list[int]] = {}
         deadline = time.monotonic() + 60
         while "fifo" not in policies:  # once the loop runs: its thread has asked for SCHED_FIFO
-            assert time.monotonic() < deadline and proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+            assert time.monotonic() < deadline and proc.poll() is None, "the loop never asked for SCHED_FIFO"
             time.sleep(0.2)
-            policies = {}
-            for task in Path(f"/proc/{proc.pid}/task").iterdir():
-                policy = os.sched_getscheduler(int(task.name))
-                policies.setdefault("fifo" if policy == os.SCHED_FIFO else "other", []).append(int(task.name))
+            policies = _policies(proc.pid)
+        time.sleep(1.0)  # threads started after it (RESET_ON_FORK: they must not inherit it)
+        policies = _policies(proc.pid)
         proc.send_signal(signal.SIGTERM)
         proc.communicate(timeout=30)
     finally:
