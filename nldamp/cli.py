@@ -749,7 +749,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="A live terminal view of force vs reference, ρ, the F/T status, the loop's timing and "
                     "faults for one robot (--robot ID) or every robot reachable (default; through a zenohd "
                     "router for many). --record FILE.mcap writes every message to an MCAP file (JSON with a "
-                    "schema: Foxglove opens it) that survives the monitor being killed. Runs until "
+                    "schema, the encoding Foxglove reads) that survives the monitor being killed. Runs until "
                     "SIGTERM/SIGINT or --duration; without a terminal (or --plain) prints a JSON summary "
                     "every second.")
     mon.add_argument("--connect", default=None, metavar="ENDPOINT",

@@ -40,6 +40,7 @@ class Key:
     above: bool = False  #: the bound is strict
     per_joint: bool = False  #: a list with one value per joint
     high: float | None = None  #: upper bound (inclusive)
+    sizes: tuple[int, ...] = ()  #: the lengths a list may have (empty: any; per_joint: one per joint)
     hex: bool = False  #: written in hex in examples
 
 
@@ -83,10 +84,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
     "controller": {
         "preset": Key("str", "nonlinear_damping", "force law", "controller", choices=tuple(PRESETS)),
-        "ka": Key("floats", None, "K_Ap override, x, y, φ (> 0)", "ka", low=0, above=True),
-        "kv": Key("floats", None, "K_Vp override, x, y, φ (≥ 0)", "kv", low=0),
-        "alpha": Key("floats", None, "α override, x, y, φ (≥ 0)", "alpha", low=0),
-        "sigma": Key("floats", None, "σ override, x, y, φ (> 0)", "sigma", low=0, above=True),
+        "ka": Key("floats", None, "K_Ap override, x, y, φ (> 0)", "ka", low=0, above=True, sizes=(1, 3)),
+        "kv": Key("floats", None, "K_Vp override, x, y, φ (≥ 0)", "kv", low=0, sizes=(1, 3)),
+        "alpha": Key("floats", None, "α override, x, y, φ (≥ 0)", "alpha", low=0, sizes=(1, 3)),
+        "sigma": Key("floats", None, "σ override, x, y, φ (> 0)", "sigma", low=0, above=True, sizes=(1, 3)),
     },
     "task": {
         "force": Key("float", 20.0, "|F_r| along the surface normal [N]", "force", low=0, above=True),
@@ -195,8 +196,8 @@ def _check(where: str, k: Key, v: Any, n: int) -> str | None:
                        [k.kind])
         if k.per_joint and len(v) != n:
             return f"{where}: expected {n} values (one per joint), got {len(v)}: {v!r}"
-        if k.kind == "floats" and not k.per_joint and k.dest in ("ka", "kv", "alpha", "sigma") and len(v) not in (1, 3):
-            return f"{where}: expected 1 value or 3 (x, y, φ), got {len(v)}: {v!r}"
+        if k.sizes and len(v) not in k.sizes:
+            return f"{where}: expected {' or '.join(map(str, k.sizes))} values (x, y, φ), got {len(v)}: {v!r}"
         items = v
     if k.choices and v not in k.choices:
         return f"{where}: {v!r} is not one of {', '.join(k.choices)}"

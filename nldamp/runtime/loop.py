@@ -246,15 +246,13 @@ class ControlLoop:
         """The joint angles to start from: a fresh state, waiting up to 10 periods for one (a device
         that ticks by itself may just have been late; one that stays stale fails the start)."""
         t = self.clock.now()
-        for attempt in range(10):
+        for _ in range(9):
             try:
                 return self.robot.read().q
             except StaleData:
-                if attempt == 9:
-                    raise
                 t += self.config.period
                 self.clock.sleep_until(t)
-        raise AssertionError("unreachable")
+        return self.robot.read().q  # the tenth: stale still is an error
 
     def _enable_holding(self, q: Vec) -> None:
         """Enable the drives holding gravity at joint angles q: no drop when the brakes open."""

@@ -1,7 +1,8 @@
 """Recordings of the loop's telemetry as MCAP files (the robotics log format; the ``mcap`` package).
 
 One channel per robot and kind — ``/nldamp/<robot>/telemetry`` and ``/nldamp/<robot>/fault`` —
-with JSON messages and a JSON Schema, so Foxglove (or any MCAP reader) opens a file as it is. A
+with JSON messages and a JSON Schema, the encoding Foxglove and the other MCAP readers take without
+a plugin. A
 telemetry message is :func:`nldamp.hal.zenoh.telemetry.decode_telemetry`'s dict with arrays as
 lists and NaN as null; a fault message is :meth:`nldamp.runtime.safety.Fault.to_dict`.
 

@@ -41,7 +41,7 @@ BAD = [  # (TOML, the message) — each fails with its key, its value and what i
     ("[robot]\nlengths = [1.0, 0.8]", "robot.lengths: expected 3 values (one per joint), got 2"),
     ("[backend]\nkind = \"ros\"", "backend.kind: 'ros' is not one of sim, zenoh, can"),
     ("[controller]\nkv = [-20.0]", "controller.kv: expected ≥ 0, got [-20.0]"),
-    ("[controller]\nsigma = [0.3, 0.3]", "controller.sigma: expected 1 value or 3 (x, y, φ), got 2"),
+    ("[controller]\nsigma = [0.3, 0.3]", "controller.sigma: expected 1 or 3 values (x, y, φ), got 2"),
     ("[controller]\npreset = \"pid\"", "controller.preset: 'pid' is not one of high_damping"),
     ("[task]\nforce = 0", "task.force: expected > 0, got 0"),
     ("[task]\nforce = \"20 N\"", "task.force: expected a number, got '20 N'"),
@@ -113,8 +113,6 @@ def test_sighup_reloads_the_telemetry_rate_and_log_level_and_says_what_needs_a_r
     import socket
     import threading
 
-    import zenoh
-
     from nldamp.hal.zenoh.session import open_session
     from nldamp.hal.zenoh.telemetry import decode_telemetry, telemetry_key
 
@@ -166,7 +164,6 @@ def test_sighup_reloads_the_telemetry_rate_and_log_level_and_says_what_needs_a_r
     text = "".join(err)
     assert "these take a restart (nothing that moves the robot changes live): controller.preset" in text
     assert "running on as before" in text and "task.force" in text
-    del zenoh
 
 def _urdf(arm: PlanarArm) -> str:
     """The planar point-mass arm as a URDF: joints about z, each mass at its link's end, a tool frame."""
