@@ -70,8 +70,12 @@ def _law(name: str, args: argparse.Namespace) -> ForceLaw:
     def pick(override: list[float] | None, default: np.ndarray) -> np.ndarray:
         return default if override is None else np.broadcast_to(np.array(override), default.shape)
 
-    return ForceLaw.make(pick(args.ka, base.ka), pick(args.kv, base.kv),
-                         pick(args.alpha, base.damping.alpha), pick(args.sigma, base.damping.sigma))
+    horizon = base.damping.horizon
+    if horizon is None and getattr(args, "horizon", None) is not None:
+        raise NldampError(f"--horizon is a gain of the improved law, not of {name}: use --controller improved")
+    return ForceLaw.make(pick(args.ka, base.ka), pick(args.kv, base.kv), pick(args.alpha, base.damping.alpha),
+                         pick(args.sigma, base.damping.sigma),
+                         horizon=None if horizon is None else pick(args.horizon, horizon))
 
 
 def _table(results: dict[str, SimResult] | dict[str, ForceMetrics]) -> str:
@@ -110,12 +114,15 @@ def _write_csv(result: SimResult, path: Path) -> None:
 
 
 def _gains_dict(law: ForceLaw) -> dict[str, list[float]]:
-    return {"ka": law.ka.tolist(), "kv": law.kv.tolist(), "alpha": law.damping.alpha.tolist(),
-            "sigma": law.damping.sigma.tolist()}
+    gains = {"ka": law.ka.tolist(), "kv": law.kv.tolist(), "alpha": law.damping.alpha.tolist(),
+             "sigma": law.damping.sigma.tolist()}
+    if law.damping.horizon is not None:
+        gains["horizon"] = law.damping.horizon.tolist()
+    return gains
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    scenario = Scenario(duration=args.duration, force=args.force, gap=args.gap, tilt=args.tilt)
+    scenario = Scenario(duration=args.duration, force=args.force, gap=args.gap, tilt=args.tilt, k_f=args.stiffness)
     names = list(PRESETS) if args.controller == "all" else [args.controller]
     laws = {name: _law(name, args) for name in names}
     results: dict[str, SimResult] = {}
@@ -166,7 +173,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def _add_scenario_args(p: argparse.ArgumentParser, controllers: list[str], default: str) -> None:
     """The options shared by every command that runs the paper's scenario."""
     p.add_argument("--controller", choices=controllers, default=default,
-                   help=f"which of the paper's controllers to run (default: {default})")
+                   help=f"which controller: the paper's three or ours, improved (default: {default})")
     p.add_argument("--duration", type=_number("duration [s]", 0.0), default=1.5, metavar="S",
                    help="simulated time [s] (default 1.5)")
     p.add_argument("--force", type=_number("force [N]", 0.0), default=20.0, metavar="N",
@@ -181,6 +188,8 @@ def _add_scenario_args(p: argparse.ArgumentParser, controllers: list[str], defau
                    help="α of the nonlinear damping (≥ 0; 0 = linear), one value or x,y,φ")
     p.add_argument("--sigma", type=_gains("sigma", 0.0, True), metavar="S",
                    help="σ of the nonlinear damping (> 0), one value or x,y,φ")
+    p.add_argument("--horizon", type=_gains("horizon [s]", 0.0, False), metavar="H",
+                   help="h of the improved law (damping on F_s + h Ḟ_s) [s] (≥ 0), one value or x,y,φ")
 
 
 def _int_list(kind: str) -> Callable[[str], list[int]]:
@@ -518,6 +527,123 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     return 0
 
 
+def _tune_scenario(args: argparse.Namespace) -> Scenario:
+    """The user's spec: the arm and task of --config (its [robot] and [task]) or the flags."""
+    if args.config is None:
+        return Scenario(duration=args.duration, force=args.force, gap=args.gap, tilt=args.tilt, k_f=args.stiffness)
+    from nldamp.runtime.config import load
+
+    config = load(args.config)
+    task = config.values["task"]
+    return Scenario(arm=config.arm, duration=args.duration, force=task["force"], gap=task["gap"], tilt=task["tilt"],
+                    k_f=args.stiffness)
+
+
+def _reproduce(family: str, law: ForceLaw, scenario: Scenario, rate: float | None) -> str:
+    """The `nldamp simulate` command that runs this law on this scenario."""
+    preset = {"linear": "low_damping", "nonlinear": "nonlinear_damping", "improved": "improved"}[family]
+    gains = _gains_dict(law)
+    flags = [f"--{k} {','.join(repr(x) for x in v) if len(set(v)) > 1 else repr(v[0])}"
+             for k, v in gains.items() if family != "linear" or k in ("ka", "kv")]
+    sc = [f"--force {scenario.force!r}", f"--gap {scenario.gap!r}", f"--tilt {scenario.tilt!r}",
+          f"--stiffness {scenario.k_f!r}", f"--duration {scenario.duration!r}"]
+    return " ".join(["nldamp simulate --controller", preset, *flags, *sc, *([f"--rate {rate!r}"] if rate else [])])
+
+
+def _snippet(family: str, law: ForceLaw) -> str:
+    """A [controller] table the service accepts (nldamp run --config)."""
+    preset = {"linear": "low_damping", "nonlinear": "nonlinear_damping", "improved": "improved"}[family]
+    lines = ["[controller]", f'preset = "{preset}"']
+    for k, v in _gains_dict(law).items():
+        if family != "linear" or k in ("ka", "kv"):
+            lines.append(f"{k} = [{', '.join(repr(x) for x in v)}]")
+    return "\n".join(lines) + "\n"
+
+
+@contextlib.contextmanager
+def _bar(desc: str) -> Iterator[Callable[[float], None]]:
+    """A progress bar on stderr (tqdm; silent when stderr is not a terminal)."""
+    from tqdm import tqdm
+
+    with tqdm(total=1000, desc=desc, unit="‰", file=sys.stderr, disable=None, leave=False) as bar:
+        def update(frac: float) -> None:
+            bar.update(max(0, round(frac * 1000) - bar.n))
+
+        yield update
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    from nldamp import tune
+
+    scenario = _tune_scenario(args)
+    grid = tune.Grid.coarse() if args.grid == "coarse" else tune.Grid.default()
+    workers = args.workers or tune.default_workers()
+    t0 = time.perf_counter()
+    with _bar("sweep") as bar:
+        sweeps = tune.sweep(scenario, grid, rate_hz=args.rate, workers=workers, progress=bar)
+    wall = time.perf_counter() - t0
+    points = sum(len(s.laws) for s in sweeps.values())
+    best: dict[str, tuple[ForceLaw, ForceMetrics, str]] = {}
+    for fam, sw in sweeps.items():
+        i = sw.best(args.max_overshoot)
+        if i is not None and (m := sw.metrics[i]) is not None:
+            best[fam] = (sw.laws[i], m, "grid")
+    if args.generations:
+        for fam in ("nonlinear", "improved"):
+            with _bar(f"auto-tune {fam}") as bar:
+                law, m = tune.autotune(scenario, fam, args.max_overshoot, sweeps[fam], args.generations, args.rate,
+                                       workers, args.seed, bar)
+            old = best.get(fam)
+            if (m is not None and m.settling_time_s is not None and m.overshoot_pct <= args.max_overshoot
+                    and (old is None or m.settling_time_s < (old[1].settling_time_s or math.inf))):
+                best[fam] = (law, m, "differential evolution")
+    ref = best["nonlinear"][0] if "nonlinear" in best else PRESETS["nonlinear_damping"]
+    with _bar("bang-bang bound") as bar:
+        bound = tune.bang_bang(scenario, float(ref.kv[0]), float(ref.kv[0] + ref.damping.alpha[0]), args.rate,
+                               workers=workers, progress=bar)
+    payload: dict[str, Any] = {
+        "scenario": {**scenario.to_dict(), "rate_hz": args.rate}, "max_overshoot_pct": args.max_overshoot,
+        "sweep": {"points": points, "wall_s": round(wall, 2), "workers": workers,
+                  "plant_steps_per_s": round(points * round(scenario.duration / scenario.plant_dt) / wall)}}
+    for fam in tune.FAMILIES:
+        if fam in best:
+            law, m, how = best[fam]
+            payload[fam] = {"gains": _gains_dict(law), "metrics": m.to_dict(), "found_by": how,
+                            "simulate": _reproduce(fam, law, scenario, args.rate)}
+        else:
+            payload[fam] = None
+    payload["bound"] = {"c_min": bound.c_min, "c_max": bound.c_max,
+                        "switch_s": None if bound.best is None else float(bound.switch[bound.best]),
+                        "metrics": None if bound.metrics is None else bound.metrics.to_dict()}
+    if args.out is not None:
+        from nldamp import plots
+
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        marks = {f: (m.settling_time_s or math.nan, m.overshoot_pct) for f, (_, m, _) in best.items()}
+        plots.pareto(sweeps, bound, marks, out / "pareto.png",
+                     f"{points} controllers on the scenario (F_r = {scenario.force:g} N, gap {scenario.gap:g} m, "
+                     f"k_f = {scenario.k_f:g} N/m); ★ best with overshoot ≤ {args.max_overshoot:g} %")
+        (out / "tune.json").write_text(json.dumps(payload, indent=2) + "\n")
+    if args.json:
+        print(json.dumps(payload, indent=2))
+        return 0 if args.law in best else 3
+    rows = {fam: m for fam, (_, m, _) in best.items()}
+    if bound.metrics is not None:
+        rows["bound"] = bound.metrics
+    print(f"{points} controllers swept in {wall:.1f} s ({workers} processes); "
+          f"best with overshoot ≤ {args.max_overshoot:g} %:")
+    print(_table(rows))
+    for fam, (_, _, how) in best.items():
+        print(f"\n{fam} ({how}): {payload[fam]['simulate']}")
+    if args.law not in best:
+        print(f"\nno {args.law} controller found within {args.max_overshoot:g} % overshoot", file=sys.stderr)
+        return 3
+    print(f"\n# for the service (nldamp run --config), the {args.law} gains:\n" + _snippet(args.law, best[args.law][0]),
+          end="")
+    return 0
+
+
 def cmd_config_check(args: argparse.Namespace) -> int:
     from nldamp.runtime.config import load
 
@@ -646,6 +772,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", metavar="DIR", default=None,
                      help="output directory (default ./nldamp-out; with --json, files are written only "
                           "if --out is given)")
+    sim.add_argument("--stiffness", type=_number("stiffness [N/m]", 0.0), default=10_000.0, metavar="N/M",
+                     help="the workpiece's contact stiffness k_f [N/m] (default 10000)")
     sim.add_argument("--json", action="store_true", help="print only the scenario and metrics as JSON")
     sim.add_argument("--no-plots", action="store_true", help="write CSV and metrics only")
     sim.set_defaults(func=cmd_simulate)
@@ -706,6 +834,41 @@ def build_parser() -> argparse.ArgumentParser:
     can_opts.add_argument("--allow-overload", action="store_true",
                           help="run even if the bus plan's load is above 90 %%")
     run.set_defaults(func=cmd_run, arm=None, limits=None, model=None)
+
+    tn = sub.add_parser(
+        "tune", help="Pareto fronts, the bang-bang bound and auto-tuned gains for a task",
+        description="Sweep linear (K_Ap, K_Vp), nonlinear (K_Vp, α, σ) and improved (K_Vp, α, σ, h) controllers on "
+                    "the scenario at once (the batch simulator), find the bang-bang bound, refine the best with "
+                    "differential evolution, and print the fastest gains within the overshoot allowed, as "
+                    "`nldamp simulate` flags and as a [controller] table for `nldamp run --config`. "
+                    "Exit status 3 if the chosen law has no gains within the overshoot.")
+    tn.add_argument("--max-overshoot", type=_number("max overshoot [%]", 0.0, strict=False), default=5.0,
+                    metavar="PCT", help="the overshoot allowed [%%] (default 5)")
+    tn.add_argument("--config", default=None, metavar="FILE.toml",
+                    help="the robot's arm and task ([robot], [task] force, gap, tilt) from a service config")
+    tn.add_argument("--force", type=_number("force [N]", 0.0), default=20.0, metavar="N",
+                    help="reference force along the workpiece normal [N] (default 20)")
+    tn.add_argument("--gap", type=_number("gap [m]", 0.0), default=0.05, metavar="M",
+                    help="approach distance: tool tip to surface along the normal [m] (default 0.05)")
+    tn.add_argument("--tilt", type=_number("tilt [rad]"), default=0.1, metavar="RAD",
+                    help="initial tool angle minus the surface normal angle [rad] (default 0.1)")
+    tn.add_argument("--stiffness", type=_number("stiffness [N/m]", 0.0), default=10_000.0, metavar="N/M",
+                    help="the workpiece's contact stiffness k_f [N/m] (default 10000)")
+    tn.add_argument("--duration", type=_number("duration [s]", 0.0), default=1.5, metavar="S",
+                    help="simulated time of each run [s] (default 1.5)")
+    tn.add_argument("--rate", type=_number("rate [Hz]", 0.0), default=None, metavar="HZ",
+                    help="control rate [Hz] (default: the plant rate, as `nldamp simulate`)")
+    tn.add_argument("--grid", choices=["default", "coarse"], default="default",
+                    help="default: 1000 nonlinear, 216 linear, 720 improved points; coarse: a quick look")
+    tn.add_argument("--generations", type=int, default=3, metavar="N",
+                    help="generations of differential evolution after the sweep (0: the sweep alone; default 3)")
+    tn.add_argument("--law", choices=list(("linear", "nonlinear", "improved")), default="improved",
+                    help="whose gains to print as a config table (default improved)")
+    tn.add_argument("--workers", type=int, default=0, metavar="N", help="processes (default: one per CPU)")
+    tn.add_argument("--seed", type=int, default=0, help="seed of differential evolution")
+    tn.add_argument("--out", metavar="DIR", default=None, help="write pareto.png and tune.json there")
+    tn.add_argument("--json", action="store_true", help="print the results as JSON")
+    tn.set_defaults(func=cmd_tune)
 
     cfg = sub.add_parser("config", help="check a config file, or write an example",
                          description="`nldamp config check FILE`: every problem of a `nldamp run --config` file, "

@@ -14,9 +14,11 @@ import numpy as np
 from nldamp.errors import NldampError
 from nldamp.sim.scenario import SimResult
 
-COLORS = {"high_damping": "tab:blue", "low_damping": "tab:orange", "nonlinear_damping": "tab:green"}
+COLORS = {"high_damping": "tab:blue", "low_damping": "tab:orange", "nonlinear_damping": "tab:green",
+          "improved": "tab:red", "linear": "tab:blue", "nonlinear": "tab:green"}
 LABELS = {"high_damping": "high damping (K_Vp = 150)", "low_damping": "low damping (K_Vp = 20)",
-          "nonlinear_damping": "nonlinear damping (K_Vp = 20, α = 400, σ = 0.3)"}
+          "nonlinear_damping": "nonlinear damping (K_Vp = 20, α = 400, σ = 0.3)",
+          "improved": "improved (damping on the predicted force)"}
 
 
 def _pyplot() -> Any:
@@ -154,3 +156,37 @@ def recording_plots(recording: Any, out: Path) -> list[Path]:
         plt.close(fig)
         paths.append(path)
     return paths
+
+
+def pareto(sweeps: Mapping[str, Any], bound: Any, marks: Mapping[str, tuple[float, float]], path: Path,
+           title: str) -> Path:
+    """Settling time vs overshoot of every swept controller, each family's Pareto front, the bang-bang
+    bound (its switch-time family and the fastest overshoot-free point) and ``marks`` (name → point)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8.5, 5.2), constrained_layout=True)
+    for fam, sw in sweeps.items():
+        color = COLORS.get(fam)
+        ok = np.isfinite(sw.settling)
+        ax.scatter(sw.settling[ok], sw.overshoot[ok], s=6, color=color, alpha=0.25, lw=0)
+        front = sw.front()
+        ax.step(sw.settling[front], sw.overshoot[front], where="post", color=color, lw=1.6,
+                label=f"{fam}: Pareto front ({ok.sum()} of {len(sw.laws)} settle)")
+    ok = np.isfinite(bound.settling)
+    ax.plot(bound.settling[ok], bound.overshoot[ok], ":", color="k", lw=1.0,
+            label=f"bang-bang c ∈ [{bound.c_min:g}, {bound.c_max:g}], switch swept")
+    if bound.best is not None:
+        t = bound.settling[bound.best]
+        ax.axvline(t, color="k", lw=1.2, ls="--", label=f"bound: fastest without overshoot, {t:.4g} s")
+    for name, (t, os_) in marks.items():
+        ax.plot([t], [os_], marker="*", ms=13, ls="none", color=COLORS.get(name, "k"), mec="k",
+                label=f"{LABELS.get(name, name)}: {t:.4g} s, {os_:.3g} %")
+    ax.set_yscale("symlog", linthresh=1.0)
+    ax.set_ylim(bottom=0)
+    ax.set_xlabel("settling time (±2 %) [s]")
+    ax.set_ylabel("overshoot [%]")
+    ax.set_title(title)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7.5, loc="upper right")
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

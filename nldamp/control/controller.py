@@ -30,6 +30,10 @@ PRESETS: dict[str, ForceLaw] = {
     "low_damping": ForceLaw.make(ka=1.0, kv=20.0),
     "nonlinear_damping": ForceLaw.make(ka=1.0, kv=20.0, alpha=400.0, sigma=0.3),
 }
+#: Ours (not the paper's): damping on the force predicted h ahead (see :mod:`nldamp.control.damping`),
+#: tuned by ``nldamp tune`` on the paper's scenario to settle faster than the paper's controller
+#: with less overshoot.
+PRESETS["improved"] = ForceLaw.make(ka=1.0, kv=20.0, alpha=400.0, sigma=0.3, horizon=0.003)
 
 
 def preset(name: str) -> ForceLaw:
@@ -75,6 +79,7 @@ class ForceController:
         self._n = n
         self._p_r: Vec | None = None
         self._v_r = np.zeros(n)
+        self._f_prev: Vec | None = None  # F_s of the previous period: Ḟ_s by backward difference
 
     @property
     def active(self) -> bool:
@@ -84,6 +89,7 @@ class ForceController:
         """Bumpless start: the reference starts where the tool is, at rest."""
         self._p_r = np.array(self.model.pose(q), dtype=float)
         self._v_r = np.zeros(self.model.task_dim)
+        self._f_prev = None
 
     def step(self, q: Vec, qd: Vec, f_meas: Vec, f_ref: Vec, terms: DynamicsTerms | None = None,
              f_rate: Vec | None = None) -> ControlOutput:
@@ -91,13 +97,18 @@ class ForceController:
         the reference F_r, both (F_x, F_y, τ_z) in the base frame [N, N, N m].
 
         ``terms``: the model evaluated at (q, q̇) if the caller already has it (saves a call).
-        ``f_rate``: the filtered Ḟ_s [N/s, N m/s]; the paper's law does not use it, laws that
-        damp on the force rate do, and it is passed through to the output for logging."""
+        ``f_rate``: the filtered Ḟ_s [N/s, N m/s]; the paper's law does not use it, the improved law
+        does — without it, the backward difference of F_s over the period (0 on the first step).
+        It is passed through to the output for logging."""
         if self._p_r is None:
             raise ConfigError("ForceController.step before reset(q, qd): the reference is undefined")
         f_meas, f_ref = _task_vector("f_meas", f_meas, self._n), _task_vector("f_ref", f_ref, self._n)
         t = terms if terms is not None else self.model.terms(q, qd)
-        fl = force_loop_step(self.law, self._p_r, self._v_r, f_ref, f_meas, self.period)
+        rate = f_rate
+        if rate is None and self.law.damping.predictive:
+            rate = np.zeros(self._n) if self._f_prev is None else (f_meas - self._f_prev) / self.period
+        self._f_prev = f_meas
+        fl = force_loop_step(self.law, self._p_r, self._v_r, f_ref, f_meas, self.period, rate)
         tau, alpha, damped = inner_loops((t.pose, t.jacobian, t.jdot_qdot, t.mass, t.coriolis, t.gravity),
                                      np.asarray(qd, dtype=float), fl.p_r, fl.v_r, fl.a_r, self.inner.kp,
                                      self.inner.kd, f_meas, self.inverse.threshold, self.inverse.lambda_max)

@@ -21,7 +21,7 @@ from numpy.typing import ArrayLike
 
 from nldamp._jit import jit
 from nldamp._validate import axis_vector
-from nldamp.control.damping import NonlinearDamping, rho_axis
+from nldamp.control.damping import NonlinearDamping, rho_axis, rho_predicted_axis
 from nldamp.errors import ConfigError
 from nldamp.model.base import Mat, Vec
 
@@ -44,12 +44,17 @@ def exact_step(p: float, v: float, u: float, c: float, ka: float, T: float) -> t
 
 
 @jit
-def _step_kernel(p: Vec, v: Vec, f_ref: Vec, f_meas: Vec, gains: Mat, T: float) -> Mat:
-    """Rows of the result: p̈_r, ρ, p_r and ṗ_r at the next sample; ``gains`` rows: K_Ap, K_Vp, α, σ."""
+def _step_kernel(p: Vec, v: Vec, f_ref: Vec, f_meas: Vec, f_rate: Vec, gains: Mat, predictive: bool,
+                 T: float) -> Mat:
+    """Rows of the result: p̈_r, ρ, p_r and ṗ_r at the next sample; ``gains`` rows: K_Ap, K_Vp, α, σ, h.
+    ``predictive``: ρ of the improved law (on F_s + h Ḟ_s), else the paper's."""
     out = np.empty((4, p.shape[0]))
     for i in range(p.shape[0]):
         ka, kv, alpha, sigma = gains[0, i], gains[1, i], gains[2, i], gains[3, i]
-        rho = rho_axis(f_ref[i], f_meas[i], alpha, sigma)
+        if predictive:
+            rho = rho_predicted_axis(f_ref[i], f_meas[i], f_rate[i], alpha, sigma, gains[4, i])
+        else:
+            rho = rho_axis(f_ref[i], f_meas[i], alpha, sigma)
         c = kv + rho
         u = f_ref[i] - f_meas[i]
         out[0, i] = (u - c * v[i]) / ka
@@ -64,7 +69,8 @@ class ForceLaw:
 
     ka: K_Ap [kg, or kg m² on φ] > 0 — the virtual mass of the reference.
     kv: K_Vp [N s/m, or N m s/rad] ≥ 0 — the linear damping.
-    damping: the nonlinear ρ (eqs. 14/15); ``NonlinearDamping.off()`` for the linear eq. 11.
+    damping: the nonlinear ρ (eqs. 14/15, or the improved law when it has a horizon);
+    ``NonlinearDamping.off()`` for the linear eq. 11.
     """
 
     ka: Vec
@@ -74,15 +80,19 @@ class ForceLaw:
 
     @classmethod
     def make(cls, ka: ArrayLike, kv: ArrayLike, alpha: ArrayLike = 0.0, sigma: ArrayLike = 1.0,
-             n: int = 3) -> ForceLaw:
+             n: int = 3, horizon: ArrayLike | None = None) -> ForceLaw:
         return cls(axis_vector("ka", ka, n, low=0.0, strict=True), axis_vector("kv", kv, n, low=0.0),
-                   NonlinearDamping.make(alpha, sigma, n))
+                   NonlinearDamping.make(alpha, sigma, n, horizon))
 
     def __post_init__(self) -> None:
         if not (self.ka.shape == self.kv.shape == self.damping.alpha.shape):
             raise ConfigError(f"ka, kv and the damping need one value per axis, got "
                               f"{self.ka.shape}, {self.kv.shape}, {self.damping.alpha.shape}")
-        packed = np.array([self.ka, self.kv, self.damping.alpha, self.damping.sigma])
+        d = self.damping
+        if d.horizon is not None and d.horizon.shape != self.ka.shape:
+            raise ConfigError(f"the horizon needs one value per axis, got {d.horizon.shape}")
+        h = np.zeros_like(self.ka) if d.horizon is None else d.horizon
+        packed = np.array([self.ka, self.kv, d.alpha, d.sigma, h])
         packed.setflags(write=False)
         object.__setattr__(self, "_packed", packed)
 
@@ -107,7 +117,13 @@ class ForceLoopStep:
     v_next: Vec    #: ṗ_r at the next sample
 
 
-def force_loop_step(law: ForceLaw, p_r: Vec, v_r: Vec, f_ref: Vec, f_meas: Vec, T: float) -> ForceLoopStep:
-    """Sample eq. 12 at the start of a period of T [s] and advance it exactly to the period's end."""
-    a_r, rho, p_next, v_next = _step_kernel(p_r, v_r, f_ref, f_meas, law._packed, T)
+def force_loop_step(law: ForceLaw, p_r: Vec, v_r: Vec, f_ref: Vec, f_meas: Vec, T: float,
+                    f_rate: Vec | None = None) -> ForceLoopStep:
+    """Sample eq. 12 at the start of a period of T [s] and advance it exactly to the period's end.
+    ``f_rate`` (Ḟ_s) is needed by the improved law only."""
+    predictive = law.damping.predictive
+    if predictive and f_rate is None:
+        raise ConfigError("the improved law damps on the predicted force: give Ḟ_s (f_rate)")
+    rate = f_meas if f_rate is None else f_rate  # unread by the paper's law
+    a_r, rho, p_next, v_next = _step_kernel(p_r, v_r, f_ref, f_meas, rate, law._packed, predictive, T)
     return ForceLoopStep(p_r, v_r, a_r, rho, p_next, v_next)

@@ -88,6 +88,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "kv": Key("floats", None, "K_Vp override, x, y, φ (≥ 0)", "kv", low=0, sizes=(1, 3)),
         "alpha": Key("floats", None, "α override, x, y, φ (≥ 0)", "alpha", low=0, sizes=(1, 3)),
         "sigma": Key("floats", None, "σ override, x, y, φ (> 0)", "sigma", low=0, above=True, sizes=(1, 3)),
+        "horizon": Key("floats", None, "h override of the improved law [s], x, y, φ (≥ 0)", "horizon", low=0,
+                       sizes=(1, 3)),
     },
     "task": {
         "force": Key("float", 20.0, "|F_r| along the surface normal [N]", "force", low=0, above=True),
