@@ -29,7 +29,7 @@ from nldamp.control.metrics import ForceMetrics
 from nldamp.errors import ConfigError
 from nldamp.model.base import Mat, Vec
 from nldamp.sim.batch import BatchResult, LawBatch, simulate_batch
-from nldamp.sim.scenario import Scenario, simulate
+from nldamp.sim.scenario import Scenario, periods, simulate
 
 FAMILIES = ("linear", "nonlinear", "improved")
 Progress = Callable[[float], None]
@@ -168,33 +168,36 @@ def sweep(scenario: Scenario, grid: Grid, families: Sequence[str] = FAMILIES, ra
 
 
 def bang_bang(scenario: Scenario, c_min: float, c_max: float, rate_hz: float | None = None, switches: int = 120,
-              refine: int = 2, workers: int = 1, progress: Progress | None = None) -> Bound:
+              workers: int = 1, progress: Progress | None = None) -> Bound:
     """The bound for a damping in [c_min, c_max]: ``switches`` switch times over the first third of the
-    run, then ``refine`` rounds of 41 around the fastest overshoot-free one (the best switch is sharp:
-    the state must land on c_max's fast eigenvector)."""
+    run, then every control sample around the overshoot-free ones found (the best switch is sharp: the
+    state must land on c_max's fast eigenvector), so the schedule found is the best of its kind at
+    the control rate."""
     if not 0 <= c_min < c_max:
         raise ConfigError(f"the bound needs 0 ≤ c_min < c_max, got [{c_min}, {c_max}]")
-    sw = np.linspace(0.0, scenario.duration / 3, switches)
-    bound: Bound | None = None
-    for rnd in range(refine + 1):
-        laws = [ForceLaw.make(1.0, c_min, c_max - c_min, 1.0)] * sw.size
+    period, _ = periods(scenario, rate_hz)
+    coarse = np.linspace(0.0, scenario.duration / 3, switches)
+    law = ForceLaw.make(1.0, c_min, c_max - c_min, 1.0)
 
-        def step(frac: float, rnd: int = rnd) -> None:
+    def run(sw: Vec, part: int) -> Bound:
+        def step(frac: float) -> None:
             if progress is not None:
-                progress((rnd + frac) / (refine + 1))
+                progress((part + frac) / 2)
 
-        r = _run(scenario, LawBatch.of(laws, sw.tolist()), rate_hz, workers, step)
-        new = _bound(c_min, c_max, sw, r.settling_time_s, r.overshoot_pct, r.metrics)
-        if bound is not None and (new.best is None or bound.best is None
-                                  or new.settling[new.best] >= bound.settling[bound.best]):
-            break
-        bound = new
-        if bound.best is None:
-            break
-        spacing, t = float(np.diff(sw).min()), float(sw[bound.best])
-        sw = np.clip(np.linspace(t - 2 * spacing, t + 2 * spacing, 41), 0.0, None)
-    assert bound is not None
-    return bound
+        r = _run(scenario, LawBatch.of([law] * sw.size, sw.tolist()), rate_hz, workers, step)
+        return _bound(c_min, c_max, sw, r.settling_time_s, r.overshoot_pct, r.metrics)
+
+    first = run(coarse, 0)
+    free = np.flatnonzero(np.isfinite(first.settling) & (first.overshoot <= 0.0))
+    if first.best is None:
+        return first
+    spacing = coarse[1] - coarse[0]
+    lo, hi = coarse[first.best] - 2 * spacing, coarse[free.max()] + 2 * spacing
+    fine = np.arange(max(0.0, math.floor(lo / period)), math.ceil(hi / period) + 1) * period
+    second = run(fine, 1)
+    if second.best is None or second.settling[second.best] > first.settling[first.best]:
+        return first
+    return second
 
 
 def _bound(c_min: float, c_max: float, switch: Vec, settling: Vec, overshoot: Vec,

@@ -24,16 +24,15 @@ from nldamp.control.position import PositionGains
 from nldamp.errors import ConfigError
 from nldamp.model.base import ArmModel, DynamicsTerms, Vec
 
-#: The paper's three controllers (Section IV.A): K_Ap = I; K_Vp = 150 I or 20 I; α = 400, σ = 0.3.
+#: The paper's three controllers (Section IV.A): K_Ap = I; K_Vp = 150 I or 20 I; α = 400, σ = 0.3;
+#: and ours with the same gains (``nldamp tune`` finds better ones for a task).
 PRESETS: dict[str, ForceLaw] = {
     "high_damping": ForceLaw.make(ka=1.0, kv=150.0),
     "low_damping": ForceLaw.make(ka=1.0, kv=20.0),
     "nonlinear_damping": ForceLaw.make(ka=1.0, kv=20.0, alpha=400.0, sigma=0.3),
+    # ours: the paper's gains, damping on the force predicted h = 10 ms ahead (nldamp.control.damping)
+    "improved": ForceLaw.make(ka=1.0, kv=20.0, alpha=400.0, sigma=0.3, horizon=0.01),
 }
-#: Ours (not the paper's): damping on the force predicted h ahead (see :mod:`nldamp.control.damping`),
-#: tuned by ``nldamp tune`` on the paper's scenario to settle faster than the paper's controller
-#: with less overshoot.
-PRESETS["improved"] = ForceLaw.make(ka=1.0, kv=20.0, alpha=400.0, sigma=0.3, horizon=0.003)
 
 
 def preset(name: str) -> ForceLaw:

@@ -156,9 +156,12 @@ def simulate(scenario: Scenario, law: ForceLaw, rate_hz: float | None = None,
         ctrl_t.append(plant.t)
         out = ctrl.step(plant.q, plant.qd, sensor.measure(plant.t, plant.wrench), f_ref)
         outs.append(out)
-        seg = plant.advance(out.tau, min(steps, total - plant.steps))
-        if not np.all(np.isfinite(seg.q[-1])):
-            raise NldampError(f"the simulation diverged at t = {plant.t:.4f} s (joint angles not finite): the "
+        what = "torques" if not np.all(np.isfinite(out.tau)) else None
+        if what is None:
+            seg = plant.advance(out.tau, min(steps, total - plant.steps))
+            what = None if np.all(np.isfinite(seg.q[-1])) else "joint angles"
+        if what is not None:
+            raise NldampError(f"the simulation diverged at t = {plant.t:.4f} s ({what} not finite): the "
                               "controller cannot hold this scenario; check the gains, the gap and the tilt")
         ts.append(seg.t)
         qs.append(seg.q)

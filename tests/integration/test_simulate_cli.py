@@ -19,7 +19,7 @@ def test_json_has_the_documented_shape(capsys: pytest.CaptureFixture[str]) -> No
     assert main(["simulate", "--json", "--rate", "1000"]) == 0
     data = json.loads(capsys.readouterr().out)
     assert set(data) == {"scenario", "controllers"}
-    assert set(data["controllers"]) == {"high_damping", "low_damping", "nonlinear_damping"}
+    assert set(data["controllers"]) == {"high_damping", "low_damping", "nonlinear_damping", "improved"}
     for metrics in data["controllers"].values():
         assert list(metrics) == list(METRIC_NAMES)
     sc = data["scenario"]
@@ -65,6 +65,9 @@ def test_gain_overrides_change_the_result(capsys: pytest.CaptureFixture[str]) ->
     (["--duration", "0.00001"], "at least one control period"),
     (["--gap", "3"], "beyond the arm's reach"),
     (["--controller", "pid"], "invalid choice"),
+    (["--controller", "nonlinear_damping", "--horizon", "0.003"], "--horizon is a gain of the improved law"),
+    (["--controller", "improved", "--horizon", "-1"], "horizon [s] must be >= 0"),
+    (["--stiffness", "0"], "stiffness [N/m] must be > 0"),
 ])
 def test_bad_input_fails_clearly_and_creates_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                                      args: list[str], message: str) -> None:
@@ -110,3 +113,15 @@ def test_console_script_runs(tmp_path: Path) -> None:
     metrics = json.loads(proc.stdout)["controllers"]["nonlinear_damping"]
     assert metrics["contact_time_s"] == pytest.approx(0.094, abs=0.005)
     assert not (tmp_path / "nldamp-out").exists()  # --json alone writes no files
+
+
+def test_the_improved_law_with_its_own_flags(capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["simulate", "--json", "--rate", "1000", "--duration", "0.4", "--controller", "improved"]
+    assert main(argv) == 0
+    base = json.loads(capsys.readouterr().out)
+    assert base["scenario"]["gains"]["improved"]["horizon"] == [0.003] * 3
+    assert main([*argv, "--horizon", "0.001,0.002,0.003", "--stiffness", "20000"]) == 0
+    other = json.loads(capsys.readouterr().out)
+    assert other["scenario"]["gains"]["improved"]["horizon"] == [0.001, 0.002, 0.003]
+    assert other["scenario"]["k_f_n_per_m"] == 20000.0
+    assert other["controllers"]["improved"] != base["controllers"]["improved"]

@@ -28,7 +28,7 @@ def _controller(name: str = "nonlinear_damping", arm=PAPER_ARM) -> ForceControll
 
 
 def test_presets_are_the_papers() -> None:
-    assert set(PRESETS) == {"high_damping", "low_damping", "nonlinear_damping"}
+    assert set(PRESETS) == {"high_damping", "low_damping", "nonlinear_damping", "improved"}  # + ours
     np.testing.assert_array_equal(preset("high_damping").kv, [150.0] * 3)
     np.testing.assert_array_equal(preset("low_damping").kv, [20.0] * 3)
     nl = preset("nonlinear_damping")
@@ -155,3 +155,21 @@ def test_wrong_wrench_length_raises_config_error(f_meas: np.ndarray, f_ref: np.n
     ctrl.reset(Q0, np.zeros(3))
     with pytest.raises(ConfigError):
         ctrl.step(Q0, np.zeros(3), f_meas, f_ref)
+
+
+def test_the_improved_law_takes_the_force_rate_by_backward_difference_unless_given() -> None:
+    from nldamp.control import PRESETS, ForceController, inner_gains
+    from nldamp.model.planar import PAPER_ARM
+
+    q, qd = np.array([0.3, 0.9, 0.6]), np.zeros(3)
+    f_ref = np.array([20.0, 0.0, 0.0])
+    runs = []
+    for given in (False, True):
+        ctrl = ForceController(PAPER_ARM, PRESETS["improved"], inner_gains(1.0, 1e4, 1e3).gains, 1e-3)
+        ctrl.reset(q, qd)
+        ctrl.step(q, qd, np.zeros(3), f_ref)
+        # F_s jumps by 8 N in one period: Ḟ_s = 8000 N/s, F̂ = 8 + 0.003·8000 = 32 N ≥ F_r → full α
+        rate = np.array([8000.0, 0.0, 0.0]) if given else None
+        runs.append(ctrl.step(q, qd, np.array([8.0, 0.0, 0.0]), f_ref, f_rate=rate).rho)
+    assert runs[0][0] == runs[1][0] == PRESETS["improved"].damping.alpha[0]
+    np.testing.assert_array_equal(runs[0], runs[1])

@@ -133,3 +133,46 @@ def test_make_rejects_bad_parameters(alpha: object, sigma: object, name: str) ->
 
 def test_alpha_zero_is_allowed() -> None:
     assert NonlinearDamping.make(0.0, 0.3).rho(np.full(3, 20.0), np.full(3, 20.0)).tolist() == [0.0] * 3
+
+
+# The improved law: eq. 14/15 at the predicted force F̂ = F_s + h Ḟ_s, full α at or past the reference.
+
+@pytest.mark.parametrize("f_ref", [20.0, -20.0])
+def test_improved_law_is_full_damping_once_the_predicted_force_reaches_the_reference(f_ref: float) -> None:
+    from nldamp.control.damping import rho_predicted_axis
+
+    alpha, sigma, h = 400.0, 0.3, 0.003
+    # at first contact the paper's ρ is nearly off; the prediction (8000 N/s · 3 ms = 24 N) turns it full on
+    assert rho_axis(f_ref, 0.0, alpha, sigma) < 0.01 * alpha
+    assert rho_predicted_axis(f_ref, 0.0, 8000.0 * math.copysign(1, f_ref), alpha, sigma, h) == alpha
+    # past the reference it stays on, where the paper's bump falls off again
+    assert rho_predicted_axis(f_ref, 3 * f_ref, 0.0, alpha, sigma, h) == alpha
+    assert rho_axis(f_ref, 3 * f_ref, alpha, sigma) < 0.01 * alpha
+    # below the reference it is eq. 14 at F̂
+    assert rho_predicted_axis(f_ref, 0.5 * f_ref, 1000.0 * math.copysign(1, f_ref), alpha, sigma, h) == \
+        pytest.approx(rho_axis(f_ref, 0.5 * f_ref + h * 1000.0 * math.copysign(1, f_ref), alpha, sigma), rel=1e-15)
+
+
+def test_improved_law_on_a_zero_reference_is_eq15_at_the_predicted_force() -> None:
+    from nldamp.control.damping import rho_predicted_axis
+
+    assert rho_predicted_axis(0.0, 1.0, 100.0, 400.0, 2.0, 0.01) == pytest.approx(rho_axis(0.0, 2.0, 400.0, 2.0))
+
+
+@hyp
+@given(f_ref=forces, f_s=forces, rate=st.floats(-1e5, 1e5), alpha=alphas, sigma=sigmas, h=st.floats(0.0, 0.05))
+def test_improved_law_stays_within_zero_and_alpha(f_ref: float, f_s: float, rate: float, alpha: float, sigma: float,
+                                                  h: float) -> None:
+    from nldamp.control.damping import rho_predicted_axis
+
+    assert 0.0 <= rho_predicted_axis(f_ref, f_s, rate, alpha, sigma, h) <= alpha
+
+
+def test_improved_law_needs_the_force_rate() -> None:
+    law = NonlinearDamping.make(400.0, 0.3, horizon=0.003)
+    assert law.predictive and not NonlinearDamping.make(400.0, 0.3).predictive
+    with pytest.raises(ConfigError, match="f_rate"):
+        law.rho(np.full(3, 20.0), np.zeros(3))
+    assert np.all(law.rho(np.full(3, 20.0), np.zeros(3), np.full(3, 1e4)) == 400.0)
+    with pytest.raises(ConfigError, match="horizon"):
+        NonlinearDamping.make(400.0, 0.3, horizon=-1.0)

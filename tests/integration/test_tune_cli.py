@@ -1,0 +1,116 @@
+"""`nldamp tune`: the gains it prints reproduce their metrics in `nldamp simulate`, and the service takes them."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import shlex
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nldamp import tune
+from nldamp.cli import _snippet, main
+from nldamp.control.force_loop import ForceLaw
+from nldamp.control.metrics import METRIC_NAMES
+from nldamp.runtime.config import example, parse
+from nldamp.sim.batch import LawBatch, simulate_batch
+from nldamp.sim.scenario import Scenario
+
+
+@pytest.fixture(scope="module")
+def tuned(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
+    out = tmp_path_factory.mktemp("tune")
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        code = main(["tune", "--grid", "coarse", "--generations", "0", "--max-overshoot", "10", "--json",
+                     "--out", str(out)])
+    assert code == 0
+    data: dict[str, object] = json.loads(buf.getvalue())
+    data["_out"] = str(out)
+    return data
+
+
+def test_json_has_every_family_and_the_bound(tuned: dict[str, object]) -> None:
+    assert {"linear", "nonlinear", "improved", "bound", "sweep", "scenario"} <= set(tuned)
+    for fam in ("linear", "nonlinear", "improved"):
+        entry = tuned[fam]
+        assert isinstance(entry, dict)
+        assert list(entry["metrics"]) == list(METRIC_NAMES)
+        assert entry["metrics"]["overshoot_pct"] <= 10.0
+    bound = tuned["bound"]
+    assert isinstance(bound, dict) and bound["metrics"]["overshoot_pct"] == 0.0
+    assert Path(str(tuned["_out"]), "pareto.png").read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.parametrize("family", ["linear", "nonlinear", "improved"])
+def test_printed_gains_reproduce_their_metrics_in_simulate(tuned: dict[str, object], family: str,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    entry = tuned[family]
+    assert isinstance(entry, dict)
+    argv = shlex.split(entry["simulate"])
+    assert argv[:2] == ["nldamp", "simulate"]
+    capsys.readouterr()
+    assert main([*argv[1:], "--json"]) == 0
+    got = next(iter(json.loads(capsys.readouterr().out)["controllers"].values()))
+    for name, want in entry["metrics"].items():
+        if want is None:
+            assert got[name] is None, name
+        else:
+            assert got[name] == pytest.approx(want, rel=1e-9, abs=1e-9), name
+
+
+@pytest.mark.parametrize("family", ["linear", "nonlinear", "improved"])
+def test_the_config_table_is_one_the_service_accepts(tuned: dict[str, object], family: str) -> None:
+    entry = tuned[family]
+    assert isinstance(entry, dict)
+    g = entry["gains"]
+    law = ForceLaw.make(g["ka"], g["kv"], g["alpha"], g["sigma"], horizon=g.get("horizon"))
+    text = example("sim")
+    data = tomllib.loads(text)
+    data["controller"] = tomllib.loads(_snippet(family, law))["controller"]
+    options = parse(data, "tuned.toml").options()
+    assert options.kv == g["kv"] and (family != "improved" or options.horizon == g["horizon"])
+
+
+def test_auto_tune_meets_the_spec_and_is_what_simulate_gives() -> None:
+    sc = Scenario(gap=0.02, force=30.0, k_f=20_000.0, duration=0.5)
+    grid = tune.Grid.coarse()
+    sweeps = tune.sweep(sc, grid, families=["nonlinear"])
+    law, metrics = tune.autotune(sc, "nonlinear", 15.0, sweeps["nonlinear"], generations=1)
+    assert metrics is not None and metrics.overshoot_pct <= 15.0 and metrics.settling_time_s is not None
+    start = sweeps["nonlinear"].best(15.0)
+    assert start is not None
+    assert metrics.settling_time_s <= sweeps["nonlinear"].settling[start] + 1e-12  # seeded with the grid's best
+    again = simulate_batch(sc, LawBatch.of([law])).metrics[0]  # what the search saw of it
+    assert again is not None and again.settling_time_s == pytest.approx(metrics.settling_time_s, abs=1e-12)
+    assert again.overshoot_pct == pytest.approx(metrics.overshoot_pct, rel=1e-9, abs=1e-9)
+
+
+def test_the_bang_bang_bound_beats_every_overshoot_free_controller_in_its_range() -> None:
+    sc = Scenario(duration=0.6)
+    c_min, c_max = 20.0, 420.0  # the paper's nonlinear controller's range
+    bound = tune.bang_bang(sc, c_min, c_max, switches=60)
+    assert bound.metrics is not None and bound.metrics.overshoot_pct == 0.0
+    assert bound.metrics.settling_time_s is not None
+    laws = [ForceLaw.make(1.0, kv, c_max - kv, s, horizon=h) for kv in (20.0, 40.0, 80.0) for s in (0.1, 0.3, 1.0)
+            for h in (None, 0.003, 0.01)]
+    res = simulate_batch(sc, LawBatch.of(laws))
+    free = np.isfinite(res.settling_time_s) & (res.overshoot_pct <= 0.0)
+    assert free.sum() >= 3  # some of them are overshoot-free, and none is faster
+    assert bound.metrics.settling_time_s < res.settling_time_s[free].min()
+
+
+def test_tune_refuses_bad_input(capsys: pytest.CaptureFixture[str]) -> None:
+    for argv, message in ((["--max-overshoot", "-1"], "max overshoot [%] must be >= 0"),
+                          (["--grid", "huge"], "invalid choice"),
+                          (["--config", "/nonexistent.toml"], "cannot read the config")):
+        try:
+            code = main(["tune", *argv])
+        except SystemExit as exc:
+            code = int(exc.code or 0)
+        assert code == 2
+        assert message in capsys.readouterr().err
