@@ -37,7 +37,7 @@ from _machine import cpu_name
 from nldamp.control.controller import PRESETS, ForceController
 from nldamp.control.position import inner_gains
 from nldamp.model.base import ArmModel
-from nldamp.model.planar import PAPER_ARM, PlanarArm, planar_terms
+from nldamp.model.planar import PAPER_ARM, planar_terms
 from nldamp.sim.plant import Plant
 from nldamp.sim.scenario import Scenario, periods, simulate
 
@@ -254,43 +254,17 @@ def terms_cases(inputs: Inputs, pin_arm: Any) -> tuple[list[Case], dict[str, flo
 
 # --- e. MuJoCo -----------------------------------------------------------------------------------
 
-def mjcf(arm: PlanarArm, dt: float) -> str:
-    """The planar point-mass arm in MJCF: hinges about z, a point mass at each link's end (with a
-    tiny rotational inertia, which MuJoCo needs), motors of gear 1 to hold τ, no contacts."""
-    inner = ""
-    for i in range(arm.n_joints - 1, -1, -1):
-        pos = 0.0 if i == 0 else arm.lengths[i - 1]
-        inner = (f'<body name="link{i + 1}" pos="{pos!r} 0 0">'
-                 f'<joint name="joint{i + 1}" type="hinge" axis="0 0 1" damping="0" armature="0"/>'
-                 f'<inertial pos="{arm.lengths[i]!r} 0 0" mass="{arm.masses[i]!r}" '
-                 f'diaginertia="1e-6 1e-6 1e-6"/>{inner}</body>')
-    motors = "".join(f'<motor joint="joint{i + 1}" gear="1"/>' for i in range(arm.n_joints))
-    return (f'<mujoco model="paper_arm"><option timestep="{dt!r}" integrator="RK4" '
-            f'gravity="0 {-arm.gravity_accel!r} 0"><flag contact="disable"/></option>'
-            f"<worldbody>{inner}</worldbody><actuator>{motors}</actuator></mujoco>")
-
-
 def mujoco_cases(calls: int) -> tuple[list[Case], dict[str, Any]]:
     """MuJoCo stepping the same arm from the same state under the same held τ as the plant."""
+    import _mujoco_arm
     import mujoco
 
     scenario = Scenario()
     q0 = np.array(scenario.q0)
-    m = mujoco.MjModel.from_xml_string(mjcf(PAPER_ARM, scenario.plant_dt))
-    d = mujoco.MjData(m)
-    # same arm? M at q0 (the brief's check) and C+G at (q0, QD0)
-    d.qpos[:] = q0
-    mujoco.mj_forward(m, d)
-    M = np.zeros((m.nv, m.nv))
-    if _fullm_takes_data(mujoco):  # MuJoCo ≥ 3.4: mj_fullM(m, d, dst); before: mj_fullM(m, dst, qM)
-        mujoco.mj_fullM(m, d, M)
-    else:
-        mujoco.mj_fullM(m, M, d.qM)
-    dM = float(np.max(np.abs(M - PAPER_ARM.mass_matrix(q0))))
-    d.qvel[:] = QD0
-    mujoco.mj_forward(m, d)
+    m, d = _mujoco_arm.load(PAPER_ARM, scenario.plant_dt)  # the same arm: M at q0 and C+G at (q0, QD0)
+    dM = float(np.max(np.abs(_mujoco_arm.mass_matrix(m, d, q0) - PAPER_ARM.mass_matrix(q0))))
     t = PAPER_ARM.terms(q0, QD0)
-    dCG = float(np.max(np.abs(d.qfrc_bias - (t.coriolis + t.gravity))))
+    dCG = float(np.max(np.abs(_mujoco_arm.bias(m, d, q0, QD0) - (t.coriolis + t.gravity))))
     info: dict[str, Any] = {"mujoco_version": mujoco.__version__, "mujoco_vs_planar_max_abs_dM_at_q0": dM,
                             "mujoco_vs_planar_max_abs_dCG": dCG}
     tau = PAPER_ARM.gravity(q0)
@@ -348,11 +322,6 @@ def mujoco_cases(calls: int) -> tuple[list[Case], dict[str, Any]]:
     cases.append(Case("mujoco_rollout", f"MuJoCo mujoco.rollout(nstep={CHUNK}) (its best case)",
                       lambda: _timed(roll, [()] * calls), CHUNK, "rate", "steps/s"))
     return cases, info
-
-
-def _fullm_takes_data(mujoco: Any) -> bool:
-    doc = mujoco.mj_fullM.__doc__ or ""
-    return "MjData" in doc.split("->")[0]
 
 
 # --- report --------------------------------------------------------------------------------------
@@ -459,7 +428,7 @@ def main(argv: list[str] | None = None) -> int:
         info.update(mj_info)
         notes.append(f"MuJoCo {mj_info['mujoco_version']} model = the same arm: max |M_mujoco − "
                      f"PAPER_ARM.mass_matrix| at q0 = {mj_info['mujoco_vs_planar_max_abs_dM_at_q0']:.2e} "
-                     f"kg m² (the 1e-6 diaginertia per body), max |Δ(C+G)| at (q0, {QD0.tolist()}) = "
+                     f"kg m² (_mujoco_arm.INERTIA per body), max |Δ(C+G)| at (q0, {QD0.tolist()}) = "
                      f"{mj_info['mujoco_vs_planar_max_abs_dCG']:.2e} N m; rollout vs mj_step loop after "
                      f"{CHUNK} steps: max |Δq| = {mj_info.get('rollout_vs_loop_max_abs_dq', math.nan):.1e}")
         if "rollout_skipped" in mj_info:

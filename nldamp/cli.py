@@ -608,8 +608,13 @@ def cmd_tune(args: argparse.Namespace) -> int:
     for fam in tune.FAMILIES:
         if fam in best:
             law, m, how = best[fam]
+            report = _margins(law, scenario, args.rate)
             payload[fam] = {"gains": _gains_dict(law), "metrics": m.to_dict(), "found_by": how,
-                            "simulate": _reproduce(fam, law, scenario, args.rate)}
+                            "simulate": _reproduce(fam, law, scenario, args.rate),
+                            "stability": {"stable": report.stable,
+                                          "outer_decay_per_s": min(a.outer_decay for a in report.axes),
+                                          "zeta_min": min(a.zeta_min for a in report.axes),
+                                          "sampled_margin": min(a.sampled_margin for a in report.axes)}}
         else:
             payload[fam] = None
     payload["bound"] = {"c_min": bound.c_min, "c_max": bound.c_max,
@@ -642,6 +647,26 @@ def cmd_tune(args: argparse.Namespace) -> int:
     print(f"\n# for the service (nldamp run --config), the {args.law} gains:\n" + _snippet(args.law, best[args.law][0]),
           end="")
     return 0
+
+
+def _margins(law: ForceLaw, scenario: Scenario, rate: float | None) -> Any:
+    """Assumption 2 and the sampled loop's margins of ``law`` on the scenario's contact and inner gains."""
+    from nldamp.control.stability import margins
+    from nldamp.sim.scenario import periods, scenario_inner_gains
+
+    period, _ = periods(scenario, rate)
+    inner = scenario_inner_gains(scenario, 1.0 / period).gains
+    return margins(law, inner, (scenario.k_f, scenario.k_f, scenario.k_tau), period)
+
+
+def cmd_stability(args: argparse.Namespace) -> int:
+    scenario = Scenario(force=args.force, gap=args.gap, tilt=args.tilt, k_f=args.stiffness, duration=args.duration)
+    report = _margins(_law(args.controller, args), scenario, args.rate)
+    if args.json:
+        print(json.dumps(report.to_dict(), indent=2))
+    else:
+        print(report.describe())
+    return 0 if report.stable else 1
 
 
 def cmd_config_check(args: argparse.Namespace) -> int:
@@ -869,6 +894,20 @@ def build_parser() -> argparse.ArgumentParser:
     tn.add_argument("--out", metavar="DIR", default=None, help="write pareto.png and tune.json there")
     tn.add_argument("--json", action="store_true", help="print the results as JSON")
     tn.set_defaults(func=cmd_tune)
+
+    st = sub.add_parser(
+        "stability", help="check Assumption 2 and the sampled loop for any gains, with margins",
+        description="Per task axis, over the damping c = K_Vp + ρ ∈ [K_Vp, K_Vp + α]: A_lin of eq. 22 Hurwitz "
+                    "(Assumption 2), the decay rates, the smallest damping ratio, the spectral radius of the "
+                    "loop sampled at the control rate, and whether the paper's V = xᵀx proof applies "
+                    "(docs/stability.md). Exit status 1 if not stable.")
+    _add_scenario_args(st, list(PRESETS), "nonlinear_damping")
+    st.add_argument("--stiffness", type=_number("stiffness [N/m]", 0.0), default=10_000.0, metavar="N/M",
+                    help="the workpiece's contact stiffness k_f [N/m] (default 10000)")
+    st.add_argument("--rate", type=_number("rate [Hz]", 0.0), default=None, metavar="HZ",
+                    help="control rate [Hz] of the sampled check (default: the plant rate)")
+    st.add_argument("--json", action="store_true", help="print the margins as JSON")
+    st.set_defaults(func=cmd_stability)
 
     cfg = sub.add_parser("config", help="check a config file, or write an example",
                          description="`nldamp config check FILE`: every problem of a `nldamp run --config` file, "

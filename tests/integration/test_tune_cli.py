@@ -114,3 +114,21 @@ def test_tune_refuses_bad_input(capsys: pytest.CaptureFixture[str]) -> None:
             code = int(exc.code or 0)
         assert code == 2
         assert message in capsys.readouterr().err
+
+
+def test_stability_reports_margins_for_any_gains(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["stability", "--json"]) == 0  # the paper's nonlinear controller
+    report = json.loads(capsys.readouterr().out)
+    assert report["stable"] and not report["xtx_proof_applies"]
+    x = report["axes"][0]
+    assert (x["c_min"], x["c_max"]) == (20.0, 420.0)
+    assert x["outer_decay_per_s"] == pytest.approx(10.0)  # roots of s² + 20 s + 10⁴: −10 ± 99.5j
+    assert main(["stability", "--controller", "low_damping", "--kv", "0"]) == 1  # no damping at all
+    assert "not Hurwitz at c = 0" in capsys.readouterr().out
+
+
+def test_tuned_gains_come_with_their_margins(tuned: dict[str, object]) -> None:
+    for fam in ("linear", "nonlinear", "improved"):
+        entry = tuned[fam]
+        assert isinstance(entry, dict)
+        assert entry["stability"]["stable"] and entry["stability"]["outer_decay_per_s"] > 0
