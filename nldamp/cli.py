@@ -182,6 +182,9 @@ def _add_scenario_args(p: argparse.ArgumentParser, controllers: list[str], defau
                    help="initial distance from tool tip to surface along the normal [m] (default 0.05)")
     p.add_argument("--tilt", type=_number("tilt [rad]"), default=0.1, metavar="RAD",
                    help="initial tool angle minus the surface normal angle [rad] (default 0.1)")
+    p.add_argument("--stiffness", type=_number("stiffness [N/m]", 0.0), default=10_000.0, metavar="N/M",
+                   help="the workpiece's contact stiffness k_f [N/m]: the simulated workpiece and the inner loop's "
+                        "speed rule ω_p = 5√(k_f/K_Ap) (default 10000)")
     p.add_argument("--ka", type=_gains("ka", 0.0, True), metavar="K", help="K_Ap override, one value or x,y,φ (> 0)")
     p.add_argument("--kv", type=_gains("kv", 0.0, False), metavar="K", help="K_Vp override, one value or x,y,φ (≥ 0)")
     p.add_argument("--alpha", type=_gains("alpha", 0.0, False), metavar="A",
@@ -372,7 +375,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.config:
         args, config = _from_config(args)
     scenario = Scenario(arm=args.arm or Scenario().arm, duration=args.duration, force=args.force, gap=args.gap,
-                        tilt=args.tilt)
+                        tilt=args.tilt, k_f=args.stiffness)
     if args.backend != "can" and args.channel:
         raise NldampError("--channel belongs to --backend can")
     if args.backend != "zenoh" and args.connect:
@@ -533,10 +536,14 @@ def _tune_scenario(args: argparse.Namespace) -> Scenario:
         return Scenario(duration=args.duration, force=args.force, gap=args.gap, tilt=args.tilt, k_f=args.stiffness)
     from nldamp.runtime.config import load
 
+    defaults = build_parser().parse_args(["tune"])
+    given = [k for k in ("force", "gap", "tilt", "stiffness") if getattr(args, k) != getattr(defaults, k)]
+    if given:
+        raise NldampError(f"with --config the file's [task] gives the task; drop {', '.join('--' + k for k in given)}")
     config = load(args.config)
     task = config.values["task"]
     return Scenario(arm=config.arm, duration=args.duration, force=task["force"], gap=task["gap"], tilt=task["tilt"],
-                    k_f=args.stiffness)
+                    k_f=task["stiffness"])
 
 
 def _reproduce(family: str, law: ForceLaw, scenario: Scenario, rate: float | None) -> str:
@@ -580,8 +587,10 @@ def cmd_tune(args: argparse.Namespace) -> int:
     workers = args.workers or tune.default_workers()
     t0 = time.perf_counter()
     with _bar("sweep") as bar:
-        sweeps = tune.sweep(scenario, grid, rate_hz=args.rate, workers=workers, progress=bar)
+        sweeps = tune.sweep(scenario, grid, rate_hz=args.rate, workers=workers, progress=bar,
+                            extra={"presets": list(PRESETS.values())})
     wall = time.perf_counter() - t0
+    presets = sweeps.pop("presets")
     points = sum(len(s.laws) for s in sweeps.values())
     best: dict[str, tuple[ForceLaw, ForceMetrics, str]] = {}
     for fam, sw in sweeps.items():
@@ -625,10 +634,13 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        marks = {f: (m.settling_time_s or math.nan, m.overshoot_pct) for f, (_, m, _) in best.items()}
+        marks = {f"{f}, best": (m.settling_time_s or math.nan, m.overshoot_pct) for f, (_, m, _) in best.items()}
+        for name, s, o in zip(PRESETS, presets.settling, presets.overshoot, strict=True):
+            marks[name] = (s, o)
         plots.pareto(sweeps, bound, marks, out / "pareto.png",
-                     f"{points} controllers on the scenario (F_r = {scenario.force:g} N, gap {scenario.gap:g} m, "
-                     f"k_f = {scenario.k_f:g} N/m); ★ best with overshoot ≤ {args.max_overshoot:g} %")
+                     f"{points} controllers, F_r = {scenario.force:g} N, gap {scenario.gap:g} m, "
+                     f"k_f = {scenario.k_f:g} N/m; "
+                     f"★ fastest with overshoot ≤ {args.max_overshoot:g} %, ◆ presets")
         (out / "tune.json").write_text(json.dumps(payload, indent=2) + "\n")
     if args.json:
         print(json.dumps(payload, indent=2))
@@ -797,8 +809,6 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", metavar="DIR", default=None,
                      help="output directory (default ./nldamp-out; with --json, files are written only "
                           "if --out is given)")
-    sim.add_argument("--stiffness", type=_number("stiffness [N/m]", 0.0), default=10_000.0, metavar="N/M",
-                     help="the workpiece's contact stiffness k_f [N/m] (default 10000)")
     sim.add_argument("--json", action="store_true", help="print only the scenario and metrics as JSON")
     sim.add_argument("--no-plots", action="store_true", help="write CSV and metrics only")
     sim.set_defaults(func=cmd_simulate)
@@ -870,7 +880,7 @@ def build_parser() -> argparse.ArgumentParser:
     tn.add_argument("--max-overshoot", type=_number("max overshoot [%]", 0.0, strict=False), default=5.0,
                     metavar="PCT", help="the overshoot allowed [%%] (default 5)")
     tn.add_argument("--config", default=None, metavar="FILE.toml",
-                    help="the robot's arm and task ([robot], [task] force, gap, tilt) from a service config")
+                    help="the robot's arm and task ([robot]; [task] force, gap, tilt, stiffness) from a service config")
     tn.add_argument("--force", type=_number("force [N]", 0.0), default=20.0, metavar="N",
                     help="reference force along the workpiece normal [N] (default 20)")
     tn.add_argument("--gap", type=_number("gap [m]", 0.0), default=0.05, metavar="M",
@@ -902,8 +912,6 @@ def build_parser() -> argparse.ArgumentParser:
                     "loop sampled at the control rate, and whether the paper's V = xᵀx proof applies "
                     "(docs/stability.md). Exit status 1 if not stable.")
     _add_scenario_args(st, list(PRESETS), "nonlinear_damping")
-    st.add_argument("--stiffness", type=_number("stiffness [N/m]", 0.0), default=10_000.0, metavar="N/M",
-                    help="the workpiece's contact stiffness k_f [N/m] (default 10000)")
     st.add_argument("--rate", type=_number("rate [Hz]", 0.0), default=None, metavar="HZ",
                     help="control rate [Hz] of the sampled check (default: the plant rate)")
     st.add_argument("--json", action="store_true", help="print the margins as JSON")

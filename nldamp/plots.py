@@ -161,32 +161,35 @@ def recording_plots(recording: Any, out: Path) -> list[Path]:
 def pareto(sweeps: Mapping[str, Any], bound: Any, marks: Mapping[str, tuple[float, float]], path: Path,
            title: str) -> Path:
     """Settling time vs overshoot of every swept controller, each family's Pareto front, the bang-bang
-    bound (its switch-time family and the fastest overshoot-free point) and ``marks`` (name → point)."""
+    schedules (every switch time tried, the fastest overshoot-free one as a vertical line) and ``marks``
+    (name → point: ★ for "…, best", ◆ for the rest)."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(8.5, 5.2), constrained_layout=True)
+    fig, ax = plt.subplots(figsize=(12.5, 5.6), constrained_layout=True)
     for fam, sw in sweeps.items():
         color = COLORS.get(fam)
         ok = np.isfinite(sw.settling)
-        ax.scatter(sw.settling[ok], sw.overshoot[ok], s=6, color=color, alpha=0.25, lw=0)
+        ax.scatter(sw.settling[ok], sw.overshoot[ok], s=5, color=color, alpha=0.25, lw=0)
         front = sw.front()
-        ax.step(sw.settling[front], sw.overshoot[front], where="post", color=color, lw=1.6,
+        ax.step(sw.settling[front], sw.overshoot[front], "o-", where="post", color=color, lw=1.6, ms=3,
                 label=f"{fam}: Pareto front ({ok.sum()} of {len(sw.laws)} settle)")
     ok = np.isfinite(bound.settling)
-    ax.plot(bound.settling[ok], bound.overshoot[ok], ":", color="k", lw=1.0,
-            label=f"bang-bang c ∈ [{bound.c_min:g}, {bound.c_max:g}], switch swept")
+    ax.scatter(bound.settling[ok], bound.overshoot[ok], s=4, color="k", alpha=0.5, lw=0,
+               label=f"bang-bang, c ∈ [{bound.c_min:.4g}, {bound.c_max:.4g}]: every switch time tried")
     if bound.best is not None:
         t = bound.settling[bound.best]
-        ax.axvline(t, color="k", lw=1.2, ls="--", label=f"bound: fastest without overshoot, {t:.4g} s")
+        ax.axvline(t, color="k", lw=1.2, ls="--", label=f"its fastest without overshoot: {t:.4g} s")
     for name, (t, os_) in marks.items():
-        ax.plot([t], [os_], marker="*", ms=13, ls="none", color=COLORS.get(name, "k"), mec="k",
-                label=f"{LABELS.get(name, name)}: {t:.4g} s, {os_:.3g} %")
+        fam = name.removesuffix(", best")
+        ax.plot([t], [os_], marker="*" if fam != name else "D", ms=13 if fam != name else 7, ls="none",
+                color=COLORS.get(fam, "k"), mec="k", label=f"{LABELS.get(name, name)}: {t:.4g} s, {os_:.3g} %")
+    ax.set_xscale("log")
     ax.set_yscale("symlog", linthresh=1.0)
-    ax.set_ylim(bottom=0)
+    ax.set_ylim(bottom=-0.05)
     ax.set_xlabel("settling time (±2 %) [s]")
     ax.set_ylabel("overshoot [%]")
-    ax.set_title(title)
+    ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7.5, loc="upper right")
+    ax.legend(fontsize=7.5, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path

@@ -48,9 +48,9 @@ class Grid:
 
     @classmethod
     def default(cls) -> Grid:
-        """1000 points of the paper's law, 216 linear, 720 improved."""
+        """1000 points of the paper's law, 216 linear, 1000 improved."""
         g = np.geomspace
-        return cls(g(0.25, 4.0, 9), g(10.0, 400.0, 24), g(5.0, 160.0, 10), g(25.0, 1600.0, 10), g(0.05, 2.0, 10),
+        return cls(g(0.1, 4.0, 9), g(10.0, 400.0, 24), g(5.0, 160.0, 10), g(25.0, 1600.0, 10), g(0.05, 2.0, 10),
                    g(5e-4, 1e-2, 5))
 
     @classmethod
@@ -154,12 +154,12 @@ class Bound:
 
 
 def sweep(scenario: Scenario, grid: Grid, families: Sequence[str] = FAMILIES, rate_hz: float | None = None,
-          workers: int = 1, progress: Progress | None = None) -> dict[str, Sweep]:
-    """Every family's grid in one batch."""
+          workers: int = 1, progress: Progress | None = None,
+          extra: dict[str, list[ForceLaw]] | None = None) -> dict[str, Sweep]:
+    """Every family's grid, and the ``extra`` laws under their names, in one batch."""
     laws: list[ForceLaw] = []
     spans: dict[str, tuple[int, int]] = {}
-    for fam in families:
-        fl = grid.laws(fam)
+    for fam, fl in [*((f, grid.laws(f)) for f in families), *(extra or {}).items()]:
         spans[fam] = (len(laws), len(laws) + len(fl))
         laws += fl
     res = _run(scenario, LawBatch.of(laws), rate_hz, workers, progress)

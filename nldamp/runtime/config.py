@@ -97,6 +97,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
                     "tilt"),
         "gap": Key("float", 0.05, "tool tip to surface at the start pose [m] (the simulators' workpiece)", "gap",
                    low=0, above=True),
+        "stiffness": Key("float", 10_000.0, "the workpiece's contact stiffness k_f [N/m]: the inner loop's speed rule "
+                         "ω_p = 5√(k_f/K_Ap), and the workpiece of backend sim", "stiffness", low=0, above=True),
         "duration": Key("float", 0.0, "seconds to run; 0: until SIGTERM (the service)", low=0),
     },
     "limits": {
@@ -291,7 +293,7 @@ def _build_errors(values: dict[str, dict[str, Any]]) -> list[str]:
         errors.append(f"robot.id: {exc}")
     try:
         sc = Scenario(arm=PlanarArm(tuple(r["masses"]), tuple(r["lengths"]), r["gravity"]), gap=task["gap"],
-                      tilt=task["tilt"], force=task["force"], duration=task["duration"] or 1.5)
+                      tilt=task["tilt"], force=task["force"], k_f=task["stiffness"], duration=task["duration"] or 1.5)
         periods(sc, loop["rate"])
     except ConfigError as exc:
         errors.append(f"robot/task/loop: {exc}")

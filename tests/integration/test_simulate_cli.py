@@ -119,7 +119,7 @@ def test_the_improved_law_with_its_own_flags(capsys: pytest.CaptureFixture[str])
     argv = ["simulate", "--json", "--rate", "1000", "--duration", "0.4", "--controller", "improved"]
     assert main(argv) == 0
     base = json.loads(capsys.readouterr().out)
-    assert base["scenario"]["gains"]["improved"]["horizon"] == [0.003] * 3
+    assert base["scenario"]["gains"]["improved"]["horizon"] == [0.01] * 3
     assert main([*argv, "--horizon", "0.001,0.002,0.003", "--stiffness", "20000"]) == 0
     other = json.loads(capsys.readouterr().out)
     assert other["scenario"]["gains"]["improved"]["horizon"] == [0.001, 0.002, 0.003]
