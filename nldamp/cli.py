@@ -195,6 +195,15 @@ def _add_scenario_args(p: argparse.ArgumentParser, controllers: list[str], defau
                    help="h of the improved law (damping on F_s + h Ḟ_s) [s] (≥ 0), one value or x,y,φ")
 
 
+def _range(text: str) -> tuple[float, float]:
+    """argparse type: LO,HI with 0 ≤ LO < HI."""
+    parts = text.split(",")
+    lo, hi = (_number("damping [N s/m]", 0.0, strict=False)(p) for p in parts) if len(parts) == 2 else (1.0, 0.0)
+    if not lo < hi:
+        raise argparse.ArgumentTypeError(f"a damping range is LO,HI with 0 ≤ LO < HI, got {text!r}")
+    return lo, hi
+
+
 def _int_list(kind: str) -> Callable[[str], list[int]]:
     """argparse type: comma-separated integers (decimal or 0x hex)."""
 
@@ -606,10 +615,10 @@ def cmd_tune(args: argparse.Namespace) -> int:
             if (m is not None and m.settling_time_s is not None and m.overshoot_pct <= args.max_overshoot
                     and (old is None or m.settling_time_s < (old[1].settling_time_s or math.inf))):
                 best[fam] = (law, m, "differential evolution")
-    ref = best["nonlinear"][0] if "nonlinear" in best else PRESETS["nonlinear_damping"]
+    paper = PRESETS["nonlinear_damping"]
+    c_min, c_max = args.bound_range or (float(paper.kv[0]), float(paper.kv[0] + paper.damping.alpha[0]))
     with _bar("bang-bang bound") as bar:
-        bound = tune.bang_bang(scenario, float(ref.kv[0]), float(ref.kv[0] + ref.damping.alpha[0]), args.rate,
-                               workers=workers, progress=bar)
+        bound = tune.bang_bang(scenario, c_min, c_max, args.rate, workers=workers, progress=bar)
     payload: dict[str, Any] = {
         "scenario": {**scenario.to_dict(), "rate_hz": args.rate}, "max_overshoot_pct": args.max_overshoot,
         "sweep": {"points": points, "wall_s": round(wall, 2), "workers": workers,
@@ -894,9 +903,12 @@ def build_parser() -> argparse.ArgumentParser:
     tn.add_argument("--rate", type=_number("rate [Hz]", 0.0), default=None, metavar="HZ",
                     help="control rate [Hz] (default: the plant rate, as `nldamp simulate`)")
     tn.add_argument("--grid", choices=["default", "coarse"], default="default",
-                    help="default: 1000 nonlinear, 216 linear, 720 improved points; coarse: a quick look")
+                    help="default: 1000 nonlinear, 288 linear, 1000 improved points; coarse: a quick look")
     tn.add_argument("--generations", type=int, default=3, metavar="N",
                     help="generations of differential evolution after the sweep (0: the sweep alone; default 3)")
+    tn.add_argument("--bound-range", type=_range, default=None, metavar="LO,HI",
+                    help="the damping range [N s/m] of the bang-bang bound (default: the paper's nonlinear "
+                         "controller's, K_Vp to K_Vp + α = 20,420)")
     tn.add_argument("--law", choices=list(("linear", "nonlinear", "improved")), default="improved",
                     help="whose gains to print as a config table (default improved)")
     tn.add_argument("--workers", type=int, default=0, metavar="N", help="processes (default: one per CPU)")

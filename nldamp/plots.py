@@ -18,7 +18,7 @@ COLORS = {"high_damping": "tab:blue", "low_damping": "tab:orange", "nonlinear_da
           "improved": "tab:red", "linear": "tab:blue", "nonlinear": "tab:green"}
 LABELS = {"high_damping": "high damping (K_Vp = 150)", "low_damping": "low damping (K_Vp = 20)",
           "nonlinear_damping": "nonlinear damping (K_Vp = 20, α = 400, σ = 0.3)",
-          "improved": "improved (damping on the predicted force)"}
+          "improved": "improved (ours: ρ on the predicted force F_s + h Ḟ_s)"}
 
 
 def _pyplot() -> Any:

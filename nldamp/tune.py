@@ -7,7 +7,7 @@ point of every family, so a sweep costs one simulated run of the batch.
   K_Ap = 1; the improved law over (K_Vp, α, σ, h).
 - The bound: within a damping range [c_min, c_max], the bang-bang schedule (c_min, then one switch
   to c_max) is the fastest response without overshoot; the switch time is found by sweeping it.
-  ``nldamp tune`` draws it for the range [K_Vp, K_Vp + α] of the best nonlinear controller found.
+  ``nldamp tune`` draws it for the paper's range [K_Vp, K_Vp + α] = [20, 420] (``--bound-range``).
 - Auto-tune: the best grid points of a family seed scipy's differential evolution, whose every
   generation is one batch; the objective is the settling time, with a penalty above the overshoot
   the user allows.
@@ -48,9 +48,9 @@ class Grid:
 
     @classmethod
     def default(cls) -> Grid:
-        """1000 points of the paper's law, 216 linear, 1000 improved."""
+        """1000 points of the paper's law, 288 linear, 1000 improved."""
         g = np.geomspace
-        return cls(g(0.1, 4.0, 9), g(10.0, 400.0, 24), g(5.0, 160.0, 10), g(25.0, 1600.0, 10), g(0.05, 2.0, 10),
+        return cls(g(0.01, 4.0, 12), g(5.0, 400.0, 24), g(5.0, 160.0, 10), g(25.0, 1600.0, 10), g(0.05, 2.0, 10),
                    g(5e-4, 1e-2, 5))
 
     @classmethod

@@ -20,6 +20,8 @@ from nldamp.runtime.config import example, parse
 from nldamp.sim.batch import LawBatch, simulate_batch
 from nldamp.sim.scenario import Scenario
 
+SIM_CONFIG = Path(__file__).resolve().parents[2] / "deploy" / "nldamp-sim.toml"
+
 
 @pytest.fixture(scope="module")
 def tuned(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
@@ -43,6 +45,7 @@ def test_json_has_every_family_and_the_bound(tuned: dict[str, object]) -> None:
         assert entry["metrics"]["overshoot_pct"] <= 10.0
     bound = tuned["bound"]
     assert isinstance(bound, dict) and bound["metrics"]["overshoot_pct"] == 0.0
+    assert (bound["c_min"], bound["c_max"]) == (20.0, 420.0)  # the paper's nonlinear controller's range
     assert Path(str(tuned["_out"]), "pareto.png").read_bytes()[:4] == b"\x89PNG"
 
 
@@ -107,6 +110,8 @@ def test_the_bang_bang_bound_beats_every_overshoot_free_controller_in_its_range(
 def test_tune_refuses_bad_input(capsys: pytest.CaptureFixture[str]) -> None:
     for argv, message in ((["--max-overshoot", "-1"], "max overshoot [%] must be >= 0"),
                           (["--grid", "huge"], "invalid choice"),
+                          (["--bound-range", "420,20"], "a damping range is LO,HI"),
+                          (["--config", str(SIM_CONFIG), "--force", "30"], "drop --force"),
                           (["--config", "/nonexistent.toml"], "cannot read the config")):
         try:
             code = main(["tune", *argv])
@@ -132,3 +137,14 @@ def test_tuned_gains_come_with_their_margins(tuned: dict[str, object]) -> None:
         entry = tuned[fam]
         assert isinstance(entry, dict)
         assert entry["stability"]["stable"] and entry["stability"]["outer_decay_per_s"] > 0
+
+
+def test_the_spec_comes_from_a_service_config(tmp_path: Path) -> None:
+    from nldamp.cli import _tune_scenario, build_parser
+
+    text = SIM_CONFIG.read_text().replace("force = 20.0", "force = 30.0").replace("stiffness = 10000.0",
+                                                                                 "stiffness = 20000.0")
+    path = tmp_path / "robot.toml"
+    path.write_text(text)
+    sc = _tune_scenario(build_parser().parse_args(["tune", "--config", str(path)]))
+    assert (sc.force, sc.k_f, sc.gap) == (30.0, 20000.0, 0.05)

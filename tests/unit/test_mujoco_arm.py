@@ -14,10 +14,10 @@ from types import ModuleType
 import numpy as np
 import pytest
 
-pytest.importorskip("mujoco", reason="mujoco is in the 'bench' extra, not the 'test' extra: "
-                                     "install nldamp[bench] to check the MuJoCo benchmark arm")
+pytest.importorskip("mujoco", reason="mujoco is not installed: pip install -e '.[test]' brings it, "
+                                     "to check the MuJoCo benchmark arm")
 
-from nldamp.model.planar import PAPER_ARM
+from nldamp.model.planar import PAPER_ARM  # noqa: E402
 
 BENCH = Path(__file__).resolve().parents[2] / "bench"
 
