@@ -17,7 +17,7 @@ import pytest
 pytest.importorskip("mujoco", reason="mujoco is not installed: pip install -e '.[test]' brings it, "
                                      "to check the MuJoCo benchmark arm")
 
-from nldamp.model.planar import PAPER_ARM  # noqa: E402
+from nldamp.model.planar import PAPER_ARM
 
 BENCH = Path(__file__).resolve().parents[2] / "bench"
 
