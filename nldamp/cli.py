@@ -171,20 +171,29 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _add_scenario_args(p: argparse.ArgumentParser, controllers: list[str], default: str) -> None:
-    """The options shared by every command that runs the paper's scenario."""
+    """The options shared by every command that runs the paper's scenario with one controller."""
     p.add_argument("--controller", choices=controllers, default=default,
                    help=f"which controller: the paper's three or ours, improved (default: {default})")
+    _add_task_args(p)
+    _add_gain_args(p)
+
+
+def _add_task_args(p: argparse.ArgumentParser) -> None:
+    """The task: what `nldamp tune` takes as a user's spec too."""
     p.add_argument("--duration", type=_number("duration [s]", 0.0), default=1.5, metavar="S",
                    help="simulated time [s] (default 1.5)")
     p.add_argument("--force", type=_number("force [N]", 0.0), default=20.0, metavar="N",
                    help="reference force along the workpiece normal [N] (default 20)")
     p.add_argument("--gap", type=_number("gap [m]", 0.0), default=0.05, metavar="M",
-                   help="initial distance from tool tip to surface along the normal [m] (default 0.05)")
+                   help="approach distance: tool tip to surface along the normal at the start [m] (default 0.05)")
     p.add_argument("--tilt", type=_number("tilt [rad]"), default=0.1, metavar="RAD",
                    help="initial tool angle minus the surface normal angle [rad] (default 0.1)")
     p.add_argument("--stiffness", type=_number("stiffness [N/m]", 0.0), default=10_000.0, metavar="N/M",
                    help="the workpiece's contact stiffness k_f [N/m]: the simulated workpiece and the inner loop's "
                         "speed rule ω_p = 5√(k_f/K_Ap) (default 10000)")
+
+
+def _add_gain_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ka", type=_gains("ka", 0.0, True), metavar="K", help="K_Ap override, one value or x,y,φ (> 0)")
     p.add_argument("--kv", type=_gains("kv", 0.0, False), metavar="K", help="K_Vp override, one value or x,y,φ (≥ 0)")
     p.add_argument("--alpha", type=_gains("alpha", 0.0, False), metavar="A",
@@ -890,16 +899,7 @@ def build_parser() -> argparse.ArgumentParser:
                     metavar="PCT", help="the overshoot allowed [%%] (default 5)")
     tn.add_argument("--config", default=None, metavar="FILE.toml",
                     help="the robot's arm and task ([robot]; [task] force, gap, tilt, stiffness) from a service config")
-    tn.add_argument("--force", type=_number("force [N]", 0.0), default=20.0, metavar="N",
-                    help="reference force along the workpiece normal [N] (default 20)")
-    tn.add_argument("--gap", type=_number("gap [m]", 0.0), default=0.05, metavar="M",
-                    help="approach distance: tool tip to surface along the normal [m] (default 0.05)")
-    tn.add_argument("--tilt", type=_number("tilt [rad]"), default=0.1, metavar="RAD",
-                    help="initial tool angle minus the surface normal angle [rad] (default 0.1)")
-    tn.add_argument("--stiffness", type=_number("stiffness [N/m]", 0.0), default=10_000.0, metavar="N/M",
-                    help="the workpiece's contact stiffness k_f [N/m] (default 10000)")
-    tn.add_argument("--duration", type=_number("duration [s]", 0.0), default=1.5, metavar="S",
-                    help="simulated time of each run [s] (default 1.5)")
+    _add_task_args(tn)
     tn.add_argument("--rate", type=_number("rate [Hz]", 0.0), default=None, metavar="HZ",
                     help="control rate [Hz] (default: the plant rate, as `nldamp simulate`)")
     tn.add_argument("--grid", choices=["default", "coarse"], default="default",
