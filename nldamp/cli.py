@@ -8,6 +8,7 @@ import json
 import logging
 import math
 import os
+import shlex
 import sys
 import threading
 import time
@@ -122,7 +123,7 @@ def _gains_dict(law: ForceLaw) -> dict[str, list[float]]:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    scenario = Scenario(duration=args.duration, force=args.force, gap=args.gap, tilt=args.tilt, k_f=args.stiffness)
+    scenario, _ = _task_scenario(args, "simulate")
     names = list(PRESETS) if args.controller == "all" else [args.controller]
     laws = {name: _law(name, args) for name in names}
     results: dict[str, SimResult] = {}
@@ -190,7 +191,7 @@ def _add_task_args(p: argparse.ArgumentParser) -> None:
                    help="initial tool angle minus the surface normal angle [rad] (default 0.1)")
     p.add_argument("--stiffness", type=_number("stiffness [N/m]", 0.0), default=10_000.0, metavar="N/M",
                    help="the workpiece's contact stiffness k_f [N/m]: the simulated workpiece and the inner loop's "
-                        "speed rule ω_p = 5√(k_f/K_Ap) (default 10000)")
+                        "speed rule ω_p = 5√(k_f / 1 kg), the paper's K_Ap, capped by the rate (default 10000)")
 
 
 def _add_gain_args(p: argparse.ArgumentParser) -> None:
@@ -548,40 +549,48 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     return 0
 
 
-def _tune_scenario(args: argparse.Namespace) -> Scenario:
-    """The user's spec: the arm and task of --config (its [robot] and [task]) or the flags."""
+def _task_scenario(args: argparse.Namespace, command: str) -> tuple[Scenario, RunConfig | None]:
+    """The task of `simulate` and `tune`: the flags, or the arm and [task] of --config (a service's
+    file; then no task flag beside it)."""
     if args.config is None:
-        return Scenario(duration=args.duration, force=args.force, gap=args.gap, tilt=args.tilt, k_f=args.stiffness)
+        return Scenario(duration=args.duration, force=args.force, gap=args.gap, tilt=args.tilt,
+                        k_f=args.stiffness), None
     from nldamp.runtime.config import load
 
-    defaults = build_parser().parse_args(["tune"])
+    defaults = build_parser().parse_args([command])
     given = [k for k in ("force", "gap", "tilt", "stiffness") if getattr(args, k) != getattr(defaults, k)]
     if given:
         raise NldampError(f"with --config the file's [task] gives the task; drop {', '.join('--' + k for k in given)}")
     config = load(args.config)
     task = config.values["task"]
     return Scenario(arm=config.arm, duration=args.duration, force=task["force"], gap=task["gap"], tilt=task["tilt"],
-                    k_f=task["stiffness"])
+                    k_f=task["stiffness"]), config
 
 
-def _reproduce(family: str, law: ForceLaw, scenario: Scenario, rate: float | None) -> str:
+#: the preset each family of `nldamp tune` is given back as (its gains then override the preset's)
+FAMILY_PRESET = {"linear": "low_damping", "nonlinear": "nonlinear_damping", "improved": "improved"}
+
+
+def _family_gains(family: str, law: ForceLaw) -> dict[str, list[float]]:
+    """The gains that say ``law`` as its family's preset (a linear law has no α, σ)."""
+    return {k: v for k, v in _gains_dict(law).items() if family != "linear" or k in ("ka", "kv")}
+
+
+def _reproduce(family: str, law: ForceLaw, scenario: Scenario, rate: float | None, config: str | None) -> str:
     """The `nldamp simulate` command that runs this law on this scenario."""
-    preset = {"linear": "low_damping", "nonlinear": "nonlinear_damping", "improved": "improved"}[family]
-    gains = _gains_dict(law)
     flags = [f"--{k} {','.join(repr(x) for x in v) if len(set(v)) > 1 else repr(v[0])}"
-             for k, v in gains.items() if family != "linear" or k in ("ka", "kv")]
-    sc = [f"--force {scenario.force!r}", f"--gap {scenario.gap!r}", f"--tilt {scenario.tilt!r}",
-          f"--stiffness {scenario.k_f!r}", f"--duration {scenario.duration!r}"]
-    return " ".join(["nldamp simulate --controller", preset, *flags, *sc, *([f"--rate {rate!r}"] if rate else [])])
+             for k, v in _family_gains(family, law).items()]
+    task = ([f"--config {shlex.quote(config)}"] if config else
+            [f"--force {scenario.force!r}", f"--gap {scenario.gap!r}", f"--tilt {scenario.tilt!r}",
+             f"--stiffness {scenario.k_f!r}"])
+    return " ".join(["nldamp simulate --controller", FAMILY_PRESET[family], *flags, *task,
+                     f"--duration {scenario.duration!r}", *([f"--rate {rate!r}"] if rate else [])])
 
 
 def _snippet(family: str, law: ForceLaw) -> str:
     """A [controller] table the service accepts (nldamp run --config)."""
-    preset = {"linear": "low_damping", "nonlinear": "nonlinear_damping", "improved": "improved"}[family]
-    lines = ["[controller]", f'preset = "{preset}"']
-    for k, v in _gains_dict(law).items():
-        if family != "linear" or k in ("ka", "kv"):
-            lines.append(f"{k} = [{', '.join(repr(x) for x in v)}]")
+    lines = ["[controller]", f'preset = "{FAMILY_PRESET[family]}"']
+    lines += [f"{k} = [{', '.join(repr(x) for x in v)}]" for k, v in _family_gains(family, law).items()]
     return "\n".join(lines) + "\n"
 
 
@@ -600,13 +609,15 @@ def _bar(desc: str) -> Iterator[Callable[[float], None]]:
 def cmd_tune(args: argparse.Namespace) -> int:
     from nldamp import tune
 
-    scenario = _tune_scenario(args)
+    scenario, config = _task_scenario(args, "tune")
+    rate = args.rate if args.rate is not None or config is None else config.values["loop"]["rate"]
+    limits = None if config is None else config.limits  # the service's: what would stop the arm
     grid = tune.Grid.coarse() if args.grid == "coarse" else tune.Grid.default()
     workers = args.workers or tune.default_workers()
     t0 = time.perf_counter()
     with _bar("sweep") as bar:
-        sweeps = tune.sweep(scenario, grid, rate_hz=args.rate, workers=workers, progress=bar,
-                            extra={"presets": list(PRESETS.values())})
+        sweeps = tune.sweep(scenario, grid, rate_hz=rate, workers=workers, progress=bar,
+                            extra={"presets": list(PRESETS.values())}, limits=limits)
     wall = time.perf_counter() - t0
     presets = sweeps.pop("presets")
     points = sum(len(s.laws) for s in sweeps.values())
@@ -618,26 +629,29 @@ def cmd_tune(args: argparse.Namespace) -> int:
     if args.generations:
         for fam in ("nonlinear", "improved"):
             with _bar(f"auto-tune {fam}") as bar:
-                law, m = tune.autotune(scenario, fam, args.max_overshoot, sweeps[fam], args.generations, args.rate,
-                                       workers, args.seed, bar)
+                law, found = tune.autotune(scenario, fam, args.max_overshoot, sweeps[fam], args.generations, rate,
+                                           workers, args.seed, bar, limits)
             old = best.get(fam)
-            if (m is not None and m.settling_time_s is not None and m.overshoot_pct <= args.max_overshoot
-                    and (old is None or m.settling_time_s < (old[1].settling_time_s or math.inf))):
-                best[fam] = (law, m, "differential evolution")
+            if (found is not None and found.settling_time_s is not None
+                    and (old is None or found.settling_time_s < (old[1].settling_time_s or math.inf))):
+                best[fam] = (law, found, "differential evolution")
     paper = PRESETS["nonlinear_damping"]
     c_min, c_max = args.bound_range or (float(paper.kv[0]), float(paper.kv[0] + paper.damping.alpha[0]))
     with _bar("bang-bang bound") as bar:
-        bound = tune.bang_bang(scenario, c_min, c_max, args.rate, workers=workers, progress=bar)
+        bound = tune.bang_bang(scenario, c_min, c_max, rate, workers=workers, progress=bar)
+    members = points + len(presets.laws)
     payload: dict[str, Any] = {
-        "scenario": {**scenario.to_dict(), "rate_hz": args.rate}, "max_overshoot_pct": args.max_overshoot,
+        "scenario": {**scenario.to_dict(), "rate_hz": rate}, "max_overshoot_pct": args.max_overshoot,
+        "limits": None if limits is None else {"tau_max": limits.tau_max.tolist(), "qd_max": limits.qd_max.tolist(),
+                                               "max_force": limits.max_force, "max_moment": limits.max_moment},
         "sweep": {"points": points, "wall_s": round(wall, 2), "workers": workers,
-                  "plant_steps_per_s": round(points * round(scenario.duration / scenario.plant_dt) / wall)}}
+                  "plant_steps_per_s": round(members * round(scenario.duration / scenario.plant_dt) / wall)}}
     for fam in tune.FAMILIES:
         if fam in best:
             law, m, how = best[fam]
-            report = _margins(law, scenario, args.rate)
+            report = _margins(law, scenario, rate)
             payload[fam] = {"gains": _gains_dict(law), "metrics": m.to_dict(), "found_by": how,
-                            "simulate": _reproduce(fam, law, scenario, args.rate),
+                            "simulate": _reproduce(fam, law, scenario, rate, args.config),
                             "stability": {"stable": report.stable,
                                           "outer_decay_per_s": min(a.outer_decay for a in report.axes),
                                           "zeta_min": min(a.zeta_min for a in report.axes),
@@ -672,7 +686,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
     for fam, (_, _, how) in best.items():
         print(f"\n{fam} ({how}): {payload[fam]['simulate']}")
     if args.law not in best:
-        print(f"\nno {args.law} controller found within {args.max_overshoot:g} % overshoot", file=sys.stderr)
+        print(f"\nno {args.law} controller found within {args.max_overshoot:g} % overshoot"
+              + ("" if limits is None else " and the limits of --config"), file=sys.stderr)
         return 3
     print(f"\n# for the service (nldamp run --config), the {args.law} gains:\n" + _snippet(args.law, best[args.law][0]),
           end="")
@@ -824,6 +839,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--rate", type=_number("rate [Hz]", 0.0), default=None, metavar="HZ",
                      help="control rate [Hz], a divisor of the 10 kHz plant rate (default: the plant "
                           "rate, i.e. the paper's continuous-time study); e.g. 1000 or 500 as on a CAN bus")
+    sim.add_argument("--config", default=None, metavar="FILE.toml",
+                     help="the arm ([robot]) and task ([task] force, gap, tilt, stiffness) of a service config")
     sim.add_argument("--out", metavar="DIR", default=None,
                      help="output directory (default ./nldamp-out; with --json, files are written only "
                           "if --out is given)")
@@ -898,10 +915,11 @@ def build_parser() -> argparse.ArgumentParser:
     tn.add_argument("--max-overshoot", type=_number("max overshoot [%]", 0.0, strict=False), default=5.0,
                     metavar="PCT", help="the overshoot allowed [%%] (default 5)")
     tn.add_argument("--config", default=None, metavar="FILE.toml",
-                    help="the robot's arm and task ([robot]; [task] force, gap, tilt, stiffness) from a service config")
+                    help="a service config: the arm ([robot]), the task ([task] force, gap, tilt, stiffness), the "
+                         "control rate ([loop] rate, unless --rate) and the limits the gains must keep ([limits])")
     _add_task_args(tn)
     tn.add_argument("--rate", type=_number("rate [Hz]", 0.0), default=None, metavar="HZ",
-                    help="control rate [Hz] (default: the plant rate, as `nldamp simulate`)")
+                    help="control rate [Hz] (default: --config's, else the plant rate as `nldamp simulate`)")
     tn.add_argument("--grid", choices=["default", "coarse"], default="default",
                     help="default: 1000 nonlinear, 288 linear, 1000 improved points; coarse: a quick look")
     tn.add_argument("--generations", type=int, default=3, metavar="N",
@@ -909,7 +927,7 @@ def build_parser() -> argparse.ArgumentParser:
     tn.add_argument("--bound-range", type=_range, default=None, metavar="LO,HI",
                     help="the damping range [N s/m] of the bang-bang bound (default: the paper's nonlinear "
                          "controller's, K_Vp to K_Vp + α = 20,420)")
-    tn.add_argument("--law", choices=list(("linear", "nonlinear", "improved")), default="improved",
+    tn.add_argument("--law", choices=list(FAMILY_PRESET), default="improved",
                     help="whose gains to print as a config table (default improved)")
     tn.add_argument("--workers", type=int, default=0, metavar="N", help="processes (default: one per CPU)")
     tn.add_argument("--seed", type=int, default=0, help="seed of differential evolution")

@@ -15,7 +15,7 @@ from nldamp.errors import NldampError
 from nldamp.sim.scenario import SimResult
 
 COLORS = {"high_damping": "tab:blue", "low_damping": "tab:orange", "nonlinear_damping": "tab:green",
-          "improved": "tab:red", "linear": "tab:blue", "nonlinear": "tab:green"}
+          "improved": "tab:red", "linear": "tab:purple", "nonlinear": "tab:green"}
 LABELS = {"high_damping": "high damping (K_Vp = 150)", "low_damping": "low damping (K_Vp = 20)",
           "nonlinear_damping": "nonlinear damping (K_Vp = 20, α = 400, σ = 0.3)",
           "improved": "improved (ours: ρ on the predicted force F_s + h Ḟ_s)"}

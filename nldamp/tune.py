@@ -10,7 +10,7 @@ point of every family, so a sweep costs one simulated run of the batch.
   ``nldamp tune`` draws it for the paper's range [K_Vp, K_Vp + α] = [20, 420] (``--bound-range``).
 - Auto-tune: the best grid points of a family seed scipy's differential evolution, whose every
   generation is one batch; the objective is the settling time, with a penalty above the overshoot
-  the user allows.
+  the user allows or outside the robot's limits (joint torque and speed, contact force and moment).
 """
 
 from __future__ import annotations
@@ -18,20 +18,24 @@ from __future__ import annotations
 import itertools
 import math
 import os
+import queue
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from nldamp.control.force_loop import ForceLaw
 from nldamp.control.metrics import ForceMetrics
 from nldamp.errors import ConfigError
 from nldamp.model.base import Mat, Vec
+from nldamp.runtime.safety import SafetyLimits
 from nldamp.sim.batch import BatchResult, LawBatch, simulate_batch
 from nldamp.sim.scenario import Scenario, periods, simulate
 
 FAMILIES = ("linear", "nonlinear", "improved")
+Mask = NDArray[np.bool_]
 Progress = Callable[[float], None]
 
 
@@ -73,27 +77,40 @@ class Grid:
 
 @dataclass(frozen=True)
 class Sweep:
-    """One family's grid points with their metrics."""
+    """One family's grid points with their metrics; ``ok``: within the robot's limits."""
 
     family: str
     laws: list[ForceLaw]
     metrics: list[ForceMetrics | None]
     settling: Vec
     overshoot: Vec
+    ok: Mask
 
     def front(self) -> list[int]:
-        """Indices of the Pareto-optimal points (no other is as fast with as little overshoot), by settling time."""
-        return pareto_front(self.settling, self.overshoot)
+        """Indices of the Pareto-optimal points within the limits, by settling time."""
+        return pareto_front(np.where(self.ok, self.settling, np.nan), self.overshoot)
 
     def best(self, max_overshoot: float) -> int | None:
-        """The fastest settling point within the overshoot allowed."""
-        ok = np.flatnonzero(np.isfinite(self.settling) & (self.overshoot <= max_overshoot))
-        return None if ok.size == 0 else int(ok[np.argmin(self.settling[ok])])
+        """The fastest settling point within the overshoot allowed and the limits."""
+        fit = np.flatnonzero(np.isfinite(self.settling) & (self.overshoot <= max_overshoot) & self.ok)
+        return None if fit.size == 0 else int(fit[np.argmin(self.settling[fit])])
+
+
+def within(result: BatchResult, limits: SafetyLimits | None) -> Mask:
+    """Members that no limit of nldamp.runtime.safety would stop: joint torque (the loop clips it, but
+    a response tuned through a clip is not the one simulated) and speed, contact force and moment."""
+    if limits is None:
+        return np.isfinite(result.overshoot_pct)
+    peak = np.array([math.inf if m is None else m.peak_force_n for m in result.metrics])
+    with np.errstate(invalid="ignore"):
+        return np.asarray((result.max_torque <= limits.tau_max).all(axis=1)
+                          & (result.max_speed <= limits.qd_max).all(axis=1)
+                          & (peak <= limits.max_force) & (result.max_moment <= limits.max_moment))
 
 
 def pareto_front(settling: Vec, overshoot: Vec) -> list[int]:
     """Indices of the points not dominated in (settling, overshoot), both minimised, by settling time."""
-    idx = [i for i in np.argsort(settling, kind="stable") if np.isfinite(settling[i]) and np.isfinite(overshoot[i])]
+    idx = [i for i in np.lexsort((overshoot, settling)) if np.isfinite(settling[i]) and np.isfinite(overshoot[i])]
     front, low = [], math.inf
     for i in idx:
         if overshoot[i] < low:
@@ -115,25 +132,23 @@ def _run(scenario: Scenario, laws: LawBatch, rate_hz: float | None, workers: int
     bounds = np.linspace(0, n, workers + 1).astype(int)
     ctx = mp.get_context("spawn")  # no fork of a process with threads
     with mp.Manager() as manager, ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-        queue = manager.Queue()
-        futures = [pool.submit(_worker, scenario, laws.take(slice(a, b)), rate_hz, queue, w)
+        progress_queue = manager.Queue()
+        futures = [pool.submit(_worker, scenario, laws.take(slice(a, b)), rate_hz, progress_queue, w)
                    for w, (a, b) in enumerate(itertools.pairwise(bounds))]
         done = np.zeros(workers)
         while not all(f.done() for f in futures):
             try:
-                w, frac = queue.get(timeout=0.2)
-            except Exception:  # queue.Empty through the manager's proxy
+                w, frac = progress_queue.get(timeout=0.2)
+            except queue.Empty:
                 continue
             done[w] = frac
             if progress is not None:
                 progress(float(done.mean()))
-        parts = [f.result() for f in futures]
-    return BatchResult([m for p in parts for m in p.metrics], np.concatenate([p.overshoot_pct for p in parts]),
-                       np.concatenate([p.settling_time_s for p in parts]), parts[0].plant_steps)
+        return BatchResult.concat([f.result() for f in futures])
 
 
-def _worker(scenario: Scenario, laws: LawBatch, rate_hz: float | None, queue: Any, w: int) -> BatchResult:
-    return simulate_batch(scenario, laws, rate_hz, lambda frac: queue.put((w, frac)))
+def _worker(scenario: Scenario, laws: LawBatch, rate_hz: float | None, progress: Any, w: int) -> BatchResult:
+    return simulate_batch(scenario, laws, rate_hz, lambda frac: progress.put((w, frac)))
 
 
 def default_workers() -> int:
@@ -154,8 +169,8 @@ class Bound:
 
 
 def sweep(scenario: Scenario, grid: Grid, families: Sequence[str] = FAMILIES, rate_hz: float | None = None,
-          workers: int = 1, progress: Progress | None = None,
-          extra: dict[str, list[ForceLaw]] | None = None) -> dict[str, Sweep]:
+          workers: int = 1, progress: Progress | None = None, extra: dict[str, list[ForceLaw]] | None = None,
+          limits: SafetyLimits | None = None) -> dict[str, Sweep]:
     """Every family's grid, and the ``extra`` laws under their names, in one batch."""
     laws: list[ForceLaw] = []
     spans: dict[str, tuple[int, int]] = {}
@@ -163,7 +178,8 @@ def sweep(scenario: Scenario, grid: Grid, families: Sequence[str] = FAMILIES, ra
         spans[fam] = (len(laws), len(laws) + len(fl))
         laws += fl
     res = _run(scenario, LawBatch.of(laws), rate_hz, workers, progress)
-    return {fam: Sweep(fam, laws[a:b], res.metrics[a:b], res.settling_time_s[a:b], res.overshoot_pct[a:b])
+    ok = within(res, limits)
+    return {fam: Sweep(fam, laws[a:b], res.metrics[a:b], res.settling_time_s[a:b], res.overshoot_pct[a:b], ok[a:b])
             for fam, (a, b) in spans.items()}
 
 
@@ -228,23 +244,25 @@ def params_of(family: str, law: ForceLaw) -> list[float]:
 
 
 def autotune(scenario: Scenario, family: str, max_overshoot: float, start: Sweep, generations: int,
-             rate_hz: float | None = None, workers: int = 1, seed: int = 0,
-             progress: Progress | None = None) -> tuple[ForceLaw, ForceMetrics | None]:
+             rate_hz: float | None = None, workers: int = 1, seed: int = 0, progress: Progress | None = None,
+             limits: SafetyLimits | None = None) -> tuple[ForceLaw, ForceMetrics | None]:
     """Refine ``start``'s best points with differential evolution (scipy.optimize), one batch per generation.
 
-    Minimises the settling time subject to overshoot ≤ ``max_overshoot`` [%] (a penalty of 1 s plus
-    the excess in % per 100 above it; 10 s for a response that never settles or diverges).
+    Minimises the settling time subject to overshoot ≤ ``max_overshoot`` [%] and the ``limits`` (see
+    :func:`_cost`). Returns the best law and its metrics from :func:`~nldamp.sim.scenario.simulate`
+    (what `nldamp simulate` prints), None if it stays outside the spec.
     """
     from scipy.optimize import differential_evolution
 
     bounds = SEARCH_BOUNDS[family]
-    order = np.argsort(np.where(np.isfinite(start.settling), start.settling, np.inf)
-                       + np.where(start.overshoot > max_overshoot, 1.0 + start.overshoot / 100.0, 0.0))
+    order = np.argsort(_cost(start.settling, start.overshoot, start.ok, max_overshoot, scenario.duration),
+                       kind="stable")
     size = min(max(16, 5 * len(bounds)), len(order))
     init = np.array([params_of(family, start.laws[i]) for i in order[:size]], dtype=float)
     init = np.clip(init, [b[0] for b in bounds], [b[1] for b in bounds])
     calls = [0]
     total = (generations + 1) * size
+    fits: dict[tuple[float, ...], bool] = {}
 
     def objective(x: Mat) -> Vec:
         laws = [law_of(family, col) for col in x.T]
@@ -256,18 +274,27 @@ def autotune(scenario: Scenario, family: str, max_overshoot: float, start: Sweep
 
         res = _run(scenario, LawBatch.of(laws), rate_hz, workers, step)
         calls[0] += len(laws)
-        return _penalised(res.settling_time_s, res.overshoot_pct, max_overshoot)
+        ok = within(res, limits)
+        cost = _cost(res.settling_time_s, res.overshoot_pct, ok, max_overshoot, scenario.duration)
+        for col, c in zip(x.T, cost, strict=True):
+            fits[tuple(col)] = bool(c < scenario.duration)
+        return cost
 
     result = differential_evolution(objective, bounds, init=init, maxiter=generations, popsize=size,
                                     vectorized=True, updating="deferred", polish=False, seed=seed, tol=0.0)
     law = law_of(family, result.x)
-    metrics = simulate(scenario, law, rate_hz).metrics  # what `nldamp simulate` will print
     if progress is not None:
         progress(1.0)
-    return law, metrics
+    if not fits.get(tuple(result.x), False):
+        return law, None
+    return law, simulate(scenario, law, rate_hz).metrics  # what `nldamp simulate` will print
 
 
-def _penalised(settling: Vec, overshoot: Vec, max_overshoot: float) -> Vec:
-    cost = np.where(np.isfinite(settling), settling, 10.0)
+def _cost(settling: Vec, overshoot: Vec, ok: Mask, max_overshoot: float, duration: float) -> Vec:
+    """The settling time where the spec is met, else more than the duration (so any member within the
+    spec beats any outside it): 2× the duration if it never settles, + the duration and the excess
+    overshoot in % per 100 if it overshoots too much or leaves the limits."""
+    cost = np.where(np.isfinite(settling), settling, 2.0 * duration)
     excess = np.maximum(np.nan_to_num(overshoot, nan=1e6) - max_overshoot, 0.0)
-    return np.asarray(cost + np.where(excess > 0, 1.0 + excess / 100.0, 0.0))
+    out_of_spec = (excess > 0) | ~ok
+    return np.asarray(cost + np.where(out_of_spec, duration + excess / 100.0, 0.0))

@@ -97,15 +97,17 @@ class ForceController:
 
         ``terms``: the model evaluated at (q, q̇) if the caller already has it (saves a call).
         ``f_rate``: the filtered Ḟ_s [N/s, N m/s]; the paper's law does not use it, the improved law
-        does — without it, the backward difference of F_s over the period (0 on the first step).
+        does — without it (None, or NaN where the filter has no rate, as an ideal sensor's
+        pass-through), the backward difference of F_s over the period (0 on the first step).
         It is passed through to the output for logging."""
         if self._p_r is None:
             raise ConfigError("ForceController.step before reset(q, qd): the reference is undefined")
         f_meas, f_ref = _task_vector("f_meas", f_meas, self._n), _task_vector("f_ref", f_ref, self._n)
         t = terms if terms is not None else self.model.terms(q, qd)
         rate = f_rate
-        if rate is None and self.law.damping.predictive:
-            rate = np.zeros(self._n) if self._f_prev is None else (f_meas - self._f_prev) / self.period
+        if self.law.damping.predictive and (rate is None or not np.all(np.isfinite(rate))):
+            diff = np.zeros(self._n) if self._f_prev is None else (f_meas - self._f_prev) / self.period
+            rate = diff if rate is None else np.where(np.isfinite(rate), rate, diff)
         self._f_prev = f_meas
         fl = force_loop_step(self.law, self._p_r, self._v_r, f_ref, f_meas, self.period, rate)
         tau, alpha, damped = inner_loops((t.pose, t.jacobian, t.jdot_qdot, t.mass, t.coriolis, t.gravity),

@@ -98,7 +98,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "gap": Key("float", 0.05, "tool tip to surface at the start pose [m] (the simulators' workpiece)", "gap",
                    low=0, above=True),
         "stiffness": Key("float", 10_000.0, "the workpiece's contact stiffness k_f [N/m]: the inner loop's speed rule "
-                         "ω_p = 5√(k_f/K_Ap), and the workpiece of backend sim", "stiffness", low=0, above=True),
+                         "ω_p = 5√(k_f / 1 kg), and the workpiece of backend sim", "stiffness", low=0, above=True),
         "duration": Key("float", 0.0, "seconds to run; 0: until SIGTERM (the service)", low=0),
     },
     "limits": {
@@ -286,7 +286,10 @@ def _build_errors(values: dict[str, dict[str, Any]]) -> list[str]:
     from nldamp.sim.scenario import Scenario, periods
 
     errors: list[str] = []
-    r, task, loop = values["robot"], values["task"], values["loop"]
+    r, task, loop, ctrl = values["robot"], values["task"], values["loop"], values["controller"]
+    if ctrl["horizon"] is not None and PRESETS[ctrl["preset"]].damping.horizon is None:
+        errors.append(f"controller.horizon: a gain of the improved law, not of preset {ctrl['preset']!r}; "
+                      "set controller.preset = \"improved\" or drop it")
     try:
         key(r["id"], "telemetry")
     except ConfigError as exc:

@@ -65,12 +65,6 @@ class LawBatch:
     def __len__(self) -> int:
         return int(self.ka.shape[0])
 
-    def law(self, i: int) -> ForceLaw:
-        """Member i as the law :func:`~nldamp.sim.scenario.simulate` runs (a schedule is not a law)."""
-        h = self.horizon[i]
-        return ForceLaw.make(self.ka[i], self.kv[i], self.alpha[i], self.sigma[i],
-                             horizon=None if np.isnan(h).all() else h)
-
     def take(self, idx: slice | Vec) -> LawBatch:
         return LawBatch(self.ka[idx], self.kv[idx], self.alpha[idx], self.sigma[idx], self.horizon[idx],
                         self.switch[idx])
@@ -78,12 +72,26 @@ class LawBatch:
 
 @dataclass(frozen=True)
 class BatchResult:
-    """Metrics of every member; a member that diverged has ``None`` and NaN in the arrays."""
+    """Metrics of every member; a member that diverged has ``None`` and NaN in the arrays.
+
+    The peaks are what a robot's limits (nldamp.runtime.safety) check: joint torque commanded and
+    joint speed per joint, contact moment |τ_z|; the contact force's peak is in the metrics.
+    """
 
     metrics: list[ForceMetrics | None]
     overshoot_pct: Vec     #: (B,)
     settling_time_s: Vec   #: (B,), NaN where the response ends outside the band (or diverged)
     plant_steps: int       #: plant steps per member
+    max_torque: Mat        #: (B, n) largest |τ_j| commanded [N m]
+    max_speed: Mat         #: (B, n) largest |q̇_j| [rad/s]
+    max_moment: Vec        #: (B,) largest |τ_z| of the contact [N m]
+
+    @staticmethod
+    def concat(parts: Sequence[BatchResult]) -> BatchResult:
+        return BatchResult([m for p in parts for m in p.metrics], np.concatenate([p.overshoot_pct for p in parts]),
+                           np.concatenate([p.settling_time_s for p in parts]), parts[0].plant_steps,
+                           *(np.concatenate([getattr(p, k) for p in parts])
+                             for k in ("max_torque", "max_speed", "max_moment")))
 
 
 class _Arm:
@@ -312,6 +320,7 @@ def simulate_batch(scenario: Scenario, laws: LawBatch, rate_hz: float | None = N
     v_r = np.zeros((3, B))
     f_prev = np.array(f)
     tau = np.zeros((3, B))
+    max_tau, max_qd, max_tz = np.zeros((3, B)), np.zeros((3, B)), np.zeros(B)
     K = np.empty((4, 6, B))  # RK4 stage slopes of (q; q̇)
     h = dt
     tick = max(1, total // 100)
@@ -342,6 +351,7 @@ def simulate_batch(scenario: Scenario, laws: LawBatch, rate_hz: float | None = N
                 tau = ((t.M.reshape(3, 3, B) * acc).sum(axis=1) + t.C + t.G  # eq. 5
                        + t.Jx * f_meas[0] + t.Jy * f_meas[1] + f_meas[2])
                 p_r, v_r = _exact_step(p_r, v_r, u, c, ka, period)
+                np.maximum(max_tau, np.abs(tau), out=max_tau)
             # one RK4 step of eq. 1 under the held torque; stage 1 at the state the controller saw
             K[0, :3] = X[3:]
             _accel(t, tau, f, K[0, 3:])
@@ -354,6 +364,8 @@ def simulate_batch(scenario: Scenario, laws: LawBatch, rate_hz: float | None = N
             t = _terms(arm, X[:3], X[3:])
             f = _contact(arm, t)
             metrics.add(k + 1, f[0] * normal[0] + f[1] * normal[1], f[2])
+            np.maximum(max_qd, np.abs(X[3:]), out=max_qd)
+            np.maximum(max_tz, np.abs(f[2]), out=max_tz)
             if (k + 1) % steps == 0 or k + 1 == total:
                 bad = ~np.isfinite(X.sum(axis=0))
                 if bad.any():  # as the single run's "diverged" error: out of the race, kept harmless
@@ -369,4 +381,6 @@ def simulate_batch(scenario: Scenario, laws: LawBatch, rate_hz: float | None = N
     nan = math.nan
     overshoot = np.array([nan if m is None else m.overshoot_pct for m in results])
     settling = np.array([nan if m is None or m.settling_time_s is None else m.settling_time_s for m in results])
-    return BatchResult(results, overshoot, settling, total)
+    bad = diverged[None, :]
+    return BatchResult(results, overshoot, settling, total, np.where(bad, np.nan, max_tau).T,
+                       np.where(bad, np.nan, max_qd).T, np.where(diverged, np.nan, max_tz))

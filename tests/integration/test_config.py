@@ -44,6 +44,9 @@ BAD = [  # (TOML, the message) — each fails with its key, its value and what i
     ("[controller]\nsigma = [0.3, 0.3]", "controller.sigma: expected 1 or 3 values (x, y, φ), got 2"),
     ("[controller]\npreset = \"pid\"", "controller.preset: 'pid' is not one of high_damping"),
     ("[task]\nforce = 0", "task.force: expected > 0, got 0"),
+    ("[task]\nstiffness = -1.0", "task.stiffness: expected > 0, got -1.0"),
+    ("[controller]\nhorizon = [0.01]", "controller.horizon: a gain of the improved law, not of preset "
+                                       "'nonlinear_damping'"),
     ("[task]\nforce = \"20 N\"", "task.force: expected a number, got '20 N'"),
     ("[limits]\ntau_max = [100.0, 100.0]", "limits.tau_max: expected 3 values (one per joint), got 2"),
     ("[limits]\nq_min = [0.0, 0.0, 0.0]\nq_max = [1.0, 0.0, 1.0]",

@@ -16,6 +16,7 @@ from nldamp import tune
 from nldamp.cli import _snippet, main
 from nldamp.control.force_loop import ForceLaw
 from nldamp.control.metrics import METRIC_NAMES
+from nldamp.model.planar import PlanarArm
 from nldamp.runtime.config import example, parse
 from nldamp.sim.batch import LawBatch, simulate_batch
 from nldamp.sim.scenario import Scenario
@@ -140,11 +141,45 @@ def test_tuned_gains_come_with_their_margins(tuned: dict[str, object]) -> None:
 
 
 def test_the_spec_comes_from_a_service_config(tmp_path: Path) -> None:
-    from nldamp.cli import _tune_scenario, build_parser
+    from nldamp.cli import _task_scenario, build_parser
 
     text = SIM_CONFIG.read_text().replace("force = 20.0", "force = 30.0").replace("stiffness = 10000.0",
                                                                                  "stiffness = 20000.0")
     path = tmp_path / "robot.toml"
     path.write_text(text)
-    sc = _tune_scenario(build_parser().parse_args(["tune", "--config", str(path)]))
-    assert (sc.force, sc.k_f, sc.gap) == (30.0, 20000.0, 0.05)
+    sc, config = _task_scenario(build_parser().parse_args(["tune", "--config", str(path)]), "tune")
+    assert (sc.force, sc.k_f, sc.gap) == (30.0, 20000.0, 0.05) and config is not None
+
+
+def test_a_tune_from_a_service_config_keeps_its_arm_rate_and_limits(tmp_path: Path,
+                                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    text = (SIM_CONFIG.read_text().replace("masses = [10.0, 8.0, 6.0]", "masses = [9.0, 7.0, 5.0]")
+            .replace("tau_max = [10000.0, 10000.0, 10000.0]", "tau_max = [2500.0, 2500.0, 2500.0]"))
+    path = tmp_path / "robot.toml"
+    path.write_text(text)
+    assert main(["tune", "--config", str(path), "--grid", "coarse", "--generations", "0", "--duration", "0.5",
+                 "--max-overshoot", "25", "--json", "--law", "linear"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["scenario"]["rate_hz"] == 1000.0 and data["scenario"]["arm"]["masses_kg"] == [9.0, 7.0, 5.0]
+    assert data["limits"]["tau_max"] == [2500.0] * 3
+    found = [f for f in ("linear", "nonlinear", "improved") if data[f] is not None]
+    assert "linear" in found
+    for fam in found:
+        entry = data[fam]
+        argv = shlex.split(entry["simulate"])
+        assert "--config" in argv and "--force" not in argv  # the file says the arm and the task
+        assert main([*argv[1:], "--json"]) == 0
+        got = next(iter(json.loads(capsys.readouterr().out)["controllers"].values()))
+        assert got["settling_time_s"] == pytest.approx(entry["metrics"]["settling_time_s"], abs=1e-12)
+        assert got["overshoot_pct"] == pytest.approx(entry["metrics"]["overshoot_pct"], rel=1e-9, abs=1e-9)
+        g = entry["gains"]
+        law = ForceLaw.make(g["ka"], g["kv"], g["alpha"], g["sigma"], horizon=g.get("horizon"))
+        sc = Scenario(arm=PlanarArm((9.0, 7.0, 5.0), (1.0, 0.8, 0.6)), duration=0.5)
+        peaks = simulate_batch(sc, LawBatch.of([law]), 1000.0)
+        assert np.all(peaks.max_torque <= 2500.0)  # within the file's limits
+
+
+def test_tune_says_when_nothing_meets_the_spec(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["tune", "--grid", "coarse", "--generations", "0", "--duration", "0.08", "--json"]) == 3
+    data = json.loads(capsys.readouterr().out)
+    assert data["improved"] is None  # 0.08 s: too short for any of them to settle

@@ -74,18 +74,20 @@ def test_bad_batches_are_refused() -> None:
         simulate_batch(four, LawBatch.of([PRESETS["low_damping"]]))
 
 
-def test_members_round_trip_to_laws() -> None:
-    laws = [PRESETS["improved"], PRESETS["high_damping"]]
-    batch = LawBatch.of(laws)
+def test_peaks_are_those_of_the_single_run() -> None:
+    laws = [PRESETS["nonlinear_damping"], PRESETS["improved"]]
+    result = simulate_batch(SHORT, LawBatch.of(laws))
     for i, law in enumerate(laws):
-        back = batch.law(i)
-        for get in (lambda x: x.ka, lambda x: x.kv, lambda x: x.damping.alpha, lambda x: x.damping.sigma):
-            assert np.array_equal(get(back), get(law))
-        assert (back.damping.horizon is None) == (law.damping.horizon is None)
-    assert np.array_equal(batch.law(0).damping.horizon, laws[0].damping.horizon)
+        r = simulate(SHORT, law)
+        np.testing.assert_allclose(result.max_torque[i], np.abs(r.ctrl["tau"]).max(axis=0), rtol=1e-9)
+        qd = np.diff(r.q, axis=0) / SHORT.plant_dt  # the single run keeps q only: a bound check
+        assert np.all(result.max_speed[i] >= 0.99 * np.abs(qd).max(axis=0))
+        assert result.max_moment[i] == pytest.approx(np.abs(r.wrench[:, 2]).max(), rel=1e-9)
 
 
 def test_pareto_front() -> None:
     settling = np.array([0.3, 0.1, 0.2, np.nan, 0.15, 0.5])
     overshoot = np.array([0.0, 50.0, 10.0, 0.0, 60.0, 0.0])
     assert pareto_front(settling, overshoot) == [1, 2, 0]  # 4 is dominated by 1, 5 by 0; 3 never settles
+    # settling times are multiples of the plant step: ties are common, the lower overshoot wins
+    assert pareto_front(np.array([0.1, 0.1, 0.2]), np.array([5.0, 1.0, 0.5])) == [1, 2]

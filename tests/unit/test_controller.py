@@ -158,18 +158,39 @@ def test_wrong_wrench_length_raises_config_error(f_meas: np.ndarray, f_ref: np.n
 
 
 def test_the_improved_law_takes_the_force_rate_by_backward_difference_unless_given() -> None:
-    from nldamp.control import PRESETS, ForceController, inner_gains
+    from nldamp.control import ForceController, ForceLaw, inner_gains
+    from nldamp.control.damping import rho_axis
     from nldamp.model.planar import PAPER_ARM
 
+    alpha, sigma, h, T = 400.0, 0.3, 0.003, 1e-3
+    law = ForceLaw.make(1.0, 20.0, alpha, sigma, horizon=h)
     q, qd = np.array([0.3, 0.9, 0.6]), np.zeros(3)
     f_ref = np.array([20.0, 0.0, 0.0])
-    runs = []
-    for given in (False, True):
-        ctrl = ForceController(PAPER_ARM, PRESETS["improved"], inner_gains(1.0, 1e4, 1e3).gains, 1e-3)
+    f1, f2 = np.array([2.0, 0.0, 0.0]), np.array([4.0, 0.0, 0.0])
+    ctrl = ForceController(PAPER_ARM, law, inner_gains(1.0, 1e4, 1e3).gains, T)
+    for _ in range(2):  # and again after a reset: the first step knows no rate (0)
         ctrl.reset(q, qd)
-        ctrl.step(q, qd, np.zeros(3), f_ref)
-        # F_s jumps by 8 N in one period: Ḟ_s = 8000 N/s, F̂ = 8 + 0.003·8000 = 32 N ≥ F_r → full α
-        rate = np.array([8000.0, 0.0, 0.0]) if given else None
-        runs.append(ctrl.step(q, qd, np.array([8.0, 0.0, 0.0]), f_ref, f_rate=rate).rho)
-    assert runs[0][0] == runs[1][0] == PRESETS["improved"].damping.alpha[0]
-    np.testing.assert_array_equal(runs[0], runs[1])
+        assert ctrl.step(q, qd, f1, f_ref).rho[0] == pytest.approx(rho_axis(20.0, 2.0, alpha, sigma), rel=1e-14)
+        # F_s 2 → 4 N in one period: Ḟ_s = 2000 N/s, F̂ = 4 + 0.003·2000 = 10 N, below F_r: eq. 14 at F̂
+        assert ctrl.step(q, qd, f2, f_ref).rho[0] == pytest.approx(rho_axis(20.0, 10.0, alpha, sigma), rel=1e-14)
+    # a filter's rate is used as given; where it has none (NaN: an ideal sensor's pass-through), the difference
+    ctrl.reset(q, qd)
+    ctrl.step(q, qd, f1, f_ref)
+    given = ctrl.step(q, qd, f2, f_ref, f_rate=np.array([1000.0, np.nan, np.nan])).rho[0]
+    assert given == pytest.approx(rho_axis(20.0, 4.0 + h * 1000.0, alpha, sigma), rel=1e-14)
+    ctrl.reset(q, qd)
+    ctrl.step(q, qd, f1, f_ref)
+    nan = ctrl.step(q, qd, f2, f_ref, f_rate=np.full(3, np.nan)).rho[0]
+    assert nan == pytest.approx(rho_axis(20.0, 10.0, alpha, sigma), rel=1e-14)
+
+
+def test_the_improved_preset_beats_the_papers_controller_on_its_scenario() -> None:
+    """The issue's bar: a lower settling time at equal or lower overshoot, on the paper's scenario."""
+    from nldamp.control import PRESETS
+    from nldamp.sim.scenario import Scenario, simulate
+
+    paper = simulate(Scenario(), PRESETS["nonlinear_damping"]).metrics
+    ours = simulate(Scenario(), PRESETS["improved"]).metrics
+    assert paper.settling_time_s is not None and ours.settling_time_s is not None
+    assert ours.settling_time_s < paper.settling_time_s and ours.overshoot_pct <= paper.overshoot_pct
+    assert ours.peak_force_n < paper.peak_force_n  # it tames the impact peak

@@ -327,9 +327,7 @@ def test_force_rate_is_the_rate_the_motion_is_about_to_see() -> None:
 
 def test_improved_damping_agrees_with_the_controllers_law() -> None:
     """Two independent implementations of ρ̃: this module's and the controller's (nldamp.control.damping)."""
-    theirs = getattr(damping_module, "rho_predicted_axis", None)
-    if theirs is None:
-        pytest.skip("nldamp.control.damping has no rho_predicted_axis yet")
+    theirs = damping_module.rho_predicted_axis
     rng = np.random.default_rng(13)
     for _ in range(500):
         fr = float(rng.choice([0.0, rng.uniform(1.0, 50.0)]))
