@@ -6,8 +6,9 @@ point of every family, so a sweep costs one simulated run of the batch.
 - Families: linear (eq. 11) over (K_Ap, K_Vp); the paper's nonlinear damping over (K_Vp, α, σ) with
   K_Ap = 1; the improved law over (K_Vp, α, σ, h).
 - The bound: within a damping range [c_min, c_max], the bang-bang schedule (c_min, then one switch
-  to c_max) is the fastest response without overshoot; the switch time is found by sweeping it.
-  ``nldamp tune`` draws it for the paper's range [K_Vp, K_Vp + α] = [20, 420] (``--bound-range``).
+  to c_max) taken as the fastest response without overshoot; the switch time is found by sweeping
+  it. ``nldamp tune`` draws it for the paper's range [K_Vp, K_Vp + α] = [20, 420] (``--bound-range``).
+  Measured, it limits that range's controllers, but not every range (README, "The paper's claim").
 - Auto-tune: the best grid points of a family seed scipy's differential evolution, whose every
   generation is one batch; the objective is the settling time, with a penalty above the overshoot
   the user allows or outside the robot's limits (joint torque and speed, contact force and moment).
@@ -131,7 +132,7 @@ def _run(scenario: Scenario, laws: LawBatch, rate_hz: float | None, workers: int
 
     bounds = np.linspace(0, n, workers + 1).astype(int)
     ctx = mp.get_context("spawn")  # no fork of a process with threads
-    with mp.Manager() as manager, ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+    with ctx.Manager() as manager, ProcessPoolExecutor(workers, mp_context=ctx) as pool:
         progress_queue = manager.Queue()
         futures = [pool.submit(_worker, scenario, laws.take(slice(a, b)), rate_hz, progress_queue, w)
                    for w, (a, b) in enumerate(itertools.pairwise(bounds))]
