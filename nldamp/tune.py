@@ -132,9 +132,10 @@ def _run(scenario: Scenario, laws: LawBatch, rate_hz: float | None, workers: int
 
     bounds = np.linspace(0, n, workers + 1).astype(int)
     ctx = mp.get_context("spawn")  # no fork of a process with threads
-    with ctx.Manager() as manager, ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-        progress_queue = manager.Queue()
-        futures = [pool.submit(_worker, scenario, laws.take(slice(a, b)), rate_hz, progress_queue, w)
+    progress_queue = ctx.Queue()
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
+                             initargs=(progress_queue, os.getpid())) as pool:
+        futures = [pool.submit(_worker, scenario, laws.take(slice(a, b)), rate_hz, w)
                    for w, (a, b) in enumerate(itertools.pairwise(bounds))]
         done = np.zeros(workers)
         while not all(f.done() for f in futures):
@@ -148,8 +149,22 @@ def _run(scenario: Scenario, laws: LawBatch, rate_hz: float | None, workers: int
         return BatchResult.concat([f.result() for f in futures])
 
 
-def _worker(scenario: Scenario, laws: LawBatch, rate_hz: float | None, progress: Any, w: int) -> BatchResult:
-    return simulate_batch(scenario, laws, rate_hz, lambda frac: progress.put((w, frac)))
+_progress: Any = None   # in a worker: the queue its progress goes to
+_parent = 0             # in a worker: the process that started it
+
+
+def _init_worker(progress: Any, parent: int) -> None:
+    global _progress, _parent
+    _progress, _parent = progress, parent
+
+
+def _worker(scenario: Scenario, laws: LawBatch, rate_hz: float | None, w: int) -> BatchResult:
+    def report(frac: float) -> None:
+        if os.getppid() != _parent:  # the tune was killed: no one waits for this batch
+            os._exit(1)
+        _progress.put((w, frac))
+
+    return simulate_batch(scenario, laws, rate_hz, report)
 
 
 def default_workers() -> int:
