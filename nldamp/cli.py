@@ -205,6 +205,20 @@ def _add_gain_args(p: argparse.ArgumentParser) -> None:
                    help="h of the improved law (damping on F_s + h Ḟ_s) [s] (≥ 0), one value or x,y,φ")
 
 
+def _count(kind: str) -> Callable[[str], int]:
+    """argparse type: a whole number ≥ 0."""
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            v = -1
+        if v < 0:
+            raise argparse.ArgumentTypeError(f"{kind} must be a whole number ≥ 0, got {text!r}")
+        return v
+
+    return parse
+
+
 def _range(text: str) -> tuple[float, float]:
     """argparse type: LO,HI with 0 ≤ LO < HI."""
     parts = text.split(",")
@@ -922,14 +936,15 @@ def build_parser() -> argparse.ArgumentParser:
                     help="control rate [Hz] (default: --config's, else the plant rate as `nldamp simulate`)")
     tn.add_argument("--grid", choices=["default", "coarse"], default="default",
                     help="default: 1000 nonlinear, 288 linear, 1000 improved points; coarse: a quick look")
-    tn.add_argument("--generations", type=int, default=3, metavar="N",
+    tn.add_argument("--generations", type=_count("generations"), default=3, metavar="N",
                     help="generations of differential evolution after the sweep (0: the sweep alone; default 3)")
     tn.add_argument("--bound-range", type=_range, default=None, metavar="LO,HI",
                     help="the damping range [N s/m] of the bang-bang bound (default: the paper's nonlinear "
                          "controller's, K_Vp to K_Vp + α = 20,420)")
     tn.add_argument("--law", choices=list(FAMILY_PRESET), default="improved",
                     help="whose gains to print as a config table (default improved)")
-    tn.add_argument("--workers", type=int, default=0, metavar="N", help="processes (default: one per CPU)")
+    tn.add_argument("--workers", type=_count("workers"), default=0, metavar="N",
+                    help="processes (default 0: one per CPU)")
     tn.add_argument("--seed", type=int, default=0, help="seed of differential evolution")
     tn.add_argument("--out", metavar="DIR", default=None, help="write pareto.png and tune.json there")
     tn.add_argument("--json", action="store_true", help="print the results as JSON")

@@ -112,6 +112,8 @@ def test_tune_refuses_bad_input(capsys: pytest.CaptureFixture[str]) -> None:
     for argv, message in ((["--max-overshoot", "-1"], "max overshoot [%] must be >= 0"),
                           (["--grid", "huge"], "invalid choice"),
                           (["--bound-range", "420,20"], "a damping range is LO,HI"),
+                          (["--workers", "-2"], "workers must be a whole number ≥ 0"),
+                          (["--generations", "two"], "generations must be a whole number ≥ 0"),
                           (["--config", str(SIM_CONFIG), "--force", "30"], "drop --force"),
                           (["--config", "/nonexistent.toml"], "cannot read the config")):
         try:
