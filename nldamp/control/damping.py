@@ -4,7 +4,7 @@ The paper's ρ is nearly off when the tool first touches (400·e^{−1/(2·0.3²
 study): the impact passes through at the low linear damping. The improved law (``horizon`` set)
 evaluates the bump at the force predicted ``h`` seconds ahead, F̂ = F_s + h Ḟ_s, and keeps the full
 α once F̂ reaches the reference: damping arrives with the impact instead of after it. Both stay in
-[0, α], a function of the state alone, which is all the stability argument needs (docs/stability.md).
+[0, α], which is all the stability argument needs (docs/stability.md).
 """
 
 from __future__ import annotations
