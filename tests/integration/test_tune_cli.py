@@ -30,7 +30,7 @@ def tuned(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         code = main(["tune", "--grid", "coarse", "--generations", "0", "--max-overshoot", "10", "--json",
-                     "--out", str(out)])
+                     "--duration", "0.6", "--out", str(out)])
     assert code == 0
     data: dict[str, object] = json.loads(buf.getvalue())
     data["_out"] = str(out)

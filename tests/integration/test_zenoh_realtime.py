@@ -155,8 +155,8 @@ def test_the_real_time_simulator_dying_stops_the_arm_within_a_few_periods() -> N
         session = backend_session(sc, PRESETS["nonlinear_damping"], robot, sensor, robot.clock, 500.0, ideal=True)
         killed: list[int] = []
 
-        def kill() -> bool:
-            if session.loop.report.cycles == 50 and not killed:
+        def kill() -> bool:  # in the free approach (contact at ≈ 0.094 s, cycle 47): no impact to trip a limit first
+            if session.loop.report.cycles == 25 and not killed:
                 proc.kill()
                 proc.wait(timeout=10)
                 killed.append(session.loop.report.cycles)
