@@ -366,11 +366,27 @@ class AxisRun:
     energy: Vec    #: V(p, ṗ) of :func:`energy`
     force: Vec     #: F(p) = k max(0, p − p0)
     crossings: int  #: times the surface p = p0 was crossed
+    steps: int      #: accepted integrator steps over all segments (each adds at most rtol·|y| + atol of local error)
+    rtol: float     #: the integrator's relative tolerance
+    atol: float     #: the integrator's absolute tolerance
 
     @property
     def largest_rise(self) -> float:
         """:func:`largest_rise` of the energy."""
         return largest_rise(self.energy)
+
+    def error_bound(self) -> tuple[float, float]:
+        """What the integrator promises for (p, ṗ): the local errors of all steps, summed.
+
+        Each accepted step commits at most rtol·|y| + atol per component (scipy's error norm ≤ 1);
+        a stable axis does not grow them, so the global error is of the order of their sum,
+        ``steps`` · (rtol · max|y| + atol). Not a strict bound: the dense output adds its own
+        interpolation error and a non-normal A_lin a transient growth — compare with some slack.
+        """
+        def bound(y: Vec) -> float:
+            return self.steps * (self.rtol * float(np.max(np.abs(y))) + self.atol)
+
+        return bound(self.p), bound(self.v)
 
 
 def largest_rise(values: ArrayLike) -> float:
@@ -408,7 +424,7 @@ def integrate_axis(ka: float, kv: float, k: float, p0: float, f_ref: float, rho:
     grid = np.linspace(0.0, duration, whole("points", points, 2))
     t0, y = 0.0, np.array([p_start, v_start], dtype=float)
     ts, ys = [np.zeros(1)], [y[:, None]]
-    crossings = 0
+    crossings = steps = 0
     # on the surface the motion decides: entering (ṗ > 0, or at rest and pushed in by F_r > 0)
     engaged = bool(y[0] > p0 or (y[0] == p0 and (y[1] > 0.0 or (y[1] == 0.0 and f_ref > 0.0))))
     while True:
@@ -427,6 +443,7 @@ def integrate_axis(ka: float, kv: float, k: float, p0: float, f_ref: float, rho:
                         dense_output=True)
         if not sol.success:
             raise NldampError(f"integration failed at t = {sol.t[-1]:.6g} s: {sol.message}")
+        steps += sol.t.size - 1
         t_end = float(sol.t[-1])
         inside = grid[(grid > t0) & (grid < t_end)]
         ts.append(np.append(inside, t_end))
@@ -445,7 +462,8 @@ def integrate_axis(ka: float, kv: float, k: float, p0: float, f_ref: float, rho:
         t0 = float(sol.t_events[0][0])
         y = np.array([np.nextafter(p0, math.inf if engaged else -math.inf), sol.y_events[0][0][1]])
     t, s = np.concatenate(ts), np.concatenate(ys, axis=1)
-    return AxisRun(t, s[0], s[1], energy(s[0], s[1], ka, k, p0, f_ref), contact_force(s[0], k, p0), crossings)
+    return AxisRun(t, s[0], s[1], energy(s[0], s[1], ka, k, p0, f_ref), contact_force(s[0], k, p0), crossings,
+                   steps, rtol, atol)
 
 
 def _nonneg(name: str, value: float) -> float:

@@ -356,7 +356,11 @@ def test_the_reduced_model_in_contact_is_a_lin() -> None:
     assert run.crossings == 0
     x0 = np.array([k * 0.004 - fr, 0.0])
     want = np.array([expm(outer_matrix(ka, c, k) * t) @ x0 for t in run.t])
-    assert np.column_stack([run.force - fr, k * run.v]) == pytest.approx(want, rel=1e-7, abs=1e-6)
+    # DOP853 promises each step's local error, not the global one: compare at what its steps add up to
+    # (the k = 1e4 scale included), with 4× slack for the dense output and A_lin's transient growth
+    tol_p, tol_v = run.error_bound()
+    assert np.abs(run.force - fr - want[:, 0]).max() <= 4.0 * k * tol_p
+    assert np.abs(k * run.v - want[:, 1]).max() <= 4.0 * k * tol_v
 
 
 def test_the_reduced_model_in_free_space_reaches_terminal_velocity() -> None:
