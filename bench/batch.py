@@ -28,7 +28,7 @@ import _mujoco_arm
 import numpy as np
 from _machine import cpu_name
 
-from nldamp import tune
+from nldamp.app import tune
 from nldamp.control.force_loop import ForceLaw
 from nldamp.sim.batch import LawBatch, simulate_batch
 from nldamp.sim.scenario import Scenario

@@ -29,16 +29,16 @@ import can
 import numpy as np
 from _machine import cpu_name
 
+from nldamp.app.session import Session, paper_loop
+from nldamp.clock import LockstepClock
 from nldamp.control import PRESETS
 from nldamp.hal import registry
 from nldamp.hal.can.busplan import Bus
 from nldamp.hal.can.config import EXAMPLE_SCALE, CanConfig
-from nldamp.runtime.clock import LockstepClock
 from nldamp.sim.can_devices import SimCanDevices, scenario_devices
 from nldamp.sim.plant import Plant
 from nldamp.sim.scenario import Scenario, simulate
 from nldamp.sim.sensor import SensorModel
-from nldamp.sim.session import Session, paper_loop
 from nldamp.sim.world import SimWorld
 
 LAW = PRESETS["nonlinear_damping"]

@@ -37,19 +37,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from nldamp.control.controller import PRESETS
-from nldamp.hal.ft import (
-    ChainParams,
-    KalmanParams,
-    LowPass,
-    LowPassParams,
-    SensorMounting,
-    TaskFilter,
-    ToolLoad,
-    WrenchChain,
-    WrenchKalman,
-    planar_tool_pose,
-    propagate_noise_std,
-)
+from nldamp.ft.chain import ChainParams, WrenchChain
+from nldamp.ft.filters import KalmanParams, LowPass, LowPassParams, TaskFilter, WrenchKalman
+from nldamp.ft.frames import SensorMounting, ToolLoad, planar_tool_pose, propagate_noise_std
 from nldamp.model.base import Mat, Vec
 from nldamp.sim.scenario import Scenario, SimResult, simulate
 from nldamp.sim.sensor import EXAMPLE_NOISE_STD, SensorModel, SensorNoise, sensor_reading

@@ -100,7 +100,8 @@ def reference_child(seconds: float, rate: float, rt: dict[str, Any] | None, spin
     """A bare loop on absolute deadlines, GC off, nothing in the body; the ControlLoop's own
     bookkeeping for overruns (a late cycle skips the slots already gone). With ``rt``, after
     configure_realtime(**rt); ``spin`` [s] overrides RealTimeClock's default."""
-    from nldamp.runtime.clock import RealTimeClock, configure_realtime
+    from nldamp.clock import RealTimeClock
+    from nldamp.runtime.realtime import configure_realtime
 
     notes = configure_realtime(**rt) if rt is not None else []
     clock = RealTimeClock() if spin is None else RealTimeClock(spin=spin)
@@ -138,10 +139,10 @@ def product_child(seconds: float, rate: float, law: str, seed: int, rt: dict[str
     ``spin`` [s] overrides the spin of the session's RealTimeClock."""
     logging.basicConfig(level=logging.WARNING, format="  [child] %(levelname)s %(name)s: %(message)s")
     try:
+        from nldamp.app.session import sim_session
         from nldamp.control.controller import PRESETS
-        from nldamp.runtime.clock import configure_realtime
+        from nldamp.runtime.realtime import configure_realtime
         from nldamp.sim.scenario import Scenario
-        from nldamp.sim.session import sim_session
 
         session = sim_session(Scenario(duration=seconds), PRESETS[law], rate, lockstep=False, ideal=False, seed=seed)
         if spin is not None:

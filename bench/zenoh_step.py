@@ -26,14 +26,14 @@ import time
 import numpy as np
 from _machine import cpu_name
 
+from nldamp.app.session import backend_session, sim_session
+from nldamp.clock import LockstepClock
 from nldamp.control import PRESETS
 from nldamp.hal import registry
 from nldamp.hal.zenoh.backend import ZenohRobot
 from nldamp.hal.zenoh.session import open_session
 from nldamp.hal.zenoh.wire import Op
-from nldamp.runtime.clock import LockstepClock
 from nldamp.sim.scenario import Scenario
-from nldamp.sim.session import backend_session, sim_session
 
 ECHO = textwrap.dedent("""
     import sys, time, zenoh
@@ -81,7 +81,7 @@ def bare_get(n: int, size: int) -> list[float]:
 
 def telemetry_cost(n: int) -> tuple[float, float]:
     """(median s per publisher call with a subscriber in another session, median s to encode only)."""
-    from nldamp.hal.zenoh.telemetry import TelemetryPublisher, encode_telemetry, telemetry_key
+    from nldamp.remote.telemetry import TelemetryPublisher, encode_telemetry, telemetry_key
 
     session = sim_session(Scenario(duration=0.05), PRESETS["nonlinear_damping"], 1000.0)
     rows: list[np.void] = []

@@ -19,20 +19,20 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from nldamp.clock import Clock
 from nldamp.control.controller import PRESETS
 from nldamp.control.force_loop import ForceLaw
 from nldamp.control.metrics import METRIC_NAMES, ForceMetrics
 from nldamp.errors import NldampError
 from nldamp.sim.scenario import Scenario, SimResult, simulate
-from nldamp.types import Clock
 
 if TYPE_CHECKING:
+    from nldamp.app.config import RunConfig
+    from nldamp.app.session import Session
     from nldamp.hal.base import ForceSensor, Robot
     from nldamp.hal.can.config import CanConfig
-    from nldamp.hal.zenoh.telemetry import TelemetryPublisher
-    from nldamp.runtime.config import RunConfig
+    from nldamp.remote.telemetry import TelemetryPublisher
     from nldamp.runtime.loop import ControlLoop
-    from nldamp.sim.session import Session
 
 
 def _number(kind: str, low: float | None = None, strict: bool = True) -> Callable[[str], float]:
@@ -157,7 +157,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             msg = f"cannot write the results to {out}: {exc.strerror or exc}; choose another --out"
             raise NldampError(msg) from exc
         if not args.no_plots:
-            from nldamp import plots
+            from nldamp.app import plots
 
             plots.force_responses(results, out)
             arm_name = "nonlinear_damping" if "nonlinear_damping" in results else names[0]
@@ -261,9 +261,9 @@ def _can_config(args: argparse.Namespace, period: float, lockstep: bool) -> CanC
 
 
 def _open_session(args: argparse.Namespace, scenario: Scenario) -> Session:
-    from nldamp.runtime.clock import LockstepClock, RealTimeClock
+    from nldamp.app.session import backend_session, sim_session
+    from nldamp.clock import LockstepClock, RealTimeClock
     from nldamp.sim.scenario import periods
-    from nldamp.sim.session import backend_session, sim_session
 
     law = _law(args.controller, args)
     if args.backend == "sim":
@@ -302,9 +302,9 @@ def _zenoh_services(args: argparse.Namespace, session: Session) -> Iterator[Tele
     if not (args.zenoh_listen or args.telemetry):
         yield None
         return
-    from nldamp.hal.zenoh.commands import CommandServer
     from nldamp.hal.zenoh.session import open_session
-    from nldamp.hal.zenoh.telemetry import TelemetryPublisher
+    from nldamp.remote.commands import CommandServer
+    from nldamp.remote.telemetry import TelemetryPublisher
 
     if args.telemetry and not args.zenoh_config:
         raise NldampError("--telemetry publishes through --zenoh-config (a router); on loopback use --zenoh-listen")
@@ -338,7 +338,7 @@ def _observing(loop: ControlLoop, observer: Callable[[np.void], None]) -> Iterat
 
 def _from_config(args: argparse.Namespace) -> tuple[argparse.Namespace, RunConfig]:
     """``nldamp run --config FILE``: the file's options (no other option beside it but --json)."""
-    from nldamp.runtime.config import load
+    from nldamp.app.config import load
 
     defaults = vars(build_parser().parse_args(["run"]))
     extra = sorted(k for k, v in vars(args).items() if k not in ("config", "json", "func") and v != defaults.get(k))
@@ -366,7 +366,7 @@ class _Reloader:
         threading.Thread(target=self._load, name="nldamp-reload", daemon=True).start()
 
     def _load(self) -> None:
-        from nldamp.runtime.config import RELOADABLE, load
+        from nldamp.app.config import RELOADABLE, load
 
         log = logging.getLogger("nldamp.cli")
         try:
@@ -401,8 +401,8 @@ class _Reloader:
 def cmd_run(args: argparse.Namespace) -> int:
     import signal
 
-    from nldamp.runtime.clock import configure_realtime
     from nldamp.runtime.notify import LoopNotifier, Notifier
+    from nldamp.runtime.realtime import configure_realtime
 
     config = None
     if args.config:
@@ -483,8 +483,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
     from nldamp.hal.zenoh.session import DEFAULT_ENDPOINT, open_session
     from nldamp.sim.plant import Plant
-    from nldamp.sim.sensor import SensorModel
-    from nldamp.sim.session import REAL_SENSOR
+    from nldamp.sim.sensor import REAL_SENSOR, SensorModel
     from nldamp.sim.world import SimWorld
     from nldamp.sim.zenoh_sim import ZenohSim
 
@@ -521,8 +520,8 @@ def cmd_monitor(args: argparse.Namespace) -> int:
 
     from nldamp.hal.zenoh.session import DEFAULT_ENDPOINT, open_session
     from nldamp.hal.zenoh.wire import key
-    from nldamp.runtime.monitor import Monitor
-    from nldamp.runtime.recording import Recorder
+    from nldamp.remote.monitor import Monitor
+    from nldamp.remote.recording import Recorder
 
     try:
         from rich.console import Console
@@ -569,7 +568,7 @@ def _task_scenario(args: argparse.Namespace, command: str) -> tuple[Scenario, Ru
     if args.config is None:
         return Scenario(duration=args.duration, force=args.force, gap=args.gap, tilt=args.tilt,
                         k_f=args.stiffness), None
-    from nldamp.runtime.config import load
+    from nldamp.app.config import load
 
     defaults = build_parser().parse_args([command])
     given = [k for k in ("force", "gap", "tilt", "stiffness") if getattr(args, k) != getattr(defaults, k)]
@@ -621,7 +620,7 @@ def _bar(desc: str) -> Iterator[Callable[[float], None]]:
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
-    from nldamp import tune
+    from nldamp.app import tune
 
     scenario, config = _task_scenario(args, "tune")
     rate = args.rate if args.rate is not None or config is None else config.values["loop"]["rate"]
@@ -676,7 +675,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
                         "switch_s": None if bound.best is None else float(bound.switch[bound.best]),
                         "metrics": None if bound.metrics is None else bound.metrics.to_dict()}
     if args.out is not None:
-        from nldamp import plots
+        from nldamp.app import plots
 
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
@@ -729,7 +728,7 @@ def cmd_stability(args: argparse.Namespace) -> int:
 
 
 def cmd_config_check(args: argparse.Namespace) -> int:
-    from nldamp.runtime.config import load
+    from nldamp.app.config import load
 
     config = load(args.file)
     v = config.values
@@ -741,15 +740,15 @@ def cmd_config_check(args: argparse.Namespace) -> int:
 
 
 def cmd_config_example(args: argparse.Namespace) -> int:
-    from nldamp.runtime.config import example
+    from nldamp.app.config import example
 
     print(example(args.backend), end="")
     return 0
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from nldamp.plots import recording_plots
-    from nldamp.runtime.recording import read_recording
+    from nldamp.app.plots import recording_plots
+    from nldamp.remote.recording import read_recording
 
     recording = read_recording(args.file)
     if not recording.robots:
@@ -769,10 +768,9 @@ def cmd_can_sim(args: argparse.Namespace) -> int:
 
     import can
 
-    from nldamp.runtime.clock import RealTimeClock
+    from nldamp.clock import RealTimeClock
     from nldamp.sim.can_devices import SyncClock, scenario_devices, serve
-    from nldamp.sim.sensor import SensorModel
-    from nldamp.sim.session import REAL_SENSOR
+    from nldamp.sim.sensor import REAL_SENSOR, SensorModel
 
     scenario = Scenario(gap=args.gap, tilt=args.tilt)
     period = 1.0 / args.rate

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
+from numpy.typing import NDArray
 
-from nldamp.model.base import Vec
+Vec = NDArray[np.float64]  #: a float vector; units and frame in the docstring of whatever holds it
+Mat = NDArray[np.float64]  #: a float matrix
 
 
 @dataclass(frozen=True, slots=True)
@@ -45,18 +46,3 @@ class Wrench:
     @property
     def torque(self) -> Vec:
         return np.asarray(self.values[3:])
-
-
-class Clock(Protocol):
-    """Seconds on one monotonic time line shared by the loop and its backends.
-
-    Implementations: :class:`nldamp.runtime.clock.RealTimeClock`, ``LockstepClock`` and
-    ``DeviceClock``; a clock paced by a device also has ``grid(t)``, the tick the loop's deadlines
-    start from.
-    """
-
-    def now(self) -> float: ...
-
-    def sleep_until(self, deadline: float) -> None:
-        """Return at (or, in real time, just after) ``deadline``; at once if it has passed."""
-        ...

@@ -19,9 +19,10 @@ from typing import Self
 import numpy as np
 from numpy.typing import ArrayLike
 
+from nldamp.clock import Clock
 from nldamp.errors import BackendError, ConfigError, SensorFault, StaleData
 from nldamp.model.base import Vec
-from nldamp.types import Clock, JointState, Wrench
+from nldamp.types import JointState, Wrench
 
 
 class _Device:

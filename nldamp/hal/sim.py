@@ -14,10 +14,11 @@ from collections import deque
 from typing import Any, Protocol
 
 from nldamp._validate import whole
+from nldamp.clock import Clock
 from nldamp.errors import ConfigError
 from nldamp.hal.base import ForceSensor, Robot
 from nldamp.model.base import Vec
-from nldamp.types import Clock, JointState, Wrench
+from nldamp.types import JointState, Wrench
 
 
 class SimulatedWorld(Protocol):

@@ -7,10 +7,10 @@ from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
-from numpy.typing import NDArray
 
-Vec = NDArray[np.float64]
-Mat = NDArray[np.float64]
+from nldamp.types import Mat, Vec
+
+__all__ = ["ArmModel", "DynamicsTerms", "Mat", "Vec"]
 
 
 @dataclass(frozen=True, slots=True)

@@ -17,7 +17,7 @@ import os
 import socket
 import struct
 
-from nldamp.runtime.recording import jsonable
+from nldamp.runtime.record import jsonable
 
 JOURNAL_SOCKET = "/run/systemd/journal/socket"
 _PRIORITY = {logging.CRITICAL: 2, logging.ERROR: 3, logging.WARNING: 4, logging.INFO: 6, logging.DEBUG: 7}

@@ -2,8 +2,8 @@
 
 Each cycle, at an absolute deadline k·T (no drift): read the joints and the F/T sensor, run the
 F/T chain, step the :class:`~nldamp.control.ForceController`, let the supervisor check limits,
-write the torques. The clock is injected: :class:`~nldamp.runtime.clock.RealTimeClock` on a robot,
-:class:`~nldamp.runtime.clock.LockstepClock` in simulation and tests.
+write the torques. The clock is injected: :class:`~nldamp.clock.RealTimeClock` on a robot,
+:class:`~nldamp.clock.LockstepClock` in simulation and tests.
 
 Faults (DESIGN.md §5) are latched: the loop switches to a safe stop, records the fault with the
 last cycles from its ring buffer, and stays stopped until :meth:`ControlLoop.reset`.
@@ -11,7 +11,6 @@ last cycles from its ring buffer, and stays stopped until :meth:`ControlLoop.res
 
 from __future__ import annotations
 
-import enum
 import gc
 import logging
 import math
@@ -25,13 +24,16 @@ from typing import Any
 import numpy as np
 
 from nldamp._validate import positive, whole
+from nldamp.clock import Clock
 from nldamp.control.controller import ControlOutput, ForceController
 from nldamp.errors import BackendError, ConfigError, DeviceFault, PeerLost, SensorFault, StaleData
+from nldamp.ft.chain import TaskWrench, WrenchChain
+from nldamp.ft.frames import planar_tool_pose
 from nldamp.hal.base import ForceSensor, Robot
-from nldamp.hal.ft import TaskWrench, WrenchChain, planar_tool_pose
 from nldamp.model.base import DynamicsTerms, Vec
+from nldamp.runtime.record import FtStatus, LoopState, cycle_dtype
 from nldamp.runtime.safety import Fault, FaultCode, SafeStop, SafetyLimits, check_state, check_wrench, saturated
-from nldamp.types import Clock, JointState, Wrench
+from nldamp.types import JointState, Wrench
 
 log = logging.getLogger(__name__)
 
@@ -41,13 +43,6 @@ log = logging.getLogger(__name__)
 #: spikes on every sample, 100 %.
 REJECT_WINDOW = 50
 REJECT_SHARE = 0.8
-
-
-class LoopState(enum.StrEnum):
-    IDLE = "idle"            #: not started
-    RUNNING = "running"      #: force control active
-    STOPPING = "stopping"    #: safe stop in progress after a fault
-    STOPPED = "stopped"      #: drives disabled after a fault; latched until reset()
 
 
 @dataclass(frozen=True)
@@ -79,13 +74,6 @@ class LoopConfig:
     @property
     def period(self) -> float:
         return 1.0 / self.rate_hz
-
-
-def _history_dtype(n: int) -> np.dtype[Any]:
-    return np.dtype([("cycle", "i8"), ("t", "f8"), ("q", "f8", n), ("qd", "f8", n), ("f_raw", "f8", 3),
-                     ("f_meas", "f8", 3), ("f_rate", "f8", 3), ("f_ref", "f8", 3), ("rho", "f8", 3),
-                     ("p_r", "f8", 3), ("tau", "f8", n), ("period_error", "f8"), ("compute", "f8"),
-                     ("state", "U8"), ("ft", "U8")])
 
 
 class RateLimiter:
@@ -183,7 +171,7 @@ class ControlLoop:
         self.state = LoopState.IDLE
         self.report = LoopReport()
         n = robot.n_joints
-        self._ring = np.zeros(self.config.history, dtype=_history_dtype(n))
+        self._ring = np.zeros(self.config.history, dtype=cycle_dtype(n))
         self._blank = np.zeros(1, dtype=self._ring.dtype)[0]
         for name in self._ring.dtype.names or ():
             if self._ring.dtype[name].base.kind == "f":
@@ -191,7 +179,7 @@ class ControlLoop:
         self._ring_n = 0
         self._last_js: JointState | None = None
         self._js_fresh = False
-        self._ft_status = "missing"
+        self._ft_status = FtStatus.MISSING
         self._last_task: TaskWrench | None = None
         self._missing = 0
         self._rejects: deque[bool] = deque(maxlen=REJECT_WINDOW)
@@ -456,7 +444,7 @@ class ControlLoop:
         """The task wrench to control with: a new accepted sample, else the last one held —
         never zeros. Faults when samples stay missing, invalid or rejected."""
         if not isinstance(sample, Wrench) or terms is None:
-            self._ft_status = "invalid" if isinstance(sample, str) else "missing"
+            self._ft_status = FtStatus.INVALID if isinstance(sample, str) else FtStatus.MISSING
             self._missing += 1
             self.report.ft_missing += 1
             if self._missing > self.config.ft_max_missing:
@@ -468,7 +456,7 @@ class ControlLoop:
         self._missing = 0
         R, p = planar_tool_pose(terms.pose)
         task = self.chain.process(sample, R, p)
-        self._ft_status = "fresh" if task.accepted else "rejected"
+        self._ft_status = FtStatus.FRESH if task.accepted else FtStatus.REJECTED
         self._rejects.append((not task.accepted) or task.reinit)
         if not task.accepted:
             self.report.ft_rejected += 1
@@ -580,12 +568,12 @@ class ControlLoop:
         self._ring[i] = self._blank
         r = self._ring[i]
         r["cycle"], r["t"], r["period_error"], r["compute"], r["state"], r["ft"] = (
-            self._cycle, t, period_error, compute, str(self.state), self._ft_status)
+            self._cycle, t, period_error, compute, str(self.state), str(self._ft_status))
         if js is not None:
             r["q"], r["qd"] = js.q, js.qd
         if task is not None:
             r["f_meas"], r["f_rate"] = task.value, task.rate
-            if self._ft_status in ("fresh", "rejected"):
+            if self._ft_status in (FtStatus.FRESH, FtStatus.REJECTED):
                 r["f_raw"] = task.raw
         if out is not None:
             r["f_ref"], r["rho"], r["p_r"] = self._ramp.value if self._ramp else 0.0, out.rho, out.p_r

@@ -19,6 +19,7 @@ from numpy.typing import ArrayLike
 
 from nldamp._jit import jit
 from nldamp._validate import axis_vector, positive
+from nldamp.errors import ConfigError
 from nldamp.model.base import Vec
 
 log = logging.getLogger(__name__)
@@ -94,8 +95,6 @@ class SafetyLimits:
         lo = axis_vector("q_min", q_min, n)
         hi = axis_vector("q_max", q_max, n)
         if np.any(lo >= hi):
-            from nldamp.errors import ConfigError
-
             raise ConfigError(f"q_min must be < q_max on every joint, got {lo.tolist()} and {hi.tolist()}")
         return cls(lo, hi, axis_vector("qd_max", qd_max, n, low=0.0, strict=True),
                    axis_vector("tau_max", tau_max, n, low=0.0, strict=True),

@@ -80,7 +80,9 @@ from canopen import objectdictionary as cod
 from canopen.sdo.exceptions import SdoAbortedError
 from numpy.typing import ArrayLike, NDArray
 
+from nldamp.clock import Clock, RealTimeClock
 from nldamp.errors import ConfigError, FrameError
+from nldamp.ft.frames import SensorMounting, ToolLoad
 from nldamp.hal.can.codec import (
     ATI_STATUS_ANY_ERROR,
     HEARTBEAT_BASE,
@@ -145,13 +147,10 @@ from nldamp.hal.can.codec import (
 )
 from nldamp.hal.can.codec import ati_wrench_to_gauges as _wrench_to_gauges
 from nldamp.hal.can.config import EXAMPLE_SCALE
-from nldamp.hal.ft import SensorMounting, ToolLoad
-from nldamp.runtime.clock import RealTimeClock
 from nldamp.sim.plant import Plant
 from nldamp.sim.scenario import Scenario
 from nldamp.sim.sensor import SensorModel
 from nldamp.sim.world import SimWorld
-from nldamp.types import Clock
 
 log = logging.getLogger(__name__)
 

@@ -2,8 +2,8 @@
 
 :func:`sensor_reading` expresses the plant's task wrench F_s (F_x, F_y, τ_z at the tool tip, base
 frame, as :mod:`nldamp.sim.contact`) as the clean sensor-frame sample a sensor mounted with a
-:class:`~nldamp.hal.ft.SensorMounting` would give, tool weight included. It uses the F/T chain's
-own transforms backwards, so :meth:`nldamp.hal.ft.WrenchChain.process` of a clean reading gives
+:class:`~nldamp.ft.frames.SensorMounting` would give, tool weight included. It uses the F/T chain's
+own transforms backwards, so :meth:`nldamp.ft.chain.WrenchChain.process` of a clean reading gives
 F_s back to rounding. :class:`SensorNoise` then corrupts that stream as a real sensor does:
 constant bias, white noise, spikes, a transport delay and lost samples, reproducibly for a seed.
 """
@@ -20,7 +20,7 @@ from numpy.typing import ArrayLike
 
 from nldamp._validate import axis_vector, whole
 from nldamp.errors import ConfigError
-from nldamp.hal.ft import PLANAR_COMPONENTS, SensorMounting, ToolLoad, base_to_sensor, gravity_reading
+from nldamp.ft.frames import PLANAR_COMPONENTS, SensorMounting, ToolLoad, base_to_sensor, gravity_reading
 from nldamp.model.base import Mat, Vec
 
 #: Example sensor-frame noise std (F_x, F_y, F_z [N], τ_x, τ_y, τ_z [N m]) at 1 kHz, of the order
@@ -36,7 +36,7 @@ def sensor_reading(task_wrench: ArrayLike, R_base_tool: Mat, p_base_tool: Vec,
     ``task_wrench`` holds the ``components`` of the base-frame wrench about the tool point (the
     others are zero: a planar contact has no F_z, τ_x, τ_y); the result is that wrench moved to
     the sensor origin and rotated into the sensor frame, plus what the tool's weight makes the
-    sensor read — the inverse of :meth:`~nldamp.hal.ft.WrenchChain.process` without bias/filter.
+    sensor read — the inverse of :meth:`~nldamp.ft.chain.WrenchChain.process` without bias/filter.
     p_base_tool only has its shape checked (the wrench is about the tool point).
     """
     f = np.asarray(task_wrench, dtype=float)
@@ -138,3 +138,7 @@ class SensorNoise:
         if len(self._line) <= self.model.delay:
             return None
         return self._line.popleft()
+
+
+#: the simulated sensor of non-ideal runs: data-sheet noise, a bias of a few N, one sample late
+REAL_SENSOR = SensorModel(noise_std=EXAMPLE_NOISE_STD, bias=(0.8, -1.2, 0.5, 0.02, -0.01, 0.03), delay=1)

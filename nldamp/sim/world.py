@@ -14,7 +14,7 @@ import time
 import numpy as np
 
 from nldamp.errors import ConfigError
-from nldamp.hal.ft import SensorMounting, ToolLoad, planar_tool_pose
+from nldamp.ft.frames import SensorMounting, ToolLoad, planar_tool_pose
 from nldamp.model.base import Mat, Vec
 from nldamp.sim.plant import Plant
 from nldamp.sim.sensor import SensorModel, SensorNoise, sensor_reading

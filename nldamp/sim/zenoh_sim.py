@@ -11,7 +11,7 @@ Real time (``rate=``). The world advances with the wall clock and is the clock m
 robot's controller box or a SYNC producer is: a thread ticks every period — advance the world to
 the tick's time k·T, publish the State there on ``sim/state``, then apply the latest torque command
 (Step, op STEP, on ``sim/torque``) for the coming period. A command answers the state it was
-computed from (its time is the controller's, which :class:`~nldamp.runtime.clock.DeviceClock`
+computed from (its time is the controller's, which :class:`~nldamp.clock.DeviceClock`
 keeps on the simulator's ticks), so it acts one period after that state, like a CiA 402 drive in
 cyclic synchronous torque; one that came too late for its tick is counted (``missed``). If no
 command comes for ``hold_after`` seconds while enabled, the simulator holds the safe torque
@@ -37,6 +37,7 @@ import numpy as np
 import zenoh
 
 from nldamp._validate import positive
+from nldamp.clock import Clock, RealTimeClock
 from nldamp.hal.zenoh.wire import (
     Op,
     State,
@@ -50,9 +51,7 @@ from nldamp.hal.zenoh.wire import (
     torque_key,
 )
 from nldamp.model.base import ArmModel
-from nldamp.runtime.clock import RealTimeClock
 from nldamp.sim.world import SimWorld
-from nldamp.types import Clock
 
 log = logging.getLogger(__name__)
 

@@ -12,9 +12,9 @@ import math
 import numpy as np
 import pytest
 
+from nldamp.clock import LockstepClock
 from nldamp.errors import BackendError, ConfigError, StaleData
 from nldamp.hal.base import ForceSensor, Robot
-from nldamp.runtime.clock import LockstepClock
 
 
 class RobotContract:

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import math
 
+from nldamp.clock import LockstepClock
 from nldamp.hal import registry
 from nldamp.hal.base import ForceSensor, Robot
-from nldamp.runtime.clock import LockstepClock
 from nldamp.sim.plant import Plant
 from nldamp.sim.scenario import Scenario
 from nldamp.sim.sensor import EXAMPLE_NOISE_STD, SensorModel

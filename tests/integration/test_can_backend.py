@@ -29,6 +29,8 @@ import can
 import numpy as np
 import pytest
 
+from nldamp.app.session import Session, backend_session, paper_loop
+from nldamp.clock import LockstepClock
 from nldamp.control import PRESETS
 from nldamp.errors import BackendError, ConfigError, DeviceFault
 from nldamp.hal import registry
@@ -36,14 +38,12 @@ from nldamp.hal.base import ForceSensor, Robot
 from nldamp.hal.can.backend import CanBackend, CanForceSensor, CanRobot
 from nldamp.hal.can.codec import DriveState, JointScale
 from nldamp.hal.can.config import EXAMPLE_SCALE, AtiConfig, CanConfig
-from nldamp.runtime.clock import LockstepClock
-from nldamp.runtime.loop import LoopState
+from nldamp.runtime.record import LoopState
 from nldamp.runtime.safety import FaultCode
 from nldamp.sim.can_devices import SimCanDevices, scenario_devices
 from nldamp.sim.plant import Plant
 from nldamp.sim.scenario import Scenario, simulate, trace_metrics
 from nldamp.sim.sensor import SensorModel
-from nldamp.sim.session import Session, backend_session, paper_loop
 from nldamp.sim.world import SimWorld
 from tests.contract.contract import ForceSensorContract, RobotContract
 
@@ -550,7 +550,7 @@ def test_a_gear_efficiency_in_the_scale_is_accepted() -> None:
 
 def test_a_noisy_real_sensor_runs_through_the_kalman_filter() -> None:
     """Noise, bias and a sample of delay from the simulated sensor; the loop tares and filters."""
-    from nldamp.sim.session import REAL_SENSOR
+    from nldamp.sim.sensor import REAL_SENSOR
 
     r = make_rig(sensor_model=REAL_SENSOR)
     try:

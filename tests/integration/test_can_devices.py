@@ -25,7 +25,11 @@ import numpy as np
 import pytest
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
+from nldamp.clock import LockstepClock
 from nldamp.errors import ConfigError, FrameError
+from nldamp.ft.chain import ChainParams, WrenchChain
+from nldamp.ft.filters import PassThrough
+from nldamp.ft.frames import SensorMounting, ToolLoad, planar_tool_pose, sensor_to_base
 from nldamp.hal.can.codec import (
     ATI_STATUS_ANY_ERROR,
     MODE_CST,
@@ -66,16 +70,6 @@ from nldamp.hal.can.codec import (
     rad_to_counts,
     to_message,
 )
-from nldamp.hal.ft import (
-    ChainParams,
-    PassThrough,
-    SensorMounting,
-    ToolLoad,
-    WrenchChain,
-    planar_tool_pose,
-    sensor_to_base,
-)
-from nldamp.runtime.clock import LockstepClock
 from nldamp.sim.can_devices import (
     DEVICE_TYPE_SERVO,
     EMCY_HEARTBEAT,

@@ -1,4 +1,4 @@
-"""Commands over Zenoh to a running loop (nldamp.hal.zenoh.commands): checked, refused with a
+"""Commands over Zenoh to a running loop (nldamp.remote.commands): checked, refused with a
 reason, or run by the loop between two cycles. Real sessions on loopback."""
 
 from __future__ import annotations
@@ -12,13 +12,13 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
+from nldamp.app.session import Session, sim_session
 from nldamp.control import PRESETS
-from nldamp.hal.zenoh.commands import CommandServer, command_key
 from nldamp.hal.zenoh.session import open_session
-from nldamp.runtime.loop import LoopState
+from nldamp.remote.commands import CommandServer, command_key
+from nldamp.runtime.record import LoopState
 from nldamp.runtime.safety import FaultCode
 from nldamp.sim.scenario import Scenario
-from nldamp.sim.session import Session, sim_session
 from tests.integration._zenoh import endpoint, wait_for
 
 
@@ -111,7 +111,7 @@ def test_nldamp_run_serves_telemetry_and_commands() -> None:
     import subprocess
     import sys
 
-    from nldamp.hal.zenoh.telemetry import decode_telemetry, telemetry_key
+    from nldamp.remote.telemetry import decode_telemetry, telemetry_key
 
     ep = endpoint()
     proc = subprocess.Popen([sys.executable, "-m", "nldamp.cli", "run", "--ideal", "--duration", "4",

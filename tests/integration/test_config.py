@@ -14,9 +14,9 @@ from pathlib import Path
 
 import pytest
 
+from nldamp.app.config import example, load, parse
 from nldamp.errors import ConfigError
 from nldamp.model.planar import PAPER_ARM, PlanarArm
-from nldamp.runtime.config import example, load, parse
 from tests.integration._zenoh import REPO, endpoint
 
 
@@ -117,7 +117,7 @@ def test_sighup_reloads_the_telemetry_rate_and_log_level_and_says_what_needs_a_r
     import threading
 
     from nldamp.hal.zenoh.session import open_session
-    from nldamp.hal.zenoh.telemetry import decode_telemetry, telemetry_key
+    from nldamp.remote.telemetry import decode_telemetry, telemetry_key
 
     ep = endpoint()
     base = f"[backend]\nideal = true\n[telemetry]\nenabled = true\nlisten = \"{ep}\"\n"

@@ -5,11 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from nldamp.app.session import sim_session
+from nldamp.clock import LockstepClock, RealTimeClock
 from nldamp.control import PRESETS
-from nldamp.runtime.clock import LockstepClock, RealTimeClock, configure_realtime
-from nldamp.runtime.loop import LoopState
+from nldamp.runtime.realtime import configure_realtime
+from nldamp.runtime.record import LoopState
 from nldamp.sim.scenario import Scenario, simulate
-from nldamp.sim.session import REAL_SENSOR, sim_session
+from nldamp.sim.sensor import REAL_SENSOR
 
 
 @pytest.mark.parametrize("rate", [1000.0, 500.0])

@@ -9,13 +9,14 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
+from nldamp.app.session import Session, paper_limits, sim_session
+from nldamp.clock import LockstepClock
 from nldamp.control import PRESETS
 from nldamp.errors import ConfigError, StaleData
-from nldamp.runtime.clock import LockstepClock
-from nldamp.runtime.loop import LoopConfig, LoopState
+from nldamp.runtime.loop import LoopConfig
+from nldamp.runtime.record import LoopState
 from nldamp.runtime.safety import FaultCode, SafetyLimits
 from nldamp.sim.scenario import Scenario
-from nldamp.sim.session import Session, paper_limits, sim_session
 from nldamp.sim.world import SimWorld
 
 T = 1e-3

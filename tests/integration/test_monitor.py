@@ -16,15 +16,15 @@ import numpy as np
 import pytest
 import zenoh
 
+from nldamp.app.session import sim_session
 from nldamp.control import PRESETS
 from nldamp.errors import ConfigError
 from nldamp.hal.zenoh.session import open_session
-from nldamp.hal.zenoh.telemetry import TelemetryPublisher, decode_telemetry, encode_telemetry
-from nldamp.runtime.monitor import Monitor
-from nldamp.runtime.recording import read_recording
+from nldamp.remote.monitor import Monitor
+from nldamp.remote.recording import read_recording
+from nldamp.remote.telemetry import TelemetryPublisher, decode_telemetry, encode_telemetry
 from nldamp.runtime.safety import Fault, FaultCode
 from nldamp.sim.scenario import Scenario
-from nldamp.sim.session import sim_session
 from tests.integration._zenoh import REPO, endpoint
 
 

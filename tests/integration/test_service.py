@@ -21,12 +21,12 @@ from pathlib import Path
 
 import pytest
 
+from nldamp.app.session import sim_session
 from nldamp.control import PRESETS
 from nldamp.runtime.journal import JournalHandler
 from nldamp.runtime.notify import LoopNotifier, Notifier
 from nldamp.runtime.safety import Fault, FaultCode
 from nldamp.sim.scenario import Scenario
-from nldamp.sim.session import sim_session
 from tests.integration._zenoh import REPO, endpoint, wait_for
 
 UNIT = REPO / "deploy" / "nldamp.service"

@@ -1,4 +1,4 @@
-"""Telemetry over Zenoh (nldamp.hal.zenoh.telemetry) on real loopback sessions."""
+"""Telemetry over Zenoh (nldamp.remote.telemetry) on real loopback sessions."""
 
 from __future__ import annotations
 
@@ -8,12 +8,12 @@ import time
 import numpy as np
 import pytest
 
+from nldamp.app.session import sim_session
 from nldamp.control import PRESETS
 from nldamp.hal.zenoh.session import open_session
-from nldamp.hal.zenoh.telemetry import TelemetryPublisher, decode_telemetry, encode_telemetry, telemetry_key
 from nldamp.hal.zenoh.wire import ZenohError
+from nldamp.remote.telemetry import TelemetryPublisher, decode_telemetry, encode_telemetry, telemetry_key
 from nldamp.sim.scenario import Scenario
-from nldamp.sim.session import sim_session
 from tests.integration._zenoh import endpoint
 
 

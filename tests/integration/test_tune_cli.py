@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nldamp import tune
+from nldamp.app import tune
+from nldamp.app.config import example, parse
 from nldamp.cli import _snippet, main
 from nldamp.control.force_loop import ForceLaw
 from nldamp.control.metrics import METRIC_NAMES
 from nldamp.model.planar import PlanarArm
-from nldamp.runtime.config import example, parse
 from nldamp.sim.batch import LawBatch, simulate_batch
 from nldamp.sim.scenario import Scenario
 

@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from nldamp.app.session import MeasuredTrace, Session, backend_session, paper_loop
+from nldamp.clock import LockstepClock
 from nldamp.control import PRESETS
 from nldamp.errors import ConfigError
 from nldamp.hal import registry
@@ -22,11 +24,9 @@ from nldamp.hal.base import ForceSensor, Robot
 from nldamp.hal.zenoh.backend import ZenohForceSensor, ZenohRobot
 from nldamp.hal.zenoh.session import loopback_config, open_session
 from nldamp.hal.zenoh.wire import MAGIC_STEP, Op, State, Step, ZenohError, decode_state, decode_step, step_key
-from nldamp.runtime.clock import LockstepClock
-from nldamp.runtime.loop import LoopState
+from nldamp.runtime.record import LoopState
 from nldamp.runtime.safety import FaultCode
 from nldamp.sim.scenario import Scenario
-from nldamp.sim.session import MeasuredTrace, Session, backend_session, paper_loop
 from nldamp.sim.world import SimWorld
 from nldamp.sim.zenoh_sim import ZenohSim
 from tests.contract.contract import ForceSensorContract, RobotContract

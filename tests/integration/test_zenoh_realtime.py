@@ -15,17 +15,17 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
+from nldamp.app.session import backend_session
+from nldamp.clock import DeviceClock, LockstepClock
 from nldamp.control import PRESETS
 from nldamp.errors import BackendError
 from nldamp.hal import registry
 from nldamp.hal.zenoh.backend import ZenohForceSensor, ZenohRobot
 from nldamp.hal.zenoh.session import open_session
 from nldamp.hal.zenoh.wire import Op, Step, decode_state, step_key
-from nldamp.runtime.clock import DeviceClock, LockstepClock
-from nldamp.runtime.loop import LoopState
+from nldamp.runtime.record import LoopState
 from nldamp.runtime.safety import FaultCode
 from nldamp.sim.scenario import Scenario
-from nldamp.sim.session import backend_session
 from nldamp.sim.world import SimWorld
 from nldamp.sim.zenoh_sim import ZenohSim
 from tests.integration._zenoh import REPO, endpoint, make_world, sim_process, wait_for

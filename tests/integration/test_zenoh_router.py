@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 import zenoh
 
+from nldamp.app.session import Session, sim_session
 from nldamp.control import PRESETS
-from nldamp.hal.zenoh.commands import CommandServer, command_key
-from nldamp.hal.zenoh.telemetry import TelemetryPublisher, decode_telemetry, telemetry_key
 from nldamp.hal.zenoh.wire import step_key
+from nldamp.remote.commands import CommandServer, command_key
+from nldamp.remote.telemetry import TelemetryPublisher, decode_telemetry, telemetry_key
 from nldamp.sim.scenario import Scenario
-from nldamp.sim.session import Session, sim_session
 from tests.integration._zenoh import REPO, endpoint
 
 DEPLOY = REPO / "deploy" / "zenoh"

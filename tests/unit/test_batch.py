@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from nldamp.app.tune import pareto_front
 from nldamp.control.controller import PRESETS
 from nldamp.control.force_loop import ForceLaw
 from nldamp.control.metrics import METRIC_NAMES, ForceMetrics
@@ -14,7 +15,6 @@ from nldamp.errors import ConfigError
 from nldamp.model.planar import PlanarArm
 from nldamp.sim.batch import LawBatch, simulate_batch
 from nldamp.sim.scenario import Scenario, simulate
-from nldamp.tune import pareto_front
 
 SHORT = Scenario(duration=0.35)  # contact at 0.09 s, the impact and the nonlinear controller's settling
 

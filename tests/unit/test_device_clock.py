@@ -5,7 +5,7 @@ from __future__ import annotations
 import threading
 import time
 
-from nldamp.runtime.clock import DeviceClock
+from nldamp.clock import DeviceClock
 
 
 def test_now_follows_the_ticks_and_the_wall_between_them_and_never_goes_back() -> None:

@@ -1,4 +1,4 @@
-"""The F/T chain (nldamp.hal.ft): frames, tool gravity, tare, the Kalman filter and its gate,
+"""The F/T chain (nldamp.ft.chain): frames, tool gravity, tare, the Kalman filter and its gate,
 the low-pass baseline, and the validation of every parameter. Checked against hand statics,
 the simulated sensor's inverse transform and the filters' own analytic properties."""
 
@@ -11,19 +11,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from nldamp.errors import ConfigError
-from nldamp.hal.ft import (
-    ChainParams,
-    KalmanParams,
-    LowPass,
-    LowPassParams,
-    PassThrough,
-    SensorMounting,
-    ToolLoad,
-    WrenchChain,
-    WrenchKalman,
-    planar_tool_pose,
-    propagate_noise_std,
-)
+from nldamp.ft.chain import ChainParams, WrenchChain
+from nldamp.ft.filters import KalmanParams, LowPass, LowPassParams, PassThrough, WrenchKalman
+from nldamp.ft.frames import SensorMounting, ToolLoad, planar_tool_pose, propagate_noise_std
 from nldamp.sim.sensor import sensor_reading
 from nldamp.types import Wrench
 

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from nldamp.clock import LockstepClock
 from nldamp.errors import BackendError, SensorFault, StaleData
 from nldamp.hal.base import ForceSensor, Robot
 from nldamp.model.base import Vec
-from nldamp.runtime.clock import LockstepClock
 from nldamp.types import JointState, Wrench
 
 

@@ -6,7 +6,7 @@ import numpy as np
 from filterpy.kalman import predict, update
 from scipy.linalg import block_diag
 
-from nldamp.hal.ft import KalmanParams, WrenchKalman
+from nldamp.ft.filters import KalmanParams, WrenchKalman
 
 
 def _stacked(params: KalmanParams) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

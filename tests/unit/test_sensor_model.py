@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from nldamp.errors import ConfigError
-from nldamp.hal.ft import SensorMounting, ToolLoad, planar_tool_pose
+from nldamp.ft.frames import SensorMounting, ToolLoad, planar_tool_pose
 from nldamp.sim.sensor import EXAMPLE_NOISE_STD, SensorModel, SensorNoise, sensor_reading
 
 

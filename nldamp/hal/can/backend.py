@@ -27,6 +27,7 @@ from typing import Any
 import can
 import numpy as np
 
+from nldamp.clock import Clock
 from nldamp.errors import BackendError, ConfigError, SensorFault, StaleData
 from nldamp.hal.base import ForceSensor, Robot
 from nldamp.hal.can.busplan import Bus, BusPlan
@@ -45,7 +46,7 @@ from nldamp.hal.can.master import CanMaster
 from nldamp.hal.can.setup import AtiInfo, DriveInfo, configure_drives, read_ati
 from nldamp.hal.registry import check_options
 from nldamp.model.base import Vec
-from nldamp.types import Clock, JointState, Wrench
+from nldamp.types import JointState, Wrench
 
 log = logging.getLogger(__name__)
 

@@ -36,16 +36,14 @@ import struct
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 from enum import Enum, IntEnum
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
+import can
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from nldamp._validate import positive
 from nldamp.errors import ConfigError, FrameError
-
-if TYPE_CHECKING:
-    import can
 
 INT16_MIN, INT16_MAX = -0x8000, 0x7FFF
 INT32_MIN, INT32_MAX = -0x8000_0000, 0x7FFF_FFFF
@@ -86,8 +84,6 @@ class Frame:
 def to_message(frame: Frame, *, fd: bool = False) -> can.Message:
     """The python-can message of ``frame`` (standard ID; ``fd``: sent as a CAN FD frame with
     bit-rate switch, same payload)."""
-    import can
-
     return can.Message(arbitration_id=frame.can_id, data=frame.data, is_extended_id=False,
                        is_fd=fd, bitrate_switch=fd)
 

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
+from nldamp.clock import Clock
 from nldamp.errors import ConfigError, DeviceFault, FrameError
 from nldamp.hal.can.codec import (
     CW_DISABLE_VOLTAGE,
@@ -71,7 +72,6 @@ from nldamp.hal.can.codec import (
     torque_to_permille,
 )
 from nldamp.hal.can.config import CanConfig
-from nldamp.types import Clock
 
 log = logging.getLogger(__name__)
 

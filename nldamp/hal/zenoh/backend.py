@@ -9,7 +9,7 @@ next read returns too. A request without a reply within ``timeout`` leaves the l
 the staleness check then catches.
 
 Real time (``realtime=True``, against ``nldamp sim --realtime``): the simulator is the clock
-master. Its published States tick a :class:`~nldamp.runtime.clock.DeviceClock` (``robot.clock``,
+master. Its published States tick a :class:`~nldamp.clock.DeviceClock` (``robot.clock``,
 which the loop must run on: ``clock=`` is not taken), reads return the latest one, each write puts
 one torque command, which the simulator applies at its next tick: ``actuation_delay`` is one
 period, as with CiA 402 drives on CAN. A simulator that stops publishing goes stale.
@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from nldamp.clock import Clock, DeviceClock
 from nldamp.errors import BackendError, ConfigError, PeerLost
 from nldamp.hal.base import ForceSensor, Robot
 from nldamp.hal.registry import check_options
@@ -45,8 +46,7 @@ from nldamp.hal.zenoh.wire import (
     torque_key,
 )
 from nldamp.model.base import Vec
-from nldamp.runtime.clock import DeviceClock
-from nldamp.types import Clock, JointState, Wrench
+from nldamp.types import JointState, Wrench
 
 
 class ZenohLink:

@@ -3,7 +3,7 @@
 One channel per robot and kind — ``/nldamp/<robot>/telemetry`` and ``/nldamp/<robot>/fault`` —
 with JSON messages and a JSON Schema, the encoding Foxglove and the other MCAP readers take without
 a plugin. A
-telemetry message is :func:`nldamp.hal.zenoh.telemetry.decode_telemetry`'s dict with arrays as
+telemetry message is :func:`nldamp.remote.telemetry.decode_telemetry`'s dict with arrays as
 lists and NaN as null; a fault message is :meth:`nldamp.runtime.safety.Fault.to_dict`.
 
 The writer does not chunk; it flushes after every fault, when a message comes ``flush_every``
@@ -16,7 +16,6 @@ closed writes the summary and footer too.
 from __future__ import annotations
 
 import json
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,8 +24,8 @@ from typing import IO, Any
 import numpy as np
 
 from nldamp.errors import ConfigError, NldampError
+from nldamp.runtime.record import PUBLISHED, jsonable
 
-_ARRAYS = ("q", "qd", "f_raw", "f_meas", "f_ref", "rho", "p_r", "tau")
 _NUMBER_OR_NULL = {"type": ["number", "null"]}
 TELEMETRY_SCHEMA = {
     "title": "nldamp.Telemetry",
@@ -36,7 +35,7 @@ TELEMETRY_SCHEMA = {
         "robot": {"type": "string"}, "cycle": {"type": "integer"}, "t": {"type": "number"},
         "state": {"type": "string"}, "ft": {"type": "string"},
         "period_error": {"type": "number"}, "compute": {"type": "number"},
-        **{name: {"type": "array", "items": _NUMBER_OR_NULL} for name in _ARRAYS},
+        **{name: {"type": "array", "items": _NUMBER_OR_NULL} for name, _ in PUBLISHED},
     },
 }
 FAULT_SCHEMA = {
@@ -50,25 +49,10 @@ FAULT_SCHEMA = {
 
 def _mcap() -> Any:
     try:
-        import mcap.writer
+        import mcap.writer  # extra monitor
     except ImportError:
         raise NldampError("recordings need the mcap package: pip install 'nldamp[monitor]'") from None
     return mcap
-
-
-def jsonable(v: Any) -> Any:
-    """Plain JSON all the way down: arrays as lists, NaN and ±inf as null (JSON has neither)."""
-    if isinstance(v, np.ndarray):
-        return [jsonable(x) for x in v.tolist()]
-    if isinstance(v, dict):
-        return {str(k): jsonable(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [jsonable(x) for x in v]
-    if isinstance(v, float | np.floating):
-        return float(v) if math.isfinite(v) else None
-    if isinstance(v, np.integer):
-        return int(v)
-    return v
 
 
 class Recorder:
@@ -146,9 +130,9 @@ class Recording:
 def read_recording(path: str | Path) -> Recording:
     """Read an MCAP file written by :class:`Recorder`, also one whose recorder was killed."""
     mcap = _mcap()
-    from mcap.exceptions import McapError
-    from mcap.records import Channel, Footer, Message
-    from mcap.stream_reader import StreamReader
+    from mcap.exceptions import McapError  # extra monitor
+    from mcap.records import Channel, Footer, Message  # extra monitor
+    from mcap.stream_reader import StreamReader  # extra monitor
 
     p = Path(path)
     if not p.is_file():
@@ -178,7 +162,7 @@ def read_recording(path: str | Path) -> Recording:
     for robot in sorted(set(rows) | set(faults)):
         got = rows.get(robot, [])  # in the order they arrived (a second run of the robot starts again at cycle 1)
         arrays = {name: np.array([[np.nan if v is None else v for v in m[name]] for m in got], dtype=float)
-                  for name in _ARRAYS} if got else {}
+                  for name, _ in PUBLISHED} if got else {}
         scalars = {k: np.array([np.nan if m[k] is None else m[k] for m in got], dtype=float)
                    for k in ("period_error", "compute")}
         robots[robot] = RobotRecording(np.array([m["t"] for m in got]), np.array([m["cycle"] for m in got]),

@@ -14,26 +14,23 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from nldamp.clock import Clock, LockstepClock, RealTimeClock
 from nldamp.control.controller import ForceController
 from nldamp.control.force_loop import ForceLaw
 from nldamp.control.metrics import ForceMetrics
 from nldamp.control.position import PositionGains
 from nldamp.errors import BackendError
+from nldamp.ft.chain import ChainParams, WrenchChain
+from nldamp.ft.filters import KalmanParams, PassThrough, TaskFilter, WrenchKalman
 from nldamp.hal import registry
 from nldamp.hal.base import ForceSensor, Robot
-from nldamp.hal.ft import ChainParams, KalmanParams, PassThrough, TaskFilter, WrenchChain, WrenchKalman
 from nldamp.model.base import ArmModel
-from nldamp.runtime.clock import LockstepClock, RealTimeClock
 from nldamp.runtime.loop import ControlLoop, LoopConfig
 from nldamp.runtime.safety import SafetyLimits
 from nldamp.sim.plant import Plant
 from nldamp.sim.scenario import Scenario, periods, scenario_inner_gains, trace_metrics
-from nldamp.sim.sensor import EXAMPLE_NOISE_STD, SensorModel
+from nldamp.sim.sensor import REAL_SENSOR, SensorModel
 from nldamp.sim.world import SimWorld
-from nldamp.types import Clock
-
-#: the simulated sensor of non-ideal runs: data-sheet noise, a bias of a few N, one sample late
-REAL_SENSOR = SensorModel(noise_std=EXAMPLE_NOISE_STD, bias=(0.8, -1.2, 0.5, 0.02, -0.01, 0.03), delay=1)
 
 
 def paper_limits(n: int) -> SafetyLimits:

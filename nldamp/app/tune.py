@@ -18,14 +18,17 @@ from __future__ import annotations
 
 import itertools
 import math
+import multiprocessing as mp
 import os
 import queue
 from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.optimize import differential_evolution
 
 from nldamp.control.force_loop import ForceLaw
 from nldamp.control.metrics import ForceMetrics
@@ -127,9 +130,6 @@ def _run(scenario: Scenario, laws: LawBatch, rate_hz: float | None, workers: int
     workers = max(1, min(workers, n // 64 or 1))
     if workers == 1:
         return simulate_batch(scenario, laws, rate_hz, progress)
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-
     bounds = np.linspace(0, n, workers + 1).astype(int)
     ctx = mp.get_context("spawn")  # no fork of a process with threads
     progress_queue = ctx.Queue()
@@ -268,8 +268,6 @@ def autotune(scenario: Scenario, family: str, max_overshoot: float, start: Sweep
     :func:`_cost`). Returns the best law and its metrics from :func:`~nldamp.sim.scenario.simulate`
     (what `nldamp simulate` prints), None if it stays outside the spec.
     """
-    from scipy.optimize import differential_evolution
-
     bounds = SEARCH_BOUNDS[family]
     order = np.argsort(_cost(start.settling, start.overshoot, start.ok, max_overshoot, scenario.duration),
                        kind="stable")

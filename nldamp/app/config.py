@@ -24,9 +24,14 @@ import numpy as np
 
 from nldamp.control.controller import PRESETS
 from nldamp.errors import ConfigError, NldampError
+from nldamp.hal.can.busplan import Bus
+from nldamp.hal.can.config import EXAMPLE_SCALE, AtiConfig, CanConfig
+from nldamp.hal.zenoh.wire import key
 from nldamp.model.base import ArmModel
+from nldamp.model.pinocchio_arm import PinocchioArm
 from nldamp.model.planar import PlanarArm
 from nldamp.runtime.safety import SafetyLimits
+from nldamp.sim.scenario import Scenario, periods
 
 
 @dataclass(frozen=True)
@@ -143,8 +148,6 @@ class RunConfig:
         self.arm = PlanarArm(tuple(r["masses"]), tuple(r["lengths"]), r["gravity"])
         self.model = None
         if r["model"] == "urdf":
-            from nldamp.model.pinocchio_arm import PinocchioArm
-
             try:
                 g = np.array([0.0, -r["gravity"], 0.0])
                 self.model = PinocchioArm.from_urdf(r["urdf"], r["tool_frame"], gravity=g)
@@ -282,9 +285,6 @@ def parse(data: dict[str, Any], source: str = "<config>") -> RunConfig:
 
 def _build_errors(values: dict[str, dict[str, Any]]) -> list[str]:
     """What the run would refuse although every key is well-formed: build what it builds, devices aside."""
-    from nldamp.hal.zenoh.wire import key
-    from nldamp.sim.scenario import Scenario, periods
-
     errors: list[str] = []
     r, task, loop, ctrl = values["robot"], values["task"], values["loop"], values["controller"]
     if ctrl["horizon"] is not None and PRESETS[ctrl["preset"]].damping.horizon is None:
@@ -301,9 +301,6 @@ def _build_errors(values: dict[str, dict[str, Any]]) -> list[str]:
     except ConfigError as exc:
         errors.append(f"robot/task/loop: {exc}")
     if values["backend"]["kind"] == "can":
-        from nldamp.hal.can.busplan import Bus
-        from nldamp.hal.can.config import EXAMPLE_SCALE, AtiConfig, CanConfig
-
         can = values["can"]
         try:
             CanConfig.make(can["nodes"], EXAMPLE_SCALE, buses=can["joint_buses"], period=1.0 / loop["rate"],

@@ -4,7 +4,7 @@
 robot the session can reach, e.g. through a ``zenohd`` router) and keeps, per robot, the latest
 sample, the samples lost on the way (gaps in the cycle count beyond the decimation), the period
 error and compute time of the recent cycles and the faults; :meth:`Monitor.table` draws them
-(``rich``). With a :class:`~nldamp.runtime.recording.Recorder` every message also goes to an MCAP file.
+(``rich``). With a :class:`~nldamp.remote.recording.Recorder` every message also goes to an MCAP file.
 """
 
 from __future__ import annotations
@@ -19,9 +19,9 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from nldamp.hal.zenoh.telemetry import decode_telemetry, fault_key, telemetry_key
 from nldamp.hal.zenoh.wire import VERSION, ZenohError
-from nldamp.runtime.recording import Recorder
+from nldamp.remote.recording import Recorder
+from nldamp.remote.telemetry import decode_telemetry, fault_key, telemetry_key
 
 WINDOW = 500  #: recent samples the timing figures are taken over
 
@@ -104,7 +104,7 @@ class Monitor:
 
     def table(self) -> Any:
         """The live view: one row per robot (a ``rich`` Table)."""
-        from rich.table import Table
+        from rich.table import Table  # extra monitor
 
         t = Table(title="nldamp telemetry", expand=True)
         for col in ("robot", "state", "t [s]", "F_s (x, y, τ)", "F_r (x, y, τ)", "ρ (x, y, φ)", "F/T",
@@ -153,6 +153,6 @@ def _fault_text(v: RobotView) -> str:
         return "—"
     f = v.faults[-1]
     more = f" (+{len(v.faults) - 1})" if len(v.faults) > 1 else ""
-    from rich.markup import escape
+    from rich.markup import escape  # extra monitor
 
     return f"[red]{escape(str(f['code']))}[/red] at {f['t']:.3f} s: {escape(str(f['message']))}{more}"

@@ -23,14 +23,13 @@ import zenoh
 
 from nldamp._validate import whole
 from nldamp.hal.zenoh.wire import VERSION, ZenohError, key
+from nldamp.runtime.record import PUBLISHED, FtStatus, LoopState
 from nldamp.runtime.safety import Fault
 
 MAGIC = 0x54  # "T"
 _HEAD = struct.Struct("<BBBBB3xQddd")
-STATES = ("idle", "running", "stopping", "stopped")
-FT_STATUS = ("fresh", "rejected", "missing", "invalid")
-_ARRAYS = (("q", None), ("qd", None), ("f_raw", 3), ("f_meas", 3), ("f_ref", 3), ("rho", 3), ("p_r", 3),
-           ("tau", None))
+STATES = tuple(LoopState)  #: the wire's state byte is the index in these
+FT_STATUS = tuple(FtStatus)
 
 
 def telemetry_key(robot: str) -> str:
@@ -45,21 +44,21 @@ def encode_telemetry(row: np.void) -> bytes:
     n = int(row["q"].shape[0])
     head = _HEAD.pack(MAGIC, VERSION, n, STATES.index(str(row["state"])), FT_STATUS.index(str(row["ft"])),
                       int(row["cycle"]), float(row["t"]), float(row["period_error"]), float(row["compute"]))
-    return head + np.concatenate([np.asarray(row[name], dtype="<f8").ravel() for name, _ in _ARRAYS]).tobytes()
+    return head + np.concatenate([np.asarray(row[name], dtype="<f8").ravel() for name, _ in PUBLISHED]).tobytes()
 
 
 def decode_telemetry(data: bytes) -> dict[str, Any]:
     if len(data) < _HEAD.size or data[0] != MAGIC or data[1] != VERSION:
         raise ZenohError(f"not a version {VERSION} telemetry sample ({len(data)} bytes, starts {data[:2].hex()})")
     _, _, n, state, ft, cycle, t, period_error, compute = _HEAD.unpack_from(data)
-    sizes = [n if size is None else size for _, size in _ARRAYS]
+    sizes = [n if size is None else size for _, size in PUBLISHED]
     if len(data) != _HEAD.size + 8 * sum(sizes) or state >= len(STATES) or ft >= len(FT_STATUS):
         raise ZenohError(f"telemetry sample of {len(data)} bytes does not fit {n} joints")
     values = np.frombuffer(data, dtype="<f8", offset=_HEAD.size)
     out: dict[str, Any] = {"cycle": cycle, "t": t, "period_error": period_error, "compute": compute,
-                           "state": STATES[state], "ft": FT_STATUS[ft]}
+                           "state": str(STATES[state]), "ft": str(FT_STATUS[ft])}
     i = 0
-    for (name, _), size in zip(_ARRAYS, sizes, strict=True):
+    for (name, _), size in zip(PUBLISHED, sizes, strict=True):
         out[name] = values[i:i + size].copy()
         i += size
     return out

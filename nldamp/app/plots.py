@@ -23,11 +23,11 @@ LABELS = {"high_damping": "high damping (K_Vp = 150)", "low_damping": "low dampi
 
 def _pyplot() -> Any:
     try:
-        import matplotlib
+        import matplotlib  # extra plot
     except ImportError:
         raise NldampError("plots need matplotlib: pip install 'nldamp[plot]' (or pass --no-plots)") from None
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # extra plot
 
     return plt
 
@@ -112,7 +112,7 @@ def arm_snapshots(result: SimResult, out: Path, label: str,
 
 
 def recording_plots(recording: Any, out: Path) -> list[Path]:
-    """One PNG per robot of a recording (:func:`nldamp.runtime.recording.read_recording`): measured
+    """One PNG per robot of a recording (:func:`nldamp.remote.recording.read_recording`): measured
     force vs reference, the nonlinear damping ρ, the joint torques and the loop timing, faults marked."""
     plt = _pyplot()
     out.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,1 @@
+"""The operator's side of a running loop: telemetry, commands, the monitor and its recordings."""
