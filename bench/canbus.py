@@ -29,7 +29,8 @@ import can
 import numpy as np
 from _machine import cpu_name
 
-from nldamp.app.session import Session, paper_loop
+from nldamp.app.build import paper_loop
+from nldamp.app.session import Session
 from nldamp.clock import LockstepClock
 from nldamp.control import PRESETS
 from nldamp.hal import registry

@@ -139,7 +139,7 @@ def product_child(seconds: float, rate: float, law: str, seed: int, rt: dict[str
     ``spin`` [s] overrides the spin of the session's RealTimeClock."""
     logging.basicConfig(level=logging.WARNING, format="  [child] %(levelname)s %(name)s: %(message)s")
     try:
-        from nldamp.app.session import sim_session
+        from nldamp.app.build import sim_session
         from nldamp.control.controller import PRESETS
         from nldamp.runtime.realtime import configure_realtime
         from nldamp.sim.scenario import Scenario

@@ -26,7 +26,7 @@ import time
 import numpy as np
 from _machine import cpu_name
 
-from nldamp.app.session import backend_session, sim_session
+from nldamp.app.build import backend_session, sim_session
 from nldamp.clock import LockstepClock
 from nldamp.control import PRESETS
 from nldamp.hal import registry

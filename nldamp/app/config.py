@@ -4,15 +4,15 @@ One table per part — ``[robot]``, ``[backend]``, ``[zenoh]``, ``[can]``, ``[co
 ``[task]``, ``[limits]``, ``[loop]``, ``[telemetry]``, ``[logging]`` — with the keys of
 :data:`SCHEMA` (each with its type, default, bounds and meaning). :func:`load` reads a file and
 returns a :class:`RunConfig` or raises one ConfigError listing *every* problem, each naming the
-key, the bad value and what is allowed; unknown tables and keys are errors. The file fills the
-same options as ``nldamp run``'s flags (:meth:`RunConfig.options`), so both run one path.
+key, the bad value and what is allowed; unknown tables and keys are errors. The file says the
+same :class:`~nldamp.app.spec.RunSpec` as ``nldamp run``'s flags (:attr:`RunConfig.spec`), so both
+run one path.
 :func:`example` writes a commented file for a backend (the ones in ``deploy/`` are its output).
 What a reload (SIGHUP) may change without a restart: :data:`RELOADABLE`.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import tomllib
@@ -22,16 +22,27 @@ from typing import Any
 
 import numpy as np
 
+from nldamp.app.spec import (
+    BACKENDS,
+    LOG_LEVELS,
+    MODELS,
+    BackendSpec,
+    CanSpec,
+    ControllerSpec,
+    JointSpec,
+    LimitsSpec,
+    LoggingSpec,
+    LoopSpec,
+    RobotSpec,
+    RunSpec,
+    TaskSpec,
+    TelemetrySpec,
+    ZenohSpec,
+)
 from nldamp.control.controller import PRESETS
 from nldamp.errors import ConfigError, NldampError
-from nldamp.hal.can.busplan import Bus
-from nldamp.hal.can.config import EXAMPLE_SCALE, AtiConfig, CanConfig
 from nldamp.hal.zenoh.wire import key
-from nldamp.model.base import ArmModel
-from nldamp.model.pinocchio_arm import PinocchioArm
-from nldamp.model.planar import PlanarArm
-from nldamp.runtime.safety import SafetyLimits
-from nldamp.sim.scenario import Scenario, periods
+from nldamp.sim.scenario import periods
 
 
 @dataclass(frozen=True)
@@ -39,7 +50,6 @@ class Key:
     kind: str  #: str, bool, int, float, ints, floats, strs
     default: Any  #: None: optional, absent unless given
     help: str
-    dest: str | None = None  #: the `nldamp run` option it fills
     choices: tuple[str, ...] = ()
     low: float | None = None  #: lower bound of a number (each element of a list)
     above: bool = False  #: the bound is strict
@@ -49,12 +59,11 @@ class Key:
     hex: bool = False  #: written in hex in examples
 
 
-_LEVELS = ("debug", "info", "warning", "error")
 SCHEMA: dict[str, dict[str, Key]] = {
     "robot": {
-        "id": Key("str", "arm", "robot id: one segment of the Zenoh key expressions", "robot"),
+        "id": Key("str", "arm", "robot id: one segment of the Zenoh key expressions"),
         "model": Key("str", "planar", "the controller's arm model: planar (closed form, from masses and lengths) "
-                     "or urdf (Pinocchio)", choices=("planar", "urdf")),
+                     "or urdf (Pinocchio)", choices=MODELS),
         "urdf": Key("str", "", "model = urdf: the URDF file (joints about its base z: the planar task)"),
         "tool_frame": Key("str", "tool", "model = urdf: the frame whose x, y, yaw are the task"),
         "masses": Key("floats", [10.0, 8.0, 6.0], "point mass at the end of each link [kg] (also the simulated arm "
@@ -63,47 +72,46 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "gravity": Key("float", 9.81, "gravity along −y of the base frame [m/s²]", low=0),
     },
     "backend": {
-        "kind": Key("str", "sim", "where the arm is", "backend", choices=("sim", "zenoh", "can")),
-        "ideal": Key("bool", False, "exact sensor, no filter, F_r stepped (simulation studies)", "ideal"),
-        "seed": Key("int", 0, "seed of the simulated sensor noise (sim)", "seed"),
+        "kind": Key("str", "sim", "where the arm is", choices=BACKENDS),
+        "ideal": Key("bool", False, "exact sensor, no filter, F_r stepped (simulation studies)"),
+        "seed": Key("int", 0, "seed of the simulated sensor noise (sim)"),
     },
     "zenoh": {
-        "connect": Key("str", "tcp/127.0.0.1:7447", "the simulator's endpoint (kind = zenoh)", "connect"),
-        "config": Key("str", "", "a Zenoh config file for every session (a router, mTLS: deploy/zenoh)",
-                      "zenoh_config"),
+        "connect": Key("str", "tcp/127.0.0.1:7447", "the simulator's endpoint (kind = zenoh)"),
+        "config": Key("str", "", "a Zenoh config file for every session (a router, mTLS: deploy/zenoh)"),
     },
     "can": {
-        "interface": Key("str", "socketcan", "python-can interface", "interface"),
-        "channels": Key("strs", ["can0"], "the buses, e.g. [\"can0\", \"can1\"]", "channel"),
-        "bitrate": Key("int", 1_000_000, "nominal bit rate, for the bus plan [bit/s]", "bitrate", low=0, above=True),
-        "nodes": Key("ints", [1, 2, 3], "CiA 402 node id of each joint's drive", "nodes", low=1, per_joint=True,
+        "interface": Key("str", "socketcan", "python-can interface"),
+        "channels": Key("strs", ["can0"], "the buses, e.g. [\"can0\", \"can1\"]"),
+        "bitrate": Key("int", 1_000_000, "nominal bit rate, for the bus plan [bit/s]", low=0, above=True),
+        "nodes": Key("ints", [1, 2, 3], "CiA 402 node id of each joint's drive", low=1, per_joint=True,
                      high=127),
-        "joint_buses": Key("ints", None, "bus index of each joint (default all on the first)", "joint_buses", low=0,
+        "joint_buses": Key("ints", None, "bus index of each joint (default all on the first)", low=0,
                            per_joint=True),
-        "sensor_bus": Key("int", 0, "bus index of the ATI sensor", "sensor_bus", low=0),
-        "ati_base": Key("int", 0x68, "ATI base CAN id (outside the CANopen ranges)", "ati_base", low=0, hex=True,
+        "sensor_bus": Key("int", 0, "bus index of the ATI sensor", low=0),
+        "ati_base": Key("int", 0x68, "ATI base CAN id (outside the CANopen ranges)", low=0, hex=True,
                         high=0x7F),
         "response_timeout": Key("float", None, "seconds to wait for a cycle's frames (default half a period)",
-                                "response_timeout", low=0, above=True),
-        "allow_overload": Key("bool", False, "run even if the bus plan's load is above 90 %", "allow_overload"),
+                                low=0, above=True),
+        "allow_overload": Key("bool", False, "run even if the bus plan's load is above 90 %"),
     },
     "controller": {
-        "preset": Key("str", "nonlinear_damping", "force law", "controller", choices=tuple(PRESETS)),
-        "ka": Key("floats", None, "K_Ap override, x, y, φ (> 0)", "ka", low=0, above=True, sizes=(1, 3)),
-        "kv": Key("floats", None, "K_Vp override, x, y, φ (≥ 0)", "kv", low=0, sizes=(1, 3)),
-        "alpha": Key("floats", None, "α override, x, y, φ (≥ 0)", "alpha", low=0, sizes=(1, 3)),
-        "sigma": Key("floats", None, "σ override, x, y, φ (> 0)", "sigma", low=0, above=True, sizes=(1, 3)),
-        "horizon": Key("floats", None, "h override of the improved law [s], x, y, φ (≥ 0)", "horizon", low=0,
+        "preset": Key("str", "nonlinear_damping", "force law", choices=tuple(PRESETS)),
+        "ka": Key("floats", None, "K_Ap override, x, y, φ (> 0)", low=0, above=True, sizes=(1, 3)),
+        "kv": Key("floats", None, "K_Vp override, x, y, φ (≥ 0)", low=0, sizes=(1, 3)),
+        "alpha": Key("floats", None, "α override, x, y, φ (≥ 0)", low=0, sizes=(1, 3)),
+        "sigma": Key("floats", None, "σ override, x, y, φ (> 0)", low=0, above=True, sizes=(1, 3)),
+        "horizon": Key("floats", None, "h override of the improved law [s], x, y, φ (≥ 0)", low=0,
                        sizes=(1, 3)),
     },
     "task": {
-        "force": Key("float", 20.0, "|F_r| along the surface normal [N]", "force", low=0, above=True),
-        "tilt": Key("float", 0.1, "the surface normal is at φ(q0) − tilt [rad]: the direction of F_r on every backend",
-                    "tilt"),
-        "gap": Key("float", 0.05, "tool tip to surface at the start pose [m] (the simulators' workpiece)", "gap",
+        "force": Key("float", 20.0, "|F_r| along the surface normal [N]", low=0, above=True),
+        "tilt": Key("float", 0.1,
+                    "the surface normal is at φ(q0) − tilt [rad]: the direction of F_r on every backend"),
+        "gap": Key("float", 0.05, "tool tip to surface at the start pose [m] (the simulators' workpiece)",
                    low=0, above=True),
         "stiffness": Key("float", 10_000.0, "the workpiece's contact stiffness k_f [N/m]: the inner loop's speed rule "
-                         "ω_p = 5√(k_f / 1 kg), and the workpiece of backend sim", "stiffness", low=0, above=True),
+                         "ω_p = 5√(k_f / 1 kg), and the workpiece of backend sim", low=0, above=True),
         "duration": Key("float", 0.0, "seconds to run; 0: until SIGTERM (the service)", low=0),
     },
     "limits": {
@@ -117,18 +125,18 @@ SCHEMA: dict[str, dict[str, Key]] = {
                             above=True, per_joint=True),
     },
     "loop": {
-        "rate": Key("float", 1000.0, "control rate [Hz]", "rate", low=0, above=True),
-        "lockstep": Key("bool", False, "simulated time instead of the wall clock (sim, zenoh, can-sim)", "lockstep"),
-        "rt": Key("bool", False, "SCHED_FIFO and mlockall for the control thread (refusals are logged)", "rt"),
-        "cpu": Key("int", None, "pin the control thread to this CPU", "cpu", low=0),
+        "rate": Key("float", 1000.0, "control rate [Hz]", low=0, above=True),
+        "lockstep": Key("bool", False, "simulated time instead of the wall clock (sim, zenoh, can-sim)"),
+        "rt": Key("bool", False, "SCHED_FIFO and mlockall for the control thread (refusals are logged)"),
+        "cpu": Key("int", None, "pin the control thread to this CPU", low=0),
     },
     "telemetry": {
         "enabled": Key("bool", False, "publish telemetry and serve commands over Zenoh"),
         "listen": Key("str", "", "a loopback endpoint to serve them at; empty: through [zenoh] config"),
-        "every": Key("int", 10, "publish every N-th cycle", "telemetry_every", low=1),
+        "every": Key("int", 10, "publish every N-th cycle", low=1),
     },
     "logging": {
-        "level": Key("str", "info", "log level", choices=_LEVELS),
+        "level": Key("str", "info", "log level", choices=LOG_LEVELS),
     },
 }
 #: what SIGHUP applies to a running service; anything else needs a restart
@@ -137,51 +145,38 @@ RELOADABLE = {("telemetry", "every"), ("logging", "level")}
 
 @dataclass
 class RunConfig:
-    values: dict[str, dict[str, Any]]  #: every key, defaults filled in
+    values: dict[str, dict[str, Any]]  #: every key, defaults filled in (what a reload compares)
     source: str = "<config>"
-    arm: PlanarArm = field(init=False)
-    limits: SafetyLimits = field(init=False)
-    model: ArmModel | None = field(init=False)  #: the controller's model if not the planar arm (urdf)
+    spec: RunSpec = field(init=False)  #: what the file runs
 
     def __post_init__(self) -> None:
-        r, lim = self.values["robot"], self.values["limits"]
-        self.arm = PlanarArm(tuple(r["masses"]), tuple(r["lengths"]), r["gravity"])
-        self.model = None
-        if r["model"] == "urdf":
-            try:
-                g = np.array([0.0, -r["gravity"], 0.0])
-                self.model = PinocchioArm.from_urdf(r["urdf"], r["tool_frame"], gravity=g)
-            except NldampError as exc:
-                raise ConfigError(f"{self.source}: robot.urdf: {exc}") from exc
-            if self.model.n_joints != self.arm.n_joints:
-                raise ConfigError(f"{self.source}: robot.urdf: {self.model.n_joints} joints, robot.masses "
-                                  f"{self.arm.n_joints}")
-        self.limits = SafetyLimits.make(self.arm.n_joints, q_min=lim["q_min"], q_max=lim["q_max"],
-                                        qd_max=lim["qd_max"], tau_max=lim["tau_max"], max_force=lim["max_force"],
-                                        max_moment=lim["max_moment"], stop_damping=lim["stop_damping"])
+        self.spec = _spec(self.values)
 
     def get(self, section: str, key: str) -> Any:
         return self.values[section][key]
 
-    def options(self) -> argparse.Namespace:
-        """The `nldamp run` options this file sets (the dest of each key), plus arm and limits."""
-        out: dict[str, Any] = {}
-        for section, keys in SCHEMA.items():
-            for name, k in keys.items():
-                if k.dest is not None:
-                    out[k.dest] = self.values[section][name]
-        out["channel"] = ",".join(out["channel"]) if self.get("backend", "kind") == "can" else None
-        if self.get("backend", "kind") != "zenoh":
-            out["connect"] = None
-        out["zenoh_config"] = out["zenoh_config"] or None
-        duration = self.get("task", "duration")
-        out["until_stopped"] = duration == 0
-        out["duration"] = duration or 1.5  # (the scenario's, unused until stopped)
-        tel = self.values["telemetry"]
-        out["zenoh_listen"] = tel["listen"] or None if tel["enabled"] else None
-        out["telemetry"] = bool(tel["enabled"] and not tel["listen"])
-        out.update(arm=self.arm, limits=self.limits, model=self.model, json=False)
-        return argparse.Namespace(**out)
+
+def _spec(values: dict[str, dict[str, Any]]) -> RunSpec:
+    """The run a checked file says: every table a section, as `nldamp run`'s flags would say it."""
+    r, b, z, c, ctl, task, lim, loop, tel = (values[s] for s in ("robot", "backend", "zenoh", "can", "controller",
+                                                                 "task", "limits", "loop", "telemetry"))
+    duration = task["duration"]
+    return RunSpec(
+        robot=RobotSpec(r["id"], tuple(JointSpec(m, ln) for m, ln in zip(r["masses"], r["lengths"], strict=True)),
+                        r["gravity"], r["model"], r["urdf"], r["tool_frame"]),
+        backend=BackendSpec(b["kind"], b["ideal"], b["seed"]),
+        zenoh=ZenohSpec(connect=z["connect"] if b["kind"] == "zenoh" else None, config=z["config"] or None),
+        can=CanSpec(c["interface"], tuple(c["channels"]), c["bitrate"], tuple(c["nodes"]), c["joint_buses"],
+                    c["sensor_bus"], c["ati_base"], c["response_timeout"], c["allow_overload"]),
+        controller=ControllerSpec(ctl["preset"], ctl["ka"], ctl["kv"], ctl["alpha"], ctl["sigma"], ctl["horizon"]),
+        # duration 0: until stopped; the scenario is then sized by `nldamp run`'s default duration
+        task=TaskSpec(task["force"], task["gap"], task["tilt"], task["stiffness"], duration or TaskSpec.duration,
+                      until_stopped=duration == 0),
+        limits=LimitsSpec(lim["max_force"], lim["max_moment"], lim["tau_max"], lim["qd_max"], lim["q_min"],
+                          lim["q_max"], lim["stop_damping"]),
+        loop=LoopSpec(loop["rate"], loop["lockstep"], loop["rt"], loop["cpu"]),
+        telemetry=TelemetrySpec(tel["enabled"], tel["listen"] or None, tel["every"]),
+        logging=LoggingSpec(values["logging"]["level"]))
 
 
 def _check(where: str, k: Key, v: Any, n: int) -> str | None:
@@ -286,27 +281,33 @@ def parse(data: dict[str, Any], source: str = "<config>") -> RunConfig:
 def _build_errors(values: dict[str, dict[str, Any]]) -> list[str]:
     """What the run would refuse although every key is well-formed: build what it builds, devices aside."""
     errors: list[str] = []
-    r, task, loop, ctrl = values["robot"], values["task"], values["loop"], values["controller"]
+    ctrl = values["controller"]
+    try:
+        key(values["robot"]["id"], "telemetry")
+    except ConfigError as exc:
+        errors.append(f"robot.id: {exc}")
     if ctrl["horizon"] is not None and PRESETS[ctrl["preset"]].damping.horizon is None:
         errors.append(f"controller.horizon: a gain of the improved law, not of preset {ctrl['preset']!r}; "
                       "set controller.preset = \"improved\" or drop it")
+        return errors  # (no spec holds such a law)
+    spec = _spec(values)
     try:
-        key(r["id"], "telemetry")
-    except ConfigError as exc:
-        errors.append(f"robot.id: {exc}")
-    try:
-        sc = Scenario(arm=PlanarArm(tuple(r["masses"]), tuple(r["lengths"]), r["gravity"]), gap=task["gap"],
-                      tilt=task["tilt"], force=task["force"], k_f=task["stiffness"], duration=task["duration"] or 1.5)
-        periods(sc, loop["rate"])
+        periods(spec.scenario(), spec.loop.rate)
     except ConfigError as exc:
         errors.append(f"robot/task/loop: {exc}")
-    if values["backend"]["kind"] == "can":
-        can = values["can"]
+    try:
+        spec.robot.arm_model()
+    except NldampError as exc:
+        errors.append(f"robot.urdf: {exc}")
+    if spec.limits is not None:
         try:
-            CanConfig.make(can["nodes"], EXAMPLE_SCALE, buses=can["joint_buses"], period=1.0 / loop["rate"],
-                           sensor=AtiConfig(base=can["ati_base"]), sensor_bus=can["sensor_bus"],
-                           response_timeout=can["response_timeout"]).plan(
-                [Bus(ch, can["bitrate"]) for ch in can["channels"]], allow_overload=can["allow_overload"])
+            spec.limits.safety_limits(spec.robot.n_joints)
+        except ConfigError as exc:
+            errors.append(f"limits: {exc}")
+    if spec.backend.kind == "can":
+        try:
+            spec.can.master_config(1.0 / values["loop"]["rate"], lockstep=False).plan(
+                spec.can.buses(), allow_overload=spec.can.allow_overload)
         except (ConfigError, TypeError, ValueError) as exc:
             errors.append(f"can: {exc}")
     return errors

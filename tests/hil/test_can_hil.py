@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from nldamp.app.session import backend_session
+from nldamp.app.build import backend_session
 from nldamp.control import PRESETS
 from nldamp.hal.can.busplan import Bus
 from nldamp.hal.can.codec import HEARTBEAT_BASE, SYNC_ID

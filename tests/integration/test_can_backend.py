@@ -29,7 +29,8 @@ import can
 import numpy as np
 import pytest
 
-from nldamp.app.session import Session, backend_session, paper_loop
+from nldamp.app.build import backend_session, paper_loop
+from nldamp.app.session import Session
 from nldamp.clock import LockstepClock
 from nldamp.control import PRESETS
 from nldamp.errors import BackendError, ConfigError, DeviceFault

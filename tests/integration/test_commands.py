@@ -12,7 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from nldamp.app.session import Session, sim_session
+from nldamp.app.build import sim_session
+from nldamp.app.session import Session
 from nldamp.control import PRESETS
 from nldamp.hal.zenoh.session import open_session
 from nldamp.remote.commands import CommandServer, command_key

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nldamp.app.session import sim_session
+from nldamp.app.build import sim_session
 from nldamp.clock import LockstepClock, RealTimeClock
 from nldamp.control import PRESETS
 from nldamp.runtime.realtime import configure_realtime

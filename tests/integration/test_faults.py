@@ -9,7 +9,8 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from nldamp.app.session import Session, paper_limits, sim_session
+from nldamp.app.build import paper_limits, sim_session
+from nldamp.app.session import Session
 from nldamp.clock import LockstepClock
 from nldamp.control import PRESETS
 from nldamp.errors import ConfigError, StaleData

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from nldamp.app.session import sim_session
+from nldamp.app.build import sim_session
 from nldamp.control import PRESETS
 from nldamp.errors import ConfigError
 from nldamp.hal.zenoh.session import open_session

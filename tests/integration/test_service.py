@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 
-from nldamp.app.session import sim_session
+from nldamp.app.build import sim_session
 from nldamp.control import PRESETS
 from nldamp.runtime.journal import JournalHandler
 from nldamp.runtime.notify import LoopNotifier, Notifier

@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from nldamp.app.session import sim_session
+from nldamp.app.build import sim_session
 from nldamp.control import PRESETS
 from nldamp.hal.zenoh.session import open_session
 from nldamp.hal.zenoh.wire import ZenohError

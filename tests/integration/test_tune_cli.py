@@ -14,7 +14,8 @@ import pytest
 
 from nldamp.app import tune
 from nldamp.app.config import example, parse
-from nldamp.cli import _snippet, main
+from nldamp.app.report import snippet
+from nldamp.cli import main
 from nldamp.control.force_loop import ForceLaw
 from nldamp.control.metrics import METRIC_NAMES
 from nldamp.model.planar import PlanarArm
@@ -75,9 +76,10 @@ def test_the_config_table_is_one_the_service_accepts(tuned: dict[str, object], f
     law = ForceLaw.make(g["ka"], g["kv"], g["alpha"], g["sigma"], horizon=g.get("horizon"))
     text = example("sim")
     data = tomllib.loads(text)
-    data["controller"] = tomllib.loads(_snippet(family, law))["controller"]
-    options = parse(data, "tuned.toml").options()
-    assert options.kv == g["kv"] and (family != "improved" or options.horizon == g["horizon"])
+    data["controller"] = tomllib.loads(snippet(family, law))["controller"]
+    controller = parse(data, "tuned.toml").spec.controller
+    assert list(controller.kv or ()) == g["kv"]
+    assert family != "improved" or list(controller.horizon or ()) == g["horizon"]
 
 
 def test_auto_tune_meets_the_spec_and_is_what_simulate_gives() -> None:
@@ -143,13 +145,15 @@ def test_tuned_gains_come_with_their_margins(tuned: dict[str, object]) -> None:
 
 
 def test_the_spec_comes_from_a_service_config(tmp_path: Path) -> None:
-    from nldamp.cli import _task_scenario, build_parser
+    from nldamp.cli import build_parser
+    from nldamp.cli.tune import tune_spec
 
     text = SIM_CONFIG.read_text().replace("force = 20.0", "force = 30.0").replace("stiffness = 10000.0",
                                                                                  "stiffness = 20000.0")
     path = tmp_path / "robot.toml"
     path.write_text(text)
-    sc, config = _task_scenario(build_parser().parse_args(["tune", "--config", str(path)]), "tune")
+    spec, config = tune_spec(build_parser().parse_args(["tune", "--config", str(path)]))
+    sc = spec.scenario()
     assert (sc.force, sc.k_f, sc.gap) == (30.0, 20000.0, 0.05) and config is not None
 
 

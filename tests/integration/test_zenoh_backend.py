@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nldamp.app.session import MeasuredTrace, Session, backend_session, paper_loop
+from nldamp.app.build import backend_session, paper_loop
+from nldamp.app.session import MeasuredTrace, Session
 from nldamp.clock import LockstepClock
 from nldamp.control import PRESETS
 from nldamp.errors import ConfigError

@@ -15,7 +15,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from nldamp.app.session import backend_session
+from nldamp.app.build import backend_session
 from nldamp.clock import DeviceClock, LockstepClock
 from nldamp.control import PRESETS
 from nldamp.errors import BackendError

@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from nldamp.app.session import Session, sim_session
+from nldamp.app.build import sim_session
+from nldamp.app.session import Session
 from nldamp.control import PRESETS
 from nldamp.hal.zenoh.wire import step_key
 from nldamp.remote.commands import CommandServer, command_key

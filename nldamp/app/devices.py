@@ -1,0 +1,110 @@
+"""The simulated arm as devices in their own process, from a :class:`~nldamp.app.spec.RunSpec` — the
+spec's arm, its task's workpiece and its sensor: over Zenoh for ``nldamp sim`` (:class:`ZenohDevices`),
+as CiA 402 drives and an ATI sensor on CAN buses for ``nldamp can-sim`` (:class:`CanDevices`)
+(docs/architecture.md). Each serves until a stop event is set, then closes what it opened."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Any
+
+import can
+import zenoh
+
+from nldamp.app.spec import RunSpec
+from nldamp.clock import Clock, RealTimeClock
+from nldamp.errors import NldampError
+from nldamp.hal.zenoh.session import DEFAULT_ENDPOINT, open_session
+from nldamp.sim.can_devices import SimCanDevices, SyncClock, scenario_devices, serve
+from nldamp.sim.plant import Plant
+from nldamp.sim.sensor import REAL_SENSOR, SensorModel
+from nldamp.sim.world import SimWorld
+from nldamp.sim.zenoh_sim import ZenohSim
+
+
+def sensor_model(ideal: bool, seed: int) -> SensorModel:
+    """The simulated F/T sensor: exact (ideal), or a real one (:data:`~nldamp.sim.sensor.REAL_SENSOR`:
+    data-sheet noise from ``seed``, a bias, one sample late)."""
+    return SensorModel() if ideal else replace(REAL_SENSOR, seed=seed)
+
+
+@dataclass
+class ZenohDevices:
+    """``nldamp sim``: the arm served on a Zenoh session as robot ``spec.robot.id``."""
+
+    sim: ZenohSim
+    session: zenoh.Session
+    where: str  #: the endpoint listened at, or the config file
+
+    @classmethod
+    def open(cls, spec: RunSpec, listen: str | None, rate: float | None, hold_after: float) -> ZenohDevices:
+        """Listen at ``listen`` (None: tcp/127.0.0.1:7447, or the spec's Zenoh config alone); lockstep, or
+        in real time at ``rate`` [Hz], holding a safe torque ``hold_after`` [s] without a command."""
+        scenario = spec.scenario()
+        plant = Plant(scenario.arm, scenario.workpiece, scenario.q0, dt=scenario.plant_dt)
+        world = SimWorld(plant, sensor=sensor_model(spec.backend.ideal, spec.backend.seed), record=False)
+        endpoint = listen or (None if spec.zenoh.config else DEFAULT_ENDPOINT)
+        session = open_session(listen=endpoint, config_file=spec.zenoh.config)
+        try:
+            sim = ZenohSim(world, session, spec.robot.id, rate=rate, hold_after=hold_after)
+        except BaseException:
+            session.close()  # type: ignore[no-untyped-call]
+            raise
+        return cls(sim, session, endpoint or str(spec.zenoh.config))
+
+    def serve(self, stop: threading.Event) -> dict[str, Any]:
+        """Until ``stop``; then the simulator's counters."""
+        try:
+            stop.wait()
+        finally:
+            self.sim.close()
+            self.session.close()  # type: ignore[no-untyped-call]
+        return self.sim.stats.summary()
+
+
+@dataclass
+class CanDevices:
+    """``nldamp can-sim``: one drive per joint and the sensor on the buses of ``spec.can``."""
+
+    buses: list[can.BusABC]
+    peers: list[SimCanDevices]  #: the devices of each bus
+    clock: Clock  #: device time: moved by SYNC in lockstep, else the wall's
+
+    @classmethod
+    def open(cls, spec: RunSpec, period: float) -> CanDevices:
+        """The buses opened and the devices on them, SYNC every ``period`` [s] until the master writes its own."""
+        c = spec.can
+        try:
+            buses = [can.Bus(interface=c.interface, channel=ch) for ch in c.channels]
+        except (can.CanError, OSError, ValueError) as exc:
+            raise NldampError(f"cannot open CAN interface {c.interface} channel(s) {list(c.channels)}: {exc}") from exc
+        clock: Clock = SyncClock() if spec.loop.lockstep else RealTimeClock()
+        try:
+            peers = scenario_devices(buses, spec.scenario(), nodes=c.nodes, period=period,
+                                     sensor_model=sensor_model(spec.backend.ideal, spec.backend.seed),
+                                     ati_base=c.ati_base, clock=clock, joint_buses=c.joint_buses,
+                                     sensor_bus=c.sensor_bus).peers
+        except NldampError:
+            for b in buses:
+                b.shutdown()
+            raise
+        return cls(buses, peers, clock)
+
+    def serve(self, stop: threading.Event, duration: float | None, ready: Callable[[], None]) -> dict[str, Any]:
+        """Answer any master until ``stop`` is set (or the device clock reaches ``duration`` [s]), calling
+        ``ready`` once answering; then shut the buses down and give each bus's frame counters."""
+        thread = threading.Thread(target=serve, args=(self.peers, stop, 0.01), name="can-sim")
+        thread.start()
+        ready()
+        try:
+            while not stop.wait(0.1):
+                if duration is not None and self.clock.now() >= duration:
+                    stop.set()
+        finally:
+            stop.set()
+            thread.join(timeout=5.0)
+            for b in self.buses:
+                b.shutdown()
+        return {f"bus{i}": d.stats.__dict__ for i, d in enumerate(self.peers)}

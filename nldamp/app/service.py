@@ -1,0 +1,183 @@
+"""What ``nldamp run`` does: a :class:`~nldamp.app.spec.RunSpec` run as a service (docs/architecture.md).
+
+:func:`serve` opens the spec's session (:func:`nldamp.app.build.open_session`), serves telemetry and
+commands over Zenoh if the spec says so, and runs the loop for the task's duration or until SIGTERM;
+under systemd (Type=notify) it says READY=1 at the first running cycle, WATCHDOG=1 from the cycles
+and STOPPING=1 on SIGTERM, and logs to the journal with the structure. A run from a config file
+reloads it on SIGHUP (:class:`Reloader`). Whatever happens, the arm ends in the safe state (drives
+disabled) and the backends closed; :class:`RunOutcome` is what the run leaves to report.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import signal
+import sys
+import threading
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from nldamp.app.build import open_session
+from nldamp.app.config import RELOADABLE, RunConfig, load
+from nldamp.app.session import Session
+from nldamp.app.spec import RunSpec
+from nldamp.control.metrics import ForceMetrics
+from nldamp.hal.zenoh.session import open_session as open_zenoh
+from nldamp.remote.commands import CommandServer
+from nldamp.remote.telemetry import TelemetryPublisher
+from nldamp.runtime.journal import JournalHandler
+from nldamp.runtime.loop import ControlLoop, LoopReport
+from nldamp.runtime.notify import LoopNotifier, Notifier
+from nldamp.runtime.realtime import configure_realtime
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """A finished run: the loop's report (cycles, timing, faults), the force metrics, and the CAN
+    master's frame counters (backend can; else None)."""
+
+    report: LoopReport
+    metrics: ForceMetrics
+    bus: dict[str, Any] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """``{"cycles", "overruns", "period_error_us", "compute_us", "metrics", "faults"}`` (and "bus")."""
+        payload = {**self.report.summary(), "metrics": self.metrics.to_dict()}
+        if self.bus is not None:
+            payload["bus"] = self.bus
+        return payload
+
+
+class Reloader:
+    """SIGHUP: a thread of normal priority re-reads and checks the file (the control thread must not
+    parse TOML between two cycles); the loop then applies what can change live (RELOADABLE) — the
+    telemetry rate, the log level — and the rest waits for a restart, said in the log."""
+
+    def __init__(self, config: RunConfig) -> None:
+        self.config = config
+        self._pending: dict[tuple[str, str], Any] | None = None
+        self._lock = threading.Lock()
+
+    def request(self, *_: object) -> None:  # the signal handler
+        threading.Thread(target=self._load, name="nldamp-reload", daemon=True).start()
+
+    def _load(self) -> None:
+        try:
+            new = load(self.config.source)
+        except Exception as exc:  # any: a reload must never reach the loop
+            log.error("reload refused, running on as before: %s", exc)
+            return
+        with self._lock:
+            running = self.config.values
+            changed = {(s, k) for s, keys in new.values.items() for k, v in keys.items() if running[s][k] != v}
+            self._pending = {sk: new.values[sk[0]][sk[1]] for sk in RELOADABLE}
+        later = sorted(f"{s}.{k}" for s, k in changed - RELOADABLE)
+        if later:
+            log.warning("reloaded %s; these take a restart (nothing that moves the robot changes live): %s",
+                        self.config.source, ", ".join(later))
+        else:
+            log.warning("reloaded %s", self.config.source)
+
+    def apply(self, telemetry: TelemetryPublisher | None) -> None:
+        """In the loop's thread, between cycles: cheap."""
+        if self._pending is None:
+            return
+        with self._lock:
+            pending, self._pending = self._pending, None
+            for (s, k), v in pending.items():
+                self.config.values[s][k] = v
+        if telemetry is not None:
+            telemetry.decimation = pending["telemetry", "every"]
+        logging.getLogger().setLevel(str(pending["logging", "level"]).upper())
+
+
+@contextlib.contextmanager
+def _zenoh_services(spec: RunSpec, session: Session) -> Iterator[TelemetryPublisher | None]:
+    """With telemetry enabled (at its loopback endpoint, or through the Zenoh config, e.g. a router):
+    telemetry every ``spec.telemetry.every`` cycles, faults, and the command queryable."""
+    if not spec.telemetry.enabled:
+        yield None
+        return
+    loop = session.loop
+    with contextlib.ExitStack() as undo:  # each part closed, in reverse, however far the set-up got
+        z = open_zenoh(listen=spec.telemetry.listen, config_file=spec.zenoh.config)
+        undo.callback(z.close)
+        telemetry = TelemetryPublisher(z, spec.robot.id, spec.telemetry.every, faults=loop.report.faults)
+        undo.callback(telemetry.close)
+        undo.callback(CommandServer(z, loop, spec.robot.id).close)
+        undo.enter_context(_observing(loop, telemetry))
+        yield telemetry
+
+
+@contextlib.contextmanager
+def _observing(loop: ControlLoop, observer: Callable[[np.void], None]) -> Iterator[None]:
+    """``observer`` sees every cycle too, after the loop's own observer, while inside."""
+    inner = loop.observer
+
+    def both(row: np.void) -> None:
+        if inner is not None:
+            inner(row)
+        observer(row)
+
+    loop.observer = both
+    try:
+        yield
+    finally:
+        loop.observer = inner
+
+
+def _log_handler() -> None:
+    """To the journal with the structure when our output goes there, else to stderr (unless set up)."""
+    if os.environ.get("JOURNAL_STREAM"):
+        logging.getLogger().addHandler(JournalHandler())
+    elif not logging.getLogger().handlers:
+        logging.basicConfig(stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s",
+                            level=logging.getLogger().level)
+
+
+def serve(spec: RunSpec, config: RunConfig | None = None) -> RunOutcome:
+    """Run ``spec`` as ``nldamp run`` does; ``config``: the file it came from, reloaded on SIGHUP."""
+    if spec.logging.level is not None:
+        logging.getLogger().setLevel(spec.logging.level.upper())
+    # mlockall before the devices (it takes time a CAN master's heartbeat cannot wait); SCHED_FIFO and
+    # the CPU after every session is open, for this thread alone: threads inherit the policy of the
+    # thread that starts them, and Zenoh's and python-can's must not run at real-time priority
+    if spec.loop.rt:
+        configure_realtime(priority=None, lock_memory=True)  # (each note logged)
+    stop: list[int] = []
+    previous = signal.signal(signal.SIGTERM, lambda signum, _frame: stop.append(signum))
+    reloader = Reloader(config) if config is not None else None
+    previous_hup = signal.signal(signal.SIGHUP, reloader.request) if reloader is not None else None
+    notifier = Notifier()  # systemd's, when run as its Type=notify service
+    _log_handler()
+    try:
+        session = open_session(spec)
+        try:
+            with _zenoh_services(spec, session) as telemetry, _observing(session.loop, LoopNotifier(notifier)):
+                if spec.loop.rt:
+                    configure_realtime(cpu=spec.loop.cpu, lock_memory=False)
+
+                def should_stop() -> bool:  # between two cycles: SIGTERM leaves the loop, a reload applies
+                    if reloader is not None:
+                        reloader.apply(telemetry)
+                    return bool(stop)
+
+                metrics = session.run(should_stop=should_stop, until_stopped=spec.task.until_stopped)
+            if stop:
+                notifier.stopping("SIGTERM: commanding the safe state, closing the backends")
+        finally:
+            session.close()  # the safe state: drives disabled, backends closed
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        if previous_hup is not None:
+            signal.signal(signal.SIGHUP, previous_hup)
+        notifier.close()
+    master = getattr(session.loop.robot, "master", None)  # the CAN backend's
+    return RunOutcome(session.loop.report, metrics, None if master is None else master.stats.to_dict())

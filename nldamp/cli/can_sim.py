@@ -1,0 +1,54 @@
+"""``nldamp can-sim``: simulated CiA 402 drives and an ATI sensor on CAN buses, for any master."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import threading
+
+from nldamp.app.devices import CanDevices
+from nldamp.app.spec import CanSpec, LoopSpec
+from nldamp.cli.common import Subparsers, add_can_args, add_device_args, device_spec, number
+
+
+def add_parser(subparsers: Subparsers[argparse.ArgumentParser], summary: str) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "can-sim", help=summary,
+        description="The paper's arm as CAN devices in their own process: one CiA 402 drive per joint "
+                    "(NMT, SDO, CST state machine, PDOs on SYNC, heartbeat, EMCY) and an ATI Net CAN OEM "
+                    "sensor, answering any master — `nldamp run --backend can`, canopen, can-utils. The plant "
+                    "advances one period on every SYNC. Runs until SIGTERM/SIGINT (or --duration), then "
+                    "prints its frame counters as JSON.")
+    add_can_args(p)
+    p.add_argument("--rate", type=number("rate [Hz]", 0.0), default=500.0, metavar="HZ",
+                   help="the SYNC rate the drives ship with (the master writes its own, 0x1006; default 500)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="device time moves with SYNC only (heartbeats and timeouts in SYNC periods): "
+                        "pair with `nldamp run --lockstep` for a deterministic run on any machine")
+    add_device_args(p)
+    p.add_argument("--duration", type=number("duration [s]", 0.0), default=None, metavar="S",
+                   help="stop after this much device time [s]")
+    p.set_defaults(func=main)
+    return p
+
+
+def main(args: argparse.Namespace) -> int:
+    can = CanSpec(args.interface, tuple((args.channel or "vcan0").split(",")), nodes=args.nodes,
+                  joint_buses=args.joint_buses, sensor_bus=args.sensor_bus, ati_base=args.ati_base)
+    spec = device_spec(args, can=can, loop=LoopSpec(rate=args.rate, lockstep=args.lockstep))
+    period = 1.0 / args.rate
+    devices = CanDevices.open(spec, period)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+
+    def ready() -> None:
+        names = " and ".join(b.channel_info for b in devices.buses)
+        print(f"can-sim: {len(args.nodes)} CiA 402 drives (nodes {args.nodes}) and an ATI sensor at base "
+              f"{args.ati_base:#04x} on {names}, "
+              f"{'lockstep (time moves with SYNC)' if args.lockstep else 'real time'}, period {period * 1e3:g} ms: "
+              "ready", flush=True)
+
+    print(json.dumps(devices.serve(stop, args.duration, ready)), flush=True)
+    return 0
