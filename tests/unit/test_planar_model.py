@@ -167,9 +167,13 @@ def test_coriolis_quadratic_and_zero_at_rest(arm: PlanarArm) -> None:
 
 @arm_params
 def test_gravity_is_the_gradient_of_potential_energy(arm: PlanarArm) -> None:
+    # V (≤ V_max, every mass at full reach) is off by about an ulp, so the central difference by ~eps V_max / h
+    # (h = 1e-6, central_diff's; up to 1.1 of that seen): allow 8; the truncation h² |V'''| / 6 is far below
+    v_max = arm.gravity_accel * float(np.dot(arm.masses, np.cumsum(arm.lengths)))
+    atol = 8 * np.finfo(float).eps * v_max / 1e-6
     for q, _ in _states(arm, 11):
         grad = central_diff(lambda x: _potential(arm, x), q)
-        np.testing.assert_allclose(arm.gravity(q), grad, rtol=1e-7, atol=1e-7)
+        np.testing.assert_allclose(arm.gravity(q), grad, rtol=1e-7, atol=atol)
 
 
 def test_gravity_of_horizontal_paper_arm() -> None:

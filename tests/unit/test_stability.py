@@ -209,7 +209,8 @@ def test_xtx_grows_along_a_trajectory_of_a_hurwitz_a_lin(c: float, k: float, gro
     assert x0 @ (a + a.T) @ x0 == pytest.approx(paper_condition(1.0, c, k), rel=1e-9)
     dt = 1e-7
     x1 = expm(a * dt) @ x0
-    assert (x1 @ x1 - 1.0) / dt == pytest.approx(lam[-1], rel=1e-3)
+    # a forward difference: its error dt·x0ᵀ(A² + 2AᵀA + A²ᵀ)x0/2 is at most 2 dt ‖A‖² (rounding, ~eps/dt, is far below)
+    assert (x1 @ x1 - 1.0) / dt == pytest.approx(lam[-1], rel=2.0 * dt * np.linalg.norm(a, 2) ** 2 / lam[-1])
 
 
 def test_xtx_does_not_grow_when_k_equals_ka() -> None:
@@ -367,7 +368,9 @@ def test_the_reduced_model_in_free_space_reaches_terminal_velocity() -> None:
     ka, c, fr = 2.0, 50.0, 10.0
     run = integrate_axis(ka, c, 1e4, 10.0, fr, lambda p, v: 0.0, 0.0, 1.0, 0.4, points=401)
     assert run.crossings == 0 and np.all(run.force == 0.0)
-    assert run.v == pytest.approx(fr / c + (1.0 - fr / c) * np.exp(-c * run.t / ka), rel=1e-9)
+    # DOP853 promises its steps' local errors, summed (AxisRun.error_bound), not rtol: 4× slack as in the test above
+    tol_v = 4.0 * run.error_bound()[1]
+    assert run.v == pytest.approx(fr / c + (1.0 - fr / c) * np.exp(-c * run.t / ka), abs=tol_v)
 
 
 LawMaker = Callable[[float, float, float, float, float, float], AxisDamping]
@@ -432,7 +435,8 @@ def test_the_paper_study_axis_energy() -> None:
         run = integrate_axis(1.0, 20.0, 1e4, 0.05, 20.0, rho, 0.0, 0.0, 1.5)
         assert run.energy[0] == pytest.approx(20.0 * 0.05 + 400.0 / 2e4)
         assert run.crossings == 1 and run.largest_rise < TOLERANCE
-        assert run.force[-1] == pytest.approx(20.0, abs=1e-6)
+        # F = k (p − p0): the integrator's bound on p, times k = 1e4, with the slack of the eq. 22 test
+        assert run.force[-1] == pytest.approx(20.0, abs=4.0 * 1e4 * run.error_bound()[0])
 
 
 @pytest.mark.parametrize("law", list(LAWS))
