@@ -662,7 +662,9 @@ def test_counts_round_trip(scale: c.JointScale, counts: int) -> None:
 @given(scales, st.floats(-1, 1))
 def test_angle_and_torque_round_trip(scale: c.JointScale, fraction: float) -> None:
     q = fraction * min(100.0, 0.8 * 2**31 * scale.rad_per_count)  # an angle whose counts fit INT32 (offset ≤ 4 rad)
-    assert abs(c.counts_to_rad(c.rad_to_counts(q, scale), scale) - q) <= scale.rad_per_count / 2 * (1 + 1e-6)
+    # half a count from rounding, plus the float ops' ≤ 2 ulp of |q| + |offset|, which can be 2e9 counts: 4× slack
+    float_ops = 8 * np.finfo(float).eps * (abs(q) + abs(scale.offset))
+    assert abs(c.counts_to_rad(c.rad_to_counts(q, scale), scale) - q) <= scale.rad_per_count / 2 + float_ops
     tau = fraction * 30 * scale.rated_torque  # within ±30,000 ‰: not clamped
     pm = c.torque_to_permille(tau, scale)
     assert abs(c.permille_to_torque(pm, scale) - tau) <= scale.rated_torque / 2000 * (1 + 1e-9)

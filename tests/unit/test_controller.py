@@ -109,7 +109,10 @@ def test_free_space_reference_moves_along_the_force_reference(name: str, phi_n: 
     d = out.p_r[:2] - p0[:2]
     along = float(d @ n)
     assert along > 0.05
-    assert abs(d[0] * n[1] - d[1] * n[0]) < 1e-12 * along
+    # each step adds onto p_r with ≤ eps·|p_r| of rounding: off n by ≤ steps·eps·max|p_r| on each axis, on the
+    # scale of the pose (≈ 1.7 m), not of the distance moved; 4× slack for the two axes and the increments
+    reach = float(np.abs(p0[:2]).max()) + along
+    assert abs(d[0] * n[1] - d[1] * n[0]) < 4.0 * steps * np.finfo(float).eps * reach
     # and exactly as far as eq. 12 says: ρ frozen at α e^{−1/(2σ²)} (eq. 14, F_s = 0), K = 1
     law = preset(name)
     c = float(law.kv[0] + law.damping.rho(f_ref, np.zeros(3))[0])

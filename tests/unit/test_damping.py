@@ -13,6 +13,7 @@ from nldamp.control.damping import NonlinearDamping, rho, rho_axis
 from nldamp.errors import ConfigError
 
 HALF = math.exp(-0.5)
+EPS = float(np.finfo(float).eps)
 magnitudes = st.floats(1e-3, 1e3)
 nonzero_forces = st.one_of(magnitudes, magnitudes.map(lambda f: -f))
 forces = st.one_of(st.just(0.0), nonzero_forces)
@@ -76,8 +77,11 @@ def test_eq14_is_scale_invariant(f_ref: float, f_s: float, scale: float, alpha: 
 @hyp
 @given(f_ref=nonzero_forces, f_s=forces, alpha=alphas, sigma=sigmas)
 def test_matches_eq14_formula(f_ref: float, f_s: float, alpha: float, sigma: float) -> None:
-    expected = alpha * math.exp(-((f_s - f_ref) ** 2) / (2.0 * (sigma * f_ref) ** 2))
-    assert rho_axis(f_ref, f_s, alpha, sigma) == pytest.approx(expected, rel=1e-12, abs=1e-300)
+    x = (f_s - f_ref) ** 2 / (2.0 * (sigma * f_ref) ** 2)
+    expected = alpha * math.exp(-x)
+    # the two orders of operations round the exponent by a few ulp of x, which exp turns into a relative error
+    # of x·eps (≈ 1e-13 near underflow, x ≈ 700; measured ≤ 2 eps·(1 + x)): 8× slack
+    assert rho_axis(f_ref, f_s, alpha, sigma) == pytest.approx(expected, rel=16 * EPS * (1.0 + x), abs=1e-300)
 
 
 def test_finite_for_a_subnormal_reference() -> None:

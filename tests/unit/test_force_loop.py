@@ -13,13 +13,19 @@ from nldamp.control.force_loop import ForceLaw, exact_step, force_loop_step
 from nldamp.errors import ConfigError
 
 Z_SWITCH = 1e-3  # where exact_step changes from the series to expm1
+RTOL, ATOL = 1e-12, 1e-15  # DOP853's tolerances for the reference solution
 
 
-def _ode_reference(p: float, v: float, u: float, c: float, ka: float, T: float) -> tuple[float, float]:
+def _ode_reference(p: float, v: float, u: float, c: float, ka: float,
+                   T: float) -> tuple[float, float, float, float]:
+    """(p, ṗ) at T by DOP853, and what it promises for each: steps · (rtol · max|y| + atol), the local
+    errors of its steps summed (as AxisRun.error_bound; an estimate, not a strict bound)."""
     sol = solve_ivp(lambda _t, x: [x[1], (u - c * x[1]) / ka], (0.0, T), [p, v], method="DOP853",
-                    rtol=1e-12, atol=1e-15)
+                    rtol=RTOL, atol=ATOL)
     assert sol.success
-    return float(sol.y[0, -1]), float(sol.y[1, -1])
+    steps = sol.t.size - 1
+    tol_p, tol_v = (steps * (RTOL * float(np.max(np.abs(y))) + ATOL) for y in sol.y)
+    return float(sol.y[0, -1]), float(sol.y[1, -1]), tol_p, tol_v
 
 
 def _series_reference(p: float, v: float, u: float, c: float, ka: float, T: float) -> tuple[float, float]:
@@ -50,12 +56,11 @@ CASES = [
 def test_exact_step_matches_ode_solution(p: float, v: float, u: float, c: float, ka: float,
                                          T: float) -> None:
     got = exact_step(p, v, u, c, ka, T)
-    ref = _ode_reference(p, v, u, c, ka, T)
-    # compare the change over the step, so a large p does not hide an error
-    scale_p = abs(v) * T + abs(u) / ka * T * T + 1e-300
-    scale_v = abs(v) + abs(u) / ka * T + 1e-300
-    assert abs((got[0] - p) - (ref[0] - p)) <= 1e-9 * scale_p
-    assert abs(got[1] - ref[1]) <= 1e-9 * scale_v
+    ref_p, ref_v, tol_p, tol_v = _ode_reference(p, v, u, c, ka, T)
+    # at what DOP853's steps add up to (the closed form's rounding is far below it), with 4× slack as in
+    # test_stability: rtol · |p| per step, not a fraction of the change over the step
+    assert abs(got[0] - ref_p) <= 4.0 * tol_p
+    assert abs(got[1] - ref_v) <= 4.0 * tol_v
 
 
 def test_zero_damping_is_the_double_integrator() -> None:
@@ -175,9 +180,11 @@ def test_force_loop_step_samples_eq12() -> None:
         assert out.v_next[i] == ve
     # and that is the solution of eq. 12 with ρ held
     for i in range(3):
-        ref = _ode_reference(p[i], v[i], f_ref[i] - f_s[i], law.kv[i] + rho[i], law.ka[i], 1e-3)
-        assert out.p_next[i] - p[i] == pytest.approx(ref[0] - p[i], rel=1e-8)
-        assert out.v_next[i] == pytest.approx(ref[1], rel=1e-9)
+        ref_p, ref_v, tol_p, tol_v = _ode_reference(p[i], v[i], f_ref[i] - f_s[i], law.kv[i] + rho[i], law.ka[i],
+                                                    1e-3)
+        # DOP853's promise is relative to p ≈ 1.5, not to its change of 1e-4 over the period: at its steps' sum
+        assert abs(out.p_next[i] - ref_p) <= 4.0 * tol_p
+        assert abs(out.v_next[i] - ref_v) <= 4.0 * tol_v
 
 
 def test_force_loop_step_leaves_inputs_alone() -> None:
@@ -199,7 +206,10 @@ def test_n_steps_equal_one_long_step_under_constant_force() -> None:
         s = force_loop_step(law, p, v, f_ref, f_s, T)
         p, v = s.p_next, s.v_next
     long = force_loop_step(law, p0, v0, f_ref, f_s, N * T)
-    np.testing.assert_allclose(p - p0, long.p_next - p0, rtol=1e-10)
+    # each step adds twice onto p ≈ 1.8, rounding by ≤ ½ ulp each: N steps drift by ≤ N·eps·max|p|, whatever
+    # the change (the increments' own rounding is far below); 4× slack
+    drift = 4.0 * N * np.finfo(float).eps * max(float(np.abs(p0).max()), float(np.abs(p).max()))
+    np.testing.assert_allclose(p - p0, long.p_next - p0, rtol=0, atol=drift)
     np.testing.assert_allclose(v, long.v_next, rtol=1e-10)
 
 

@@ -33,14 +33,23 @@ def test_every_step_matches_filterpy_when_all_samples_pass_the_gate() -> None:
     kf.step(zs[0])
     x, P = kf.state
     F, Q, R, H = _stacked(params)
+    # Both round the update's terms, which are of the prior's size, and the update cancels them (the first takes
+    # the rate variance from initial_rate_std² = 1e6 to ≈ 4): P is off by ~eps·prior, the gain and so x by
+    # eps·(prior/posterior) of their scale; the filter carries that on, hence running maxima; 8× slack.
+    eps = np.finfo(float).eps
+    prior_scale, x_scale, loss = np.zeros(2 * params.dim), np.zeros(2 * params.dim), 1.0
     for z in zs[1:]:
         x, P = predict(x, P, F, Q)
+        prior = np.diag(P)
         x, P = update(x, P, z, R, H)
+        prior_scale = np.maximum(prior_scale, prior)
+        loss = max(loss, float(np.max(prior / np.diag(P))))
+        x_scale = np.maximum(x_scale, np.abs(x))
         out = kf.step(z)
         assert out.accepted
         xk, Pk = kf.state
-        np.testing.assert_allclose(xk, x, rtol=1e-10, atol=1e-12)
-        np.testing.assert_allclose(Pk, P, rtol=1e-10, atol=1e-15)
+        np.testing.assert_array_less(np.abs(xk - x), 8 * eps * loss * x_scale)
+        np.testing.assert_array_less(np.abs(Pk - P), 8 * eps * np.sqrt(np.outer(prior_scale, prior_scale)))
 
 
 def test_a_rejected_axis_is_predicted_only_as_filterpy_predict() -> None:
