@@ -11,8 +11,11 @@ after the one whose TPDOs it answers, so every torque acts one period later than
 ``nldamp simulate`` (which has no transport delay). The in-process backend with
 ``actuation_delay=1`` has exactly that delay; what is left between the two is quantisation —
 torque in ‰ (0.3 N m per ‰ with the example scale), position in encoder counts (0.48 µrad),
-velocity in counts/s, the gauges in counts with a float32 calibration matrix — measured at
-≈ 0.02 N on the normal force over the whole run; the tolerance is 0.1 N. Against
+velocity in counts/s, the gauges in counts with a float32 calibration matrix. Drawn as independent
+errors of ±½ step on every sample and fed through the in-process loop (200 draws, 500 Hz), they
+make the largest |ΔF_n| of the run 0.033 ± 0.021 N, 0.12 N at most — the gauges' ½ count (≤ 0.014 N
+on F_n) dominates, amplified at the impact; this run's own rounding gives 0.020 N. The tolerance is
+0.2 N: 8 σ above that mean, far below the 13-24 N that a missing delay makes. Against
 ``nldamp simulate`` itself the contact comes exactly one period later and the settled force is
 the same; the overshoot is larger (the price of the delay, written down in the README).
 """
@@ -301,13 +304,16 @@ def test_paper_scenario_over_can_is_the_simulation_with_the_drives_delay(
     n = min(len(t_can), len(t_ref))
     assert np.allclose(t_can[:n], t_ref[:n], atol=1e-9)
     f_can, f_ref = w_can[:n, :2] @ sc.normal, w_ref[:n, :2] @ sc.normal
-    assert np.max(np.abs(f_can - f_ref)) < 0.1, "CAN run differs by more than quantisation"
+    tol = 0.2  # N: what the quantisation's ±½ steps can do through the loop (module docstring)
+    assert np.max(np.abs(f_can - f_ref)) < tol, "CAN run differs by more than quantisation"
     plant = trace_metrics(sc, t_can[:n], w_can[:n])
     assert plant.contact_time_s == pytest.approx(expected.contact_time_s, abs=1e-9)
-    assert plant.overshoot_pct == pytest.approx(expected.overshoot_pct, abs=1.0)
+    # the peaks differ by at most max |ΔF_n|
+    assert plant.overshoot_pct == pytest.approx(expected.overshoot_pct, abs=100.0 * tol / sc.force)
     assert plant.settling_time_s == pytest.approx(expected.settling_time_s, abs=2e-3)
     # what the sensor measured at the control rate tells the same story
     assert measured.overshoot_pct == pytest.approx(plant.overshoot_pct, abs=2.0)
+    # ½ count on each gauge (≤ 0.014 N on F_n) plus the plant's distance from F_r at 0.6 s (≤ 0.005 N)
     assert measured.final_force_n == pytest.approx(sc.force, abs=0.02)
     # against nldamp simulate (no transport delay): contact exactly one period later, same settled force
     sim = simulate(sc, LAW, rate).metrics

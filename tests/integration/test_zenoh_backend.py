@@ -139,8 +139,13 @@ def test_lockstep_through_zenoh_is_the_in_process_run(server: Server) -> None:
     ref = Session(sc, paper_loop(sc, LAW, r2, s2, clock2, 1000.0, ideal=True), clock2, world=ref_world)
     expected = ref.run()
     t_r, _, w_r = ref_world.trace()
-    assert np.array_equal(t_z, t_r) and np.allclose(w_z, w_r, atol=1e-9)
-    assert got.to_dict() == pytest.approx(expected.to_dict())
+    # float64 on the wire: bit for bit, but for the last period, which Session.run steps the server's world
+    # through under the torque before the last one (the last write goes with a request that never comes):
+    # ≈ 1e-7 of the force there, and in the final metrics sampled in it
+    steps = round(1e-3 / sc.plant_dt)
+    assert np.array_equal(t_z, t_r) and np.array_equal(w_z[:-steps], w_r[:-steps])
+    assert np.allclose(w_z[-steps:], w_r[-steps:], rtol=1e-5, atol=1e-9)
+    assert got.to_dict() == pytest.approx(expected.to_dict(), rel=1e-5)
 
 
 def test_the_scenario_through_a_separate_simulator_process_matches_in_process() -> None:
@@ -166,9 +171,10 @@ def test_the_scenario_through_a_separate_simulator_process_matches_in_process() 
     ref = Session(sc, paper_loop(sc, LAW, r2, s2, clock2, 1000.0, ideal=True, observer=trace), clock2, trace=trace)
     expected = ref.run()
     assert session.trace is not None
+    # float64 on the wire and the same kernels in both processes: bit for bit
     assert np.array_equal(np.array(session.trace.t), np.array(trace.t))
-    assert np.allclose(np.array(session.trace.w), np.array(trace.w), atol=1e-9)
-    assert got.to_dict() == pytest.approx(expected.to_dict())
+    assert np.array_equal(np.array(session.trace.w), np.array(trace.w))
+    assert got.to_dict() == expected.to_dict()
 
 
 def test_the_simulator_dying_stops_the_arm_within_a_few_periods() -> None:
