@@ -159,7 +159,9 @@ def test_the_force_response_is_the_in_process_one(hil: HilRun, name: str) -> Non
     # the VM runs numba's generic-CPU code: last-bit differences may flip a ‰ rounding now and then
     assert got["overshoot_pct"] == pytest.approx(expected["overshoot_pct"], abs=0.5)
     assert got["settling_time_s"] == pytest.approx(expected["settling_time_s"], abs=1.5 / case.rate)
-    assert got["final_force_n"] == pytest.approx(expected["final_force_n"], abs=0.01)
+    # measured by the sensor in two processes whose last bits differ, past the ~200 cycles in which the delay
+    # prediction amplifies a ‰ flip: two independent ½-count gauge roundings of up to 0.014 N each on F_n
+    assert got["final_force_n"] == pytest.approx(expected["final_force_n"], abs=0.03)
     sim = json.loads(hil.read(f"{name}.sim.out").splitlines()[-1])
     assert all(b["malformed"] == 0 for b in sim.values()) and sim["bus0"]["syncs"] > run["cycles"]
 
