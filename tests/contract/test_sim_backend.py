@@ -11,7 +11,7 @@ from nldamp.sim.plant import Plant
 from nldamp.sim.scenario import Scenario
 from nldamp.sim.sensor import EXAMPLE_NOISE_STD, SensorModel
 from nldamp.sim.world import SimWorld
-from tests.contract.contract import ForceSensorContract, RobotContract
+from nldamp.testing.contract import ForceSensorContract, RobotContract
 
 
 def _open(max_age: float) -> tuple[Robot, ForceSensor, LockstepClock, SimWorld]:

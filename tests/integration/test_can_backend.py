@@ -45,7 +45,7 @@ from nldamp.sim.plant import Plant
 from nldamp.sim.scenario import Scenario, simulate, trace_metrics
 from nldamp.sim.sensor import SensorModel
 from nldamp.sim.world import SimWorld
-from tests.contract.contract import ForceSensorContract, RobotContract
+from nldamp.testing.contract import ForceSensorContract, RobotContract
 
 LAW = PRESETS["nonlinear_damping"]
 NODES = (1, 2, 3)

@@ -29,7 +29,7 @@ from nldamp.runtime.safety import FaultCode
 from nldamp.sim.scenario import Scenario
 from nldamp.sim.world import SimWorld
 from nldamp.sim.zenoh_sim import ZenohSim
-from tests.contract.contract import ForceSensorContract, RobotContract
+from nldamp.testing.contract import ForceSensorContract, RobotContract
 from tests.integration._zenoh import endpoint, make_world, sim_process
 
 LAW = PRESETS["nonlinear_damping"]
