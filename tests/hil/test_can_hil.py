@@ -35,7 +35,7 @@ from nldamp.hal.can.codec import HEARTBEAT_BASE, SYNC_ID
 from nldamp.hal.can.config import EXAMPLE_SCALE, CanConfig
 from nldamp.sim.scenario import Scenario
 from tests.hil.vm import require_vcan, run_with_vcan
-from tests.integration.test_can_backend import make_rig
+from tests.integration._can import make_rig
 
 pytestmark = pytest.mark.hil
 

@@ -1,9 +1,8 @@
 """The SocketCAN backend (nldamp.hal.can) against the simulated devices, in-process, on python-can's
-``virtual`` bus: set-up, the paper scenario through ControlLoop, every CAN fault of DESIGN §5.
+``virtual`` bus: set-up, the paper scenario through ControlLoop, every CAN fault (docs/architecture.md).
+The Robot / ForceSensor contract: tests/contract/test_can_backend.py.
 
-The devices are stepped deterministically: the master's bus is a real python-can virtual bus
-whose ``recv`` first lets the devices handle what is queued on theirs (:class:`SteppedBus`) — no
-thread hand-offs, so a lockstep run is exact and a frame that does not come is known at once.
+The devices are stepped deterministically (tests/integration/_can.py: the rig of every CAN test).
 One test serves the devices from a background thread instead, as ``nldamp can-sim`` does.
 
 Why the scenario is compared with a *delayed* simulation: a CST drive applies an RPDO at the SYNC
@@ -19,11 +18,9 @@ the same; the overshoot is larger (the price of the delay, written down in the R
 
 from __future__ import annotations
 
-import math
-import time
 import uuid
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 
 import can
 import numpy as np
@@ -34,120 +31,19 @@ from nldamp.clock import LockstepClock
 from nldamp.control import PRESETS
 from nldamp.errors import BackendError, ConfigError, DeviceFault
 from nldamp.hal import registry
-from nldamp.hal.base import ForceSensor, Robot
-from nldamp.hal.can.backend import CanBackend, CanForceSensor, CanRobot
+from nldamp.hal.can.backend import CanBackend
 from nldamp.hal.can.codec import DriveState, JointScale
 from nldamp.hal.can.config import EXAMPLE_SCALE, AtiConfig, CanConfig
 from nldamp.runtime.record import LoopState
 from nldamp.runtime.safety import FaultCode
-from nldamp.sim.can_devices import SimCanDevices, scenario_devices
+from nldamp.sim.can_devices import scenario_devices
 from nldamp.sim.plant import Plant
 from nldamp.sim.scenario import Scenario, simulate, trace_metrics
 from nldamp.sim.sensor import SensorModel
 from nldamp.sim.world import SimWorld
-from nldamp.testing.contract import ForceSensorContract, RobotContract
+from tests.integration._can import NODES, Rig, make_rig
 
 LAW = PRESETS["nonlinear_damping"]
-NODES = (1, 2, 3)
-
-
-class SteppedBus(can.BusABC):  # type: ignore[misc]
-    """A virtual bus whose receive first steps the devices on the same channel."""
-
-    def __init__(self, channel: str) -> None:
-        self._inner = can.Bus(interface="virtual", channel=channel)
-        self.devices: list[SimCanDevices] = []
-        self.dead = False  #: the devices stopped answering (their process died)
-        self.fail_send: set[int] = set()  #: IDs whose next send fails (a full transmit queue)
-        self.fail_recv = False  #: receiving fails (the interface went down)
-        super().__init__(channel=channel)
-        self.channel_info = f"virtual {channel[:8]}"
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if msg.arbitration_id in self.fail_send:
-            self.fail_send.discard(msg.arbitration_id)
-            raise can.CanOperationError("Transmit buffer full [Error Code 105]")
-        self._inner.send(msg, timeout)
-
-    def _pump(self) -> can.Message | None:
-        if not self.dead:
-            for d in self.devices:
-                d.process_pending()
-        return self._inner.recv(0.0)  # type: ignore[no-any-return]
-
-    def recv(self, timeout: float | None = None) -> can.Message | None:
-        if self.fail_recv:
-            raise can.CanOperationError("Network is down [Error Code 100]")
-        msg = self._pump()
-        if msg is None and timeout:  # canopen's receive thread: do not spin
-            time.sleep(min(timeout, 1e-4))
-            msg = self._pump()
-        return msg
-
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        return self.recv(timeout), False
-
-    def shutdown(self) -> None:
-        self._inner.shutdown()
-        super().shutdown()
-
-
-@dataclass
-class Rig:
-    clock: LockstepClock
-    config: CanConfig
-    world: SimWorld
-    devices: list[SimCanDevices]
-    buses: list[SteppedBus]
-    robot: CanRobot | None = None
-    sensor: CanForceSensor | None = None
-    closers: list[Callable[[], None]] = field(default_factory=list)
-
-    @property
-    def arm(self) -> SimCanDevices:
-        return self.devices[0]
-
-    def open(self, **options: object) -> tuple[CanRobot, CanForceSensor]:
-        kw: dict[str, object] = {"config": self.config, "clock": self.clock, "bus": list(self.buses)}
-        kw.update(options)
-        robot, sensor = registry.get("can").open(**kw)
-        assert isinstance(robot, CanRobot) and isinstance(sensor, CanForceSensor)
-        self.robot, self.sensor = robot, sensor
-        return robot, sensor
-
-    def close(self) -> None:
-        for close in self.closers:
-            close()
-        for dev in (self.robot, self.sensor):
-            if dev is not None:
-                dev.close()
-        for bus in self.buses:
-            bus.shutdown()
-        for d in self.devices:
-            d.bus.shutdown()
-
-
-def make_rig(rate: float = 500.0, joint_buses: tuple[int, ...] = (0, 0, 0), sensor_bus: int = 0,
-             sensor_model: SensorModel | None = None, record: bool = False, scenario: Scenario | None = None,
-             **config: object) -> Rig:
-    """Devices of the paper arm on virtual buses (joint j on bus joint_buses[j], the sensor on
-    sensor_bus), and the config of a master for them (lockstep: a long response timeout, which
-    only a lost frame waits for)."""
-    clock = LockstepClock()
-    period = 1.0 / rate
-    sc = scenario or Scenario()
-    channels = [uuid.uuid4().hex for _ in range(1 + max(*joint_buses, sensor_bus))]
-    first = scenario_devices([can.Bus(interface="virtual", channel=ch) for ch in channels], sc, period=period,
-                             sensor_model=sensor_model or SensorModel(), clock=clock, record=record,
-                             joint_buses=joint_buses, sensor_bus=sensor_bus)
-    assert first.arm is not None
-    buses = [SteppedBus(ch) for ch in channels]
-    for bus in buses:
-        bus.devices.extend(first.peers)  # an arm over several buses advances once all have had SYNC
-    options: dict[str, object] = {"period": period, "response_timeout": 1.0, "sdo_timeout": 0.2,
-                                  "sensor_bus": sensor_bus, **config}
-    cfg = CanConfig.make(NODES, EXAMPLE_SCALE, buses=joint_buses, **options)
-    return Rig(clock, cfg, first.arm.world, first.peers, buses)
 
 
 @pytest.fixture
@@ -340,7 +236,7 @@ def test_devices_served_by_a_thread_as_can_sim_does() -> None:
 
 
 # ============================================================================================
-# faults (DESIGN §5): every one ends in a safe stop of the whole arm, latched until a reset
+# faults (docs/architecture.md): every one ends in a safe stop of the whole arm, latched until a reset
 
 
 def _session(r: Rig, sensor_model: SensorModel | None = None) -> Session:
@@ -560,45 +456,3 @@ def test_a_noisy_real_sensor_runs_through_the_kalman_filter() -> None:
         assert metrics.final_force_n == pytest.approx(20.0, abs=1.0)
     finally:
         r.close()
-
-
-# ============================================================================================
-# the Robot / ForceSensor contract
-
-
-class _CanContract:
-    rigs: list[Rig]
-
-    @pytest.fixture(autouse=True)
-    def _cleanup(self) -> Iterator[None]:
-        self.rigs = []
-        yield
-        for r in self.rigs:
-            r.close()
-
-    def _open(self, max_age: float) -> tuple[Rig, CanRobot, CanForceSensor]:
-        r = make_rig()
-        self.rigs.append(r)
-        robot, sensor = r.open(max_age=max_age if math.isfinite(max_age) else 1e9)
-        return r, robot, sensor
-
-    def advance(self, clock: LockstepClock) -> None:
-        clock.sleep_until(clock.now() + 2e-3)
-
-
-class TestCanRobot(_CanContract, RobotContract):
-    def make_robot(self, max_age: float = math.inf) -> tuple[Robot, LockstepClock]:
-        r, robot, _ = self._open(max_age)
-        return robot, r.clock
-
-    def _freeze(self, robot: Robot) -> None:
-        self.rigs[-1].buses[0].dead = True
-
-
-class TestCanForceSensor(_CanContract, ForceSensorContract):
-    def make_sensor(self, max_age: float = math.inf) -> tuple[ForceSensor, LockstepClock]:
-        r, _, sensor = self._open(max_age)
-        return sensor, r.clock
-
-    def _freeze(self, sensor: ForceSensor) -> None:
-        self.rigs[-1].buses[0].dead = True

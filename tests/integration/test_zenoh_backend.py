@@ -1,15 +1,14 @@
 """The simulator over Zenoh (nldamp.sim.zenoh_sim, `nldamp sim`) and the zenoh backend, on real Zenoh
-sessions with a loopback-only config (DESIGN §4): the wire, the contract, the paper scenario through a
-separate simulator process equal to the in-process run, the simulator dying, malformed requests."""
+sessions with a loopback-only config (docs/architecture.md): the wire, the paper scenario through a separate
+simulator process equal to the in-process run, the simulator dying, malformed requests. The Robot / ForceSensor
+contract: tests/contract/test_zenoh_backend.py."""
 
 from __future__ import annotations
 
 import json
-import math
 import signal
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -20,39 +19,20 @@ from nldamp.clock import LockstepClock
 from nldamp.control import PRESETS
 from nldamp.errors import ConfigError
 from nldamp.hal import registry
-from nldamp.hal.base import ForceSensor, Robot
 from nldamp.hal.zenoh.backend import ZenohForceSensor, ZenohRobot
 from nldamp.hal.zenoh.session import loopback_config, open_session
 from nldamp.hal.zenoh.wire import MAGIC_STEP, Op, State, Step, ZenohError, decode_state, decode_step, step_key
 from nldamp.runtime.record import LoopState
 from nldamp.runtime.safety import FaultCode
 from nldamp.sim.scenario import Scenario
-from nldamp.sim.world import SimWorld
-from nldamp.sim.zenoh_sim import ZenohSim
-from nldamp.testing.contract import ForceSensorContract, RobotContract
-from tests.integration._zenoh import endpoint, make_world, sim_process
+from tests.integration._zenoh import Server, endpoint, make_world, serve, sim_process
 
 LAW = PRESETS["nonlinear_damping"]
 
 
-@dataclass
-class Server:
-    endpoint: str
-    world: SimWorld
-    sim: ZenohSim
-    session: object
-
-    def close(self) -> None:
-        self.sim.close()
-        self.session.close()  # type: ignore[attr-defined]
-
-
 @pytest.fixture
 def server() -> Iterator[Server]:
-    ep = endpoint()
-    session = open_session(listen=ep)
-    world = make_world()
-    s = Server(ep, world, ZenohSim(world, session), session)
+    s = serve()
     yield s
     s.close()
 
@@ -201,46 +181,3 @@ def test_the_simulator_dying_stops_the_arm_within_a_few_periods() -> None:
     finally:
         proc.kill()
         proc.wait(timeout=10)
-
-
-# ============================================================================================
-# the contract
-
-
-class _ZenohContract:
-    servers: list[Server]
-    devices: list[ZenohRobot | ZenohForceSensor]
-
-    @pytest.fixture(autouse=True)
-    def _servers(self) -> Iterator[None]:
-        self.servers, self.devices = [], []
-        yield
-        for d in self.devices:  # a contract test closes the device it checks; its partner is closed here
-            d.close()           # (a Zenoh session left open keeps the process from exiting)
-        for s in self.servers:
-            s.close()
-
-    def _open(self, max_age: float) -> tuple[ZenohRobot, ZenohForceSensor, LockstepClock]:
-        ep = endpoint()
-        session = open_session(listen=ep)
-        world = make_world()
-        self.servers.append(Server(ep, world, ZenohSim(world, session), session))
-        clock = LockstepClock()
-        robot, sensor = _open(ep, clock, max_age=max_age if math.isfinite(max_age) else 1e9, timeout=0.05)
-        self.devices += [robot, sensor]
-        return robot, sensor, clock
-
-    def _freeze(self, device: object) -> None:
-        self.servers[-1].sim.paused = True
-
-
-class TestZenohRobot(_ZenohContract, RobotContract):
-    def make_robot(self, max_age: float = math.inf) -> tuple[Robot, LockstepClock]:
-        robot, _, clock = self._open(max_age)
-        return robot, clock
-
-
-class TestZenohForceSensor(_ZenohContract, ForceSensorContract):
-    def make_sensor(self, max_age: float = math.inf) -> tuple[ForceSensor, LockstepClock]:
-        _, sensor, clock = self._open(max_age)
-        return sensor, clock

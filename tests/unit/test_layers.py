@@ -40,6 +40,7 @@ def test_the_import_contracts_hold() -> None:
 @pytest.mark.parametrize(("module", "planted", "contract", "edge"), [
     ("model/base.py", "import nldamp.cli", "layers", "nldamp.model.base -> nldamp.cli"),  # the bottom to the top
     ("runtime/safety.py", "import nldamp.sim.plant", "layers", "nldamp.runtime.safety -> nldamp.sim.plant"),
+    ("app/session.py", "import nldamp.testing", "layers", "nldamp.app.session -> nldamp.testing"),  # test code
     ("sim/world.py", "from nldamp.hal.zenoh import backend", "sim-uses-protocols",
      "nldamp.sim.world -> nldamp.hal.zenoh.backend"),
 ])
