@@ -4,9 +4,9 @@ A backend — built in, or a third party's registered in the entry-point group `
 (:mod:`nldamp.hal.registry`) — subclasses :class:`RobotContract` and :class:`ForceSensorContract` in one of its
 test modules and implements their hooks: ``make_robot`` / ``make_sensor`` (a fresh device and the lockstep clock it
 runs on), ``make_biased_sensor`` (one whose samples carry a known bias, for the tare cases), ``freeze`` (a dead
-link); it may set ``period`` (one sample period [s]) and the ``tare_*`` attributes. pytest collects the inherited
-``test_*`` methods (the rules: :mod:`nldamp.testing.contract`). For a package ``mybus`` whose test rig
-``mybus.testing.Rig`` simulates its devices::
+link); it may set ``period`` (one sample period [s]) and the tare attributes (``tare_tolerance``, …). pytest
+collects the inherited ``test_*`` methods (the rules: :mod:`nldamp.testing.contract`). For a package ``mybus``
+whose test rig ``mybus.testing.Rig`` simulates its devices::
 
     import math
 

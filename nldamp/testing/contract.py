@@ -195,7 +195,7 @@ class RobotContract(_Contract):
 
 class ForceSensorContract(_Contract):
     """The ForceSensor rules; a subclass implements :meth:`make_sensor`, :meth:`make_biased_sensor` and
-    :meth:`~_Contract.freeze`, and sets the ``tare_*`` attributes its sensor needs."""
+    :meth:`~_Contract.freeze`, and sets the tare attributes below that its sensor needs."""
 
     #: samples averaged by each tare (the loop's ``tare_samples``)
     tare_samples: int = 100
