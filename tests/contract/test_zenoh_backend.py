@@ -26,11 +26,11 @@ from tests.integration._zenoh import Server, endpoint, serve, sim_process
 class _Zenoh:
     server: Server
 
-    def connect(self, ep: str, max_age: float) -> tuple[Robot, ForceSensor, LockstepClock]:
+    def connect(self, ep: str, max_age: float, timeout: float = 0.05) -> tuple[Robot, ForceSensor, LockstepClock]:
         """Both devices of the robot on ``ep``; the one not under test is closed after the test (a Zenoh session
-        left open keeps the process from exiting)."""
+        left open keeps the process from exiting). ``timeout``: of each step request [s]."""
         clock = LockstepClock()
-        robot, sensor = registry.get("zenoh").open(clock=clock, connect=ep, timeout=0.05,
+        robot, sensor = registry.get("zenoh").open(clock=clock, connect=ep, timeout=timeout,
                                                    max_age=max_age if math.isfinite(max_age) else 1e9)
         self.add_cleanup(robot.close)  # type: ignore[attr-defined]  # the contract's
         self.add_cleanup(sensor.close)  # type: ignore[attr-defined]
@@ -70,5 +70,6 @@ class TestZenohForceSensor(_Zenoh, ForceSensorContract):
                 raise AssertionError(f"nldamp sim exited with {proc.returncode}: {err}")
 
         self.add_cleanup(stop)
-        _, sensor, clock = self.connect(ep, math.inf)
+        # another process on a loaded 2-core machine may answer a lockstep step late: give it a second, not 50 ms
+        _, sensor, clock = self.connect(ep, math.inf, timeout=1.0)
         return sensor, clock, REAL_SENSOR.bias
