@@ -7,7 +7,7 @@ state (imports, heap, real-time settings):
 
 1. reference: a bare Python loop on absolute deadlines start + k·T (RealTimeClock.sleep_until: sleep
    to 150 µs before the deadline, then spin), GC off, an empty body — what Python itself can do here
-   (DESIGN.md §4);
+   (docs/benchmarks.md, reference figures);
 2. loop: the product loop, ``sim_session(Scenario(duration=D), PRESETS[law], 1000, lockstep=False,
    ideal=False).run()`` — the in-process simulator with a noisy sensor and the Kalman filter, in
    real time: the same ControlLoop a robot runs;
@@ -515,7 +515,7 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.perf_counter() - t_start
     load1 = os.getloadavg()
     notes = [
-        "DESIGN §4 reference figure for this machine: a bare Python 1 kHz loop (sleep to 150 µs before the "
+        "docs/benchmarks.md reference figure for this machine: a bare Python 1 kHz loop (sleep to 150 µs before the "
         "deadline, then spin; GC off) within 0.3 µs of its deadlines at p99, with rare 1.5 ms outliers",
         *(f"{name} chunks (p99 µs each, in order; interleaved with the runs): "
           + ", ".join(_fmt(c["p99"]) for c in raws[name]["chunks"]) for name in refs),

@@ -442,7 +442,7 @@ def main(argv: list[str] | None = None) -> int:
 
     overhead = _timer_overhead()
     notes.append(f"timer floor: one perf_counter_ns pair costs {overhead * 1e6:.3f} µs (included in µs/call)")
-    notes.append("DESIGN §4 reference figures for this machine: Pinocchio M, C+G, J ≈ 4 µs; a naive numpy "
+    notes.append("docs/benchmarks.md reference figures for this machine: Pinocchio M, C+G, J ≈ 4 µs; a naive numpy "
                  "version ≈ 150 µs; MuJoCo RK4 0.1 ms ≈ 110,000 steps/s on one core")
     wall = time.perf_counter() - t_start
     load1 = os.getloadavg()

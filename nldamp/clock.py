@@ -47,7 +47,7 @@ class RealTimeClock:
     on the deadline: sleep, then spin.
 
     The OS wakes a sleeping thread late by tens to hundreds of µs, so the clock sleeps until
-    ``spin`` seconds before the deadline and busy-waits the rest. DESIGN.md §4 measured 0.3 µs at
+    ``spin`` seconds before the deadline and busy-waits the rest. docs/benchmarks.md gives 0.3 µs at
     p99 with 150 µs on a quiet day; on this shared VM time.sleep has woken 350 µs late at p99,
     and a bare loop's p99 went from 142 µs (spin 150 µs) to 5 µs (300 µs): hence the default.
     """

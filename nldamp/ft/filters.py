@@ -161,7 +161,7 @@ class WrenchKalman:
     accepted=False, d2 = NaN; such samples are counted in :attr:`nonfinite` and do not count
     towards re-initialisation (nothing may be re-initialised on a NaN). Until the first finite
     sample initialises the filter, value and rate are NaN: there is no estimate, and the
-    output must not be read as zero force (DESIGN.md §5).
+    output must not be read as zero force (docs/architecture.md, the fault table).
 
     Counters: :attr:`rejections` and :attr:`reinits` per axis, :attr:`nonfinite` samples.
     """

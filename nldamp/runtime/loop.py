@@ -5,8 +5,9 @@ F/T chain, step the :class:`~nldamp.control.ForceController`, let the supervisor
 write the torques. The clock is injected: :class:`~nldamp.clock.RealTimeClock` on a robot,
 :class:`~nldamp.clock.LockstepClock` in simulation and tests.
 
-Faults (DESIGN.md §5) are latched: the loop switches to a safe stop, records the fault with the
-last cycles from its ring buffer, and stays stopped until :meth:`ControlLoop.reset`.
+Faults (docs/architecture.md, the fault table) are latched: the loop switches to a safe stop,
+records the fault with the last cycles from its ring buffer, and stays stopped until
+:meth:`ControlLoop.reset`.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The safety supervisor: limits, fault records and the safe stop (DESIGN.md §5).
+"""The safety supervisor: limits, fault records and the safe stop (docs/architecture.md, the fault table).
 
 A fault is latched: once raised, the loop stops the arm and stays stopped until an explicit
 reset. The safe stop never jumps: it blends the last commanded torque into gravity compensation

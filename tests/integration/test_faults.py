@@ -1,5 +1,5 @@
-"""Every fault of DESIGN.md §5 that concerns sensors, joints, limits and overruns, injected through
-the in-process backend, and the reaction: hold, never zero; safe stop without a jump; latched."""
+"""Every fault of docs/architecture.md's fault table that concerns sensors, joints, limits and overruns,
+injected through the in-process backend, and the reaction: hold, never zero; safe stop without a jump; latched."""
 
 from __future__ import annotations
 

@@ -74,7 +74,7 @@ def test_third_party_backends_come_from_entry_points(tmp_path: Path, monkeypatch
 
 
 def test_sigterm_leaves_the_loop_stops_the_arm_and_exits_0() -> None:
-    """DESIGN §5: SIGTERM — leave the loop, command the safe state, close the backends."""
+    """docs/architecture.md, the fault table: SIGTERM — leave the loop, command the safe state, close the backends."""
     # a short run first fills numba's cache, so that the signal finds the loop running, not compiling
     subprocess.run([sys.executable, "-m", "nldamp.cli", "run", "--duration", "0.01", "--json"], check=True,
                    capture_output=True, timeout=300)

@@ -1,5 +1,5 @@
 """The simulator over Zenoh (nldamp.sim.zenoh_sim, `nldamp sim`) and the zenoh backend, on real Zenoh
-sessions with a loopback-only config (DESIGN §4): the wire, the contract, the paper scenario through a
+sessions with a loopback-only config (docs/zenoh.md): the wire, the contract, the paper scenario through a
 separate simulator process equal to the in-process run, the simulator dying, malformed requests."""
 
 from __future__ import annotations

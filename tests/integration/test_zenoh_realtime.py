@@ -137,7 +137,7 @@ def test_a_real_time_run_at_1_khz_through_the_simulator_process_completes_with_i
     assert sim["published"] >= 300 and sim["refused"] == 0 and sim["holds"] == 0
     assert set(sim["response_us"]) == {"p50", "p99", "max"}
     if report["faults"]:
-        # this machine's round trip is most of a 1 ms period (README): a stop may follow commands that
+        # this machine's round trip is most of a 1 ms period (docs/benchmarks.md): a stop may follow commands that
         # missed their ticks, never a run that kept to them
         assert sim["missed"] > 0, report["faults"]
     else:

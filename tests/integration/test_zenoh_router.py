@@ -191,7 +191,7 @@ def test_a_run_through_the_router_with_the_robot_and_simulator_certificates(
     report = json.loads(run.stdout)
     assert report["cycles"] == (100 if mode else 200)
     if mode and run.returncode == 1:
-        # real time through a TLS router is at this machine's edge (README): a safe stop may follow
+        # real time through a TLS router is at this machine's edge (docs/benchmarks.md): a safe stop may follow
         # commands that missed their ticks, never a run that kept to them
         assert json.loads(out.splitlines()[-1])["missed"] > 0, report["faults"]
     else:

@@ -1,4 +1,4 @@
-"""The closed-form planar arm, tested by its properties (DESIGN.md §3): analytic derivatives
+"""The closed-form planar arm, tested by its properties (docs/architecture.md, the style): analytic derivatives
 against finite differences, M symmetric positive definite, Ṁ − 2C_m skew-symmetric, G the
 gradient of the potential energy, and energy conserved without input."""
 

@@ -1,4 +1,4 @@
-"""Zenoh sessions that stay on loopback unless told otherwise (DESIGN §4: Zenoh's default
+"""Zenoh sessions that stay on loopback unless told otherwise (docs/zenoh.md: Zenoh's default
 config scouts by multicast and listens on every interface)."""
 
 from __future__ import annotations
