@@ -1,5 +1,5 @@
 """The simulator over Zenoh (nldamp.sim.zenoh_sim, `nldamp sim`) and the zenoh backend, on real Zenoh
-sessions with a loopback-only config (docs/architecture.md): the wire, the paper scenario through a separate
+sessions with a loopback-only config (docs/zenoh.md): the wire, the paper scenario through a separate
 simulator process equal to the in-process run, the simulator dying, malformed requests. The Robot / ForceSensor
 contract: tests/contract/test_zenoh_backend.py."""
 
