@@ -35,7 +35,7 @@ from nldamp.control import PRESETS
 from nldamp.hal import registry
 from nldamp.hal.can.busplan import Bus
 from nldamp.hal.can.config import EXAMPLE_SCALE, CanConfig
-from nldamp.sim.can_devices import SimCanDevices, scenario_devices
+from nldamp.sim.can.devices import SimCanDevices, scenario_devices
 from nldamp.sim.plant import Plant
 from nldamp.sim.scenario import Scenario, simulate
 from nldamp.sim.sensor import SensorModel

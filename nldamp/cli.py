@@ -768,8 +768,8 @@ def cmd_can_sim(args: argparse.Namespace) -> int:
 
     import can
 
-    from nldamp.clock import RealTimeClock
-    from nldamp.sim.can_devices import SyncClock, scenario_devices, serve
+    from nldamp.clock import RealTimeClock, SyncClock
+    from nldamp.sim.can.devices import scenario_devices, serve
     from nldamp.sim.sensor import REAL_SENSOR, SensorModel
 
     scenario = Scenario(gap=args.gap, tilt=args.tilt)

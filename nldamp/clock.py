@@ -11,14 +11,16 @@ import threading
 import time
 from typing import Protocol
 
-__all__ = ["Clock", "DeviceClock", "LockstepClock", "RealTimeClock"]
+from nldamp.errors import ConfigError
+
+__all__ = ["Clock", "DeviceClock", "LockstepClock", "RealTimeClock", "SyncClock"]
 
 
 class Clock(Protocol):
     """Seconds on one monotonic time line shared by the loop and its backends.
 
-    Implementations: :class:`RealTimeClock`, :class:`LockstepClock` and
-    :class:`DeviceClock`; a clock paced by a device also has ``grid(t)``, the tick the loop's deadlines
+    Implementations: :class:`RealTimeClock`, :class:`LockstepClock`, :class:`DeviceClock` and
+    :class:`SyncClock`; a clock paced by a device also has ``grid(t)``, the tick the loop's deadlines
     start from.
     """
 
@@ -40,6 +42,27 @@ class LockstepClock:
 
     def sleep_until(self, deadline: float) -> None:
         self._t = max(self._t, float(deadline))
+
+
+class SyncClock:
+    """Time that moves only when the owner of a time base says so, e.g. simulated devices one
+    communication cycle period per SYNC (:meth:`advance`): in a lockstep run across processes the
+    devices' heartbeats and timeouts then count SYNC periods, as the master's lockstep clock does,
+    whatever the machine's speed. (Without SYNC time stands still: a master that dies is noticed
+    only by a real-time run.)"""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def now(self) -> float:
+        return self.t
+
+    def advance(self, dt: float) -> None:
+        """One step of the time base: ``dt`` [s] later."""
+        self.t += dt
+
+    def sleep_until(self, deadline: float) -> None:
+        raise ConfigError("SyncClock moves with its time base only (advance): nothing sleeps on it")
 
 
 class RealTimeClock:

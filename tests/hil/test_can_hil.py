@@ -31,7 +31,7 @@ import pytest
 from nldamp.app.session import backend_session
 from nldamp.control import PRESETS
 from nldamp.hal.can.busplan import Bus
-from nldamp.hal.can.codec import HEARTBEAT_BASE, SYNC_ID
+from nldamp.hal.can.canopen301 import HEARTBEAT_BASE, SYNC_ID
 from nldamp.hal.can.config import EXAMPLE_SCALE, CanConfig
 from nldamp.sim.scenario import Scenario
 from tests.hil.vm import require_vcan, run_with_vcan

@@ -1,6 +1,6 @@
 """Run a command where SocketCAN ``vcan`` exists: natively if this kernel has it, else in a QEMU VM.
 
-This machine's kernel has no CAN (``socket(AF_CAN, ...)`` fails with errno 97, DESIGN.md §4), so the
+This machine's kernel has no CAN (``socket(AF_CAN, ...)`` fails with errno 97, docs/can.md), so the
 HIL tests boot Debian's own kernel (package ``linux-image-amd64``) under QEMU software emulation with
 virtme-ng. The guest's root is the host's ``/`` (read-only, over 9p), so it runs the same venv and
 checkout; only the ``rwdir`` given to :func:`run_with_vcan` is writable and seen by the host. The

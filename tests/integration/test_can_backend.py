@@ -1,5 +1,6 @@
 """The SocketCAN backend (nldamp.hal.can) against the simulated devices, in-process, on python-can's
-``virtual`` bus: set-up, the paper scenario through ControlLoop, every CAN fault of DESIGN §5.
+``virtual`` bus: set-up, the paper scenario through ControlLoop, every CAN fault of the fault table
+(docs/architecture.md).
 
 The devices are stepped deterministically: the master's bus is a real python-can virtual bus
 whose ``recv`` first lets the devices handle what is queued on theirs (:class:`SteppedBus`) — no
@@ -36,11 +37,12 @@ from nldamp.errors import BackendError, ConfigError, DeviceFault
 from nldamp.hal import registry
 from nldamp.hal.base import ForceSensor, Robot
 from nldamp.hal.can.backend import CanBackend, CanForceSensor, CanRobot
-from nldamp.hal.can.codec import DriveState, JointScale
+from nldamp.hal.can.cia402 import DriveState
 from nldamp.hal.can.config import EXAMPLE_SCALE, AtiConfig, CanConfig
+from nldamp.hal.can.scaling import JointScale
 from nldamp.runtime.record import LoopState
 from nldamp.runtime.safety import FaultCode
-from nldamp.sim.can_devices import SimCanDevices, scenario_devices
+from nldamp.sim.can.devices import SimCanDevices, scenario_devices
 from nldamp.sim.plant import Plant
 from nldamp.sim.scenario import Scenario, simulate, trace_metrics
 from nldamp.sim.sensor import SensorModel
@@ -340,7 +342,7 @@ def test_devices_served_by_a_thread_as_can_sim_does() -> None:
 
 
 # ============================================================================================
-# faults (DESIGN §5): every one ends in a safe stop of the whole arm, latched until a reset
+# faults (docs/architecture.md, fault table): every one ends in a safe stop of the whole arm, latched until a reset
 
 
 def _session(r: Rig, sensor_model: SensorModel | None = None) -> Session:

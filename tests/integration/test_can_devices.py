@@ -1,11 +1,11 @@
-"""The simulated CAN devices (nldamp.sim.can_devices) on python-can's in-process ``virtual`` bus.
+"""The simulated CAN devices (nldamp.sim.can) on python-can's in-process ``virtual`` bus.
 
 Two kinds of master, no mocks:
 
 * an independent one, the ``canopen`` package as a plain SDO client/NMT master (its own Bus and
   notifier thread), with the devices served by a background thread; time is a LockstepClock the
   test moves, so nothing waits on the wall clock except thread hand-offs;
-* a raw python-can Bus speaking the codec's frames, with the devices stepped deterministically
+* a raw python-can Bus speaking the frames of nldamp.hal.can, with the devices stepped deterministically
   by ``process_pending()`` — the lockstep cycle, the ATI sensor and every fault injection.
 """
 
@@ -30,23 +30,12 @@ from nldamp.errors import ConfigError, FrameError
 from nldamp.ft.chain import ChainParams, WrenchChain
 from nldamp.ft.filters import PassThrough
 from nldamp.ft.frames import SensorMounting, ToolLoad, planar_tool_pose, sensor_to_base
-from nldamp.hal.can.codec import (
+from nldamp.hal.can.ati import (
     ATI_STATUS_ANY_ERROR,
-    MODE_CST,
-    RPDO1_MAPPING,
-    TPDO1_MAPPING,
-    TPDO2_MAPPING,
     AtiOp,
     AtiSample,
-    DriveState,
-    Frame,
-    JointScale,
-    NmtCommand,
-    NmtState,
     ati_gauges_to_wrench,
     ati_status_errors,
-    classify,
-    counts_per_s_to_rad_per_s,
     decode_ati_calibration,
     decode_ati_counts,
     decode_ati_firmware,
@@ -54,36 +43,46 @@ from nldamp.hal.can.codec import (
     decode_ati_serial,
     decode_ati_sg,
     decode_ati_units,
+    encode_ati_request,
+)
+from nldamp.hal.can.canopen301 import (
+    EMCY_HEARTBEAT,
+    EMCY_PDO_LENGTH,
+    NmtCommand,
+    NmtState,
     decode_emcy,
     decode_heartbeat,
+    encode_heartbeat,
+    encode_nmt,
+    encode_sync,
+)
+from nldamp.hal.can.cia402 import (
+    DEVICE_TYPE_SERVO,
+    MODE_CST,
+    RPDO1_MAPPING,
+    SUPPORTED_MODES_CST,
+    TPDO1_MAPPING,
+    TPDO2_MAPPING,
+    DriveState,
     decode_tpdo1,
     decode_tpdo2,
     drive_state,
-    encode_ati_request,
-    encode_heartbeat,
-    encode_nmt,
     encode_rpdo1,
-    encode_sync,
-    from_message,
+    next_drive_state,
+)
+from nldamp.hal.can.classify import classify
+from nldamp.hal.can.frame import Frame, from_message, to_message
+from nldamp.hal.can.scaling import (
+    JointScale,
+    counts_per_s_to_rad_per_s,
     permille_to_torque,
     rad_per_s_to_counts_per_s,
     rad_to_counts,
-    to_message,
 )
-from nldamp.sim.can_devices import (
-    DEVICE_TYPE_SERVO,
-    EMCY_HEARTBEAT,
-    EMCY_PDO_LENGTH,
-    SIM_VENDOR_ID,
-    SUPPORTED_MODES_CST,
-    DriveConfig,
-    SimAtiSensor,
-    SimCanArm,
-    SimCanDevices,
-    drive_object_dictionary,
-    next_drive_state,
-    scenario_devices,
-)
+from nldamp.sim.can.arm import SimCanArm
+from nldamp.sim.can.ati import SimAtiSensor
+from nldamp.sim.can.devices import SimCanDevices, scenario_devices
+from nldamp.sim.can.od import SIM_VENDOR_ID, DriveConfig, drive_object_dictionary
 from nldamp.sim.contact import FlatWorkpiece
 from nldamp.sim.plant import Plant
 from nldamp.sim.scenario import Scenario
@@ -275,7 +274,7 @@ def test_canopen_master_reads_identity_and_mapping_and_writes_objects(canopen_ri
         assert node.sdo.upload(0x1008, 0) == b"nldamp simulated CiA 402 drive"  # segmented transfer
         assert _u32(node, 0x6502) == SUPPORTED_MODES_CST and SUPPORTED_MODES_CST & 1 << 9
         assert _u32(node, 0x6076) == 3000  # 300 N m at the joint / gear 100 → 3 N m motor [mN m]
-        # PDO parameters as drives ship them = the codec's tables, COB-IDs at their defaults
+        # PDO parameters as drives ship them = the tables of nldamp.hal.can.cia402, COB-IDs at their defaults
         for comm, mapping, cob in ((0x1400, RPDO1_MAPPING, 0x202), (0x1800, TPDO1_MAPPING, 0x182),
                                    (0x1801, TPDO2_MAPPING, 0x282)):
             assert _u32(node, comm, 1) & 0x7FF == cob and not _u32(node, comm, 1) & 1 << 31
@@ -524,8 +523,8 @@ def test_state_machine_transitions() -> None:
 
 
 def test_ati_sensor_wrench_equals_the_plants_through_the_chain() -> None:
-    """Gauges from the plant's contact wrench (bias, tool weight, mounting) decoded with the codec
-    and the matrix the sensor sends, through WrenchChain(PassThrough) with the model's bias, give
+    """Gauges from the plant's contact wrench (bias, tool weight, mounting) decoded with
+    nldamp.hal.can.ati and the matrix the sensor sends, through WrenchChain(PassThrough) with the model's bias, give
     the plant's F_s to within the gauge quantisation: ±½ count per gauge."""
     sc = Scenario()
     tip = sc.arm.pose(np.array(sc.q0))

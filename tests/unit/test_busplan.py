@@ -1,5 +1,5 @@
 """The bus plan (nldamp.hal.can.busplan): worst-case frame lengths, the cyclic frame set and the
-load of the DESIGN §4 cases, checked against numbers computed by hand in the comments.
+load of the cases of docs/can.md (bus budget), checked against numbers computed by hand in the comments.
 
 Hand figures (worst-case stuffing, 3-bit interframe space included), classic CAN at 1 Mbit/s:
   SYNC (0 B) 55, RPDO1/TPDO1 (4 B) 95, TPDO2 (8 B) 135, heartbeat (1 B) 65,
@@ -21,7 +21,8 @@ from nldamp.hal.can.busplan import (
     fd_frame_bits,
     plan_buses,
 )
-from nldamp.hal.can.codec import Frame, FrameKind, classify
+from nldamp.hal.can.classify import classify
+from nldamp.hal.can.frame import Frame, FrameKind
 
 CAN0, CAN1 = Bus("can0"), Bus("can1")
 FD0 = Bus("can0", 1_000_000, 5_000_000)
@@ -30,7 +31,7 @@ MASTER = 0x7F
 
 
 def test_classic_frame_bits() -> None:
-    # 44 + 8n + 3 + ⌊(34 + 8n − 1)/4⌋; n = 8: 44 + 64 + 3 + 24 = 135 (DESIGN §4)
+    # 44 + 8n + 3 + ⌊(34 + 8n − 1)/4⌋; n = 8: 44 + 64 + 3 + 24 = 135 (docs/can.md)
     assert classic_frame_bits(8) == 135
     assert [classic_frame_bits(n) for n in range(9)] == [55, 65, 75, 85, 95, 105, 115, 125, 135]
     assert 1_000_000 // classic_frame_bits(8) == 7407  # "≈ 7,400 frames/s at 1 Mbit/s"
@@ -92,7 +93,7 @@ def test_accepted_loads(name: str, kwargs: dict[str, object], loads: dict[str, f
 
 
 @pytest.mark.parametrize(("kwargs", "message"), [
-    # DESIGN §4: one 1 Mbit/s bus does not carry 3 joints + the F/T sensor at 1 kHz:
+    # docs/can.md: one 1 Mbit/s bus does not carry 3 joints + the F/T sensor at 1 kHz:
     # 1335 × 1000 + 2600 = 1,337,600 bit/s → 133.8 %
     (dict(buses=[CAN0], joints=[1, 2, 3], rate_hz=1000, ati_base=BASE), r"bus can0: worst-case load 133\.8 %"),
     # not even the 3 joints alone: 1030 × 1000 + 2600 → 103.3 %, the sensor on its own bus does not help

@@ -30,19 +30,13 @@ import numpy as np
 from nldamp.clock import Clock
 from nldamp.errors import BackendError, ConfigError, SensorFault, StaleData
 from nldamp.hal.base import ForceSensor, Robot
+from nldamp.hal.can.ati import ati_gauges_saturated, ati_status_errors
 from nldamp.hal.can.busplan import Bus, BusPlan
-from nldamp.hal.can.codec import (
-    CW_DISABLE_VOLTAGE,
-    CW_ENABLE_OPERATION,
-    DriveState,
-    NmtCommand,
-    ati_gauges_saturated,
-    ati_status_errors,
-    next_controlword,
-    torque_to_permille,
-)
+from nldamp.hal.can.canopen301 import NmtCommand
+from nldamp.hal.can.cia402 import Command, DriveState, next_controlword
 from nldamp.hal.can.config import CanConfig
 from nldamp.hal.can.master import CanMaster
+from nldamp.hal.can.scaling import torque_to_permille
 from nldamp.hal.can.setup import AtiInfo, DriveInfo, configure_drives, read_ati
 from nldamp.hal.registry import check_options
 from nldamp.model.base import Vec
@@ -90,7 +84,7 @@ class CanRobot(Robot):
     def _write(self, tau: Vec) -> None:
         if self.master.fault is not None:
             raise self.master.fault
-        self.master.send_torques(tau, CW_ENABLE_OPERATION)
+        self.master.send_torques(tau, Command.ENABLE_OPERATION)
 
     def _enable(self, hold: Vec) -> None:
         """Walk every drive to operation enabled, one controlword per period, the holding torque
@@ -114,7 +108,7 @@ class CanRobot(Robot):
             words = {d.node: next_controlword(states[d.node] or DriveState.SWITCH_ON_DISABLED,
                                               DriveState.OPERATION_ENABLED, d.controlword) for d in m.drives}
             m.send_controlwords(words, pm)
-        m.send_controlwords(CW_DISABLE_VOLTAGE)
+        m.send_controlwords(Command.DISABLE_VOLTAGE)
         now = m.states()
         detail = ", ".join(f"drive {d.node}: " + (f"{s.value} (statusword {d.statusword:#06x})" if s is not None else
                                                   "no TPDO this cycle, or not NMT operational (a rebooted drive has "
@@ -128,7 +122,7 @@ class CanRobot(Robot):
         drives ramp down as 0x605A says and end switched on disabled)."""
         self.master.watch_state = False
         if self.master.fault is None:
-            self.master.send_controlwords(CW_DISABLE_VOLTAGE)
+            self.master.send_controlwords(Command.DISABLE_VOLTAGE)
 
     def _close(self) -> None:
         m = self.master

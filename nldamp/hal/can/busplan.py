@@ -1,12 +1,14 @@
 """Which frames go on which bus every control cycle, and the worst-case bus load they make.
 
-Pure computation: the frame set is the one :mod:`nldamp.hal.can.codec` encodes. Per bus and cycle:
-one SYNC (on a bus with drives), per joint RPDO1 (4 bytes), TPDO1 (4 bytes) and TPDO2 (8 bytes),
-and for the ATI sensor one READ_SG request (0 bytes) and its two answers (8 and 6 bytes). Our
-heartbeat and each drive's heartbeat (1 byte) come once per ``heartbeat_period`` and are amortised.
+Pure computation: the frame set is the one :mod:`.canopen301`, :mod:`.cia402` and :mod:`.ati`
+encode. Per bus and cycle: one SYNC (on a bus with drives), per joint RPDO1 (4 bytes), TPDO1 (4
+bytes) and TPDO2 (8 bytes), and for the ATI sensor one READ_SG request (0 bytes) and its two
+answers (8 and 6 bytes). Our heartbeat and each drive's heartbeat (1 byte) come once per
+``heartbeat_period`` and are amortised.
 EMCY and SDO traffic is sporadic and not budgeted: it is what the margin below 70 % is for.
 
-Frame lengths are worst case (maximal bit stuffing), as bus-load budgets are (DESIGN §4):
+Frame lengths are worst case (maximal bit stuffing), as bus-load budgets are (docs/can.md, bus
+budget):
 
 * classic CAN, standard ID, n data bytes: 44 + 8n bits of frame, 3 bits of interframe space and
   up to ⌊(34 + 8n − 1)/4⌋ stuff bits over the 34 + 8n bits from SOF to the end of the CRC;
@@ -34,22 +36,10 @@ from dataclasses import dataclass
 
 from nldamp._validate import positive
 from nldamp.errors import ConfigError
-from nldamp.hal.can.codec import (
-    HEARTBEAT_BASE,
-    NMT_ID,
-    RPDO1_BASE,
-    RPDO1_DLC,
-    SYNC_ID,
-    TPDO1_BASE,
-    TPDO1_DLC,
-    TPDO2_BASE,
-    TPDO2_DLC,
-    AtiOp,
-    FrameKind,
-    ati_id,
-    ati_ids,
-    canopen_ids,
-)
+from nldamp.hal.can.ati import AtiOp, ati_id, ati_ids
+from nldamp.hal.can.canopen301 import HEARTBEAT_BASE, NMT_ID, RPDO1_BASE, SYNC_ID, TPDO1_BASE, TPDO2_BASE, canopen_ids
+from nldamp.hal.can.cia402 import RPDO1_DLC, TPDO1_DLC, TPDO2_DLC
+from nldamp.hal.can.frame import FrameKind
 
 WARN_LOAD = 0.70
 MAX_LOAD = 0.90

@@ -1,4 +1,9 @@
-"""What the SocketCAN backend needs to know about a robot: node IDs, scaling, the sensor, timing.
+"""What the SocketCAN backend needs to know about a robot: per joint its drive's node id, scale and
+name; the sensor; timing.
+
+The joints may have different drives: each :class:`CanJoint` has its own
+:class:`~nldamp.hal.can.scaling.JointScale` (rated torque, counts per revolution, gear ratio,
+direction, zero offset). Without a description every joint has :data:`EXAMPLE_SCALE`.
 
 All values are SI at the joint (N m, rad, s) and validated when built: a bad value is a
 ConfigError naming the field, the value and what is allowed, before anything is sent on a bus.
@@ -13,8 +18,11 @@ from dataclasses import dataclass, field
 
 from nldamp._validate import positive, whole
 from nldamp.errors import ConfigError
+from nldamp.hal.can.ati import ati_ids
 from nldamp.hal.can.busplan import Bus, BusPlan, plan_buses
-from nldamp.hal.can.codec import INT16_MAX, JointScale, ati_ids, interpolation_period
+from nldamp.hal.can.cia402 import interpolation_period
+from nldamp.hal.can.frame import INT16_MAX
+from nldamp.hal.can.scaling import JointScale
 
 #: an example joint scale: 300 N m at 1000 ‰ (a 3 N m motor behind a 100:1 gear), a 17-bit
 #: encoder — 0.48 µrad per count and 0.3 N m per ‰ at the joint. The simulated drives ship with
@@ -24,21 +32,29 @@ EXAMPLE_SCALE = JointScale(rated_torque=300.0, counts_per_rev=2**17, gear_ratio=
 @dataclass(frozen=True)
 class CanJoint:
     """One joint: its drive's CANopen node id, its scaling, the torque the drive may be asked
-    for [N m at the joint] (None: the whole INT16 ‰ range of the drive), and the bus it is on
-    (an index into the backend's buses)."""
+    for [N m at the joint] (None: the whole INT16 ‰ range of the drive), the bus it is on (an
+    index into the backend's buses), and its name (None: known by its number), which errors and
+    logs use."""
 
     node: int
     scale: JointScale
     torque_limit: float | None = None
     bus: int = 0
+    name: str | None = None
 
     def __post_init__(self) -> None:
         whole("joint node id", self.node, 1)
         whole(f"bus of node {self.node}", self.bus)
         if self.node > 127:
             raise ConfigError(f"joint node id must be 1..127, got {self.node}")
+        if not isinstance(self.scale, JointScale):
+            raise ConfigError(f"scale of node {self.node} must be a JointScale, got {self.scale!r}")
         if self.torque_limit is not None:
             positive(f"torque_limit of node {self.node} [N m]", self.torque_limit)
+        if self.name is not None and (not isinstance(self.name, str) or not self.name.strip()
+                                      or not self.name.isprintable()):
+            raise ConfigError(f"name of node {self.node} must be a non-empty printable string or None, "
+                              f"got {self.name!r}")
 
     @property
     def permille_limit(self) -> int:
@@ -100,6 +116,9 @@ class CanConfig:
         nodes = [j.node for j in self.joints]
         if len(set(nodes)) != len(nodes):
             raise ConfigError(f"joint node ids must be distinct, got {nodes}")
+        names = [j.name for j in self.joints if j.name is not None]
+        if len(set(names)) != len(names):
+            raise ConfigError(f"joint names must be distinct, got {names}")
         whole("master_node", self.master_node, 1)
         if self.master_node > 127 or self.master_node in nodes:
             raise ConfigError(f"master_node must be 1..127 and not a drive's id {nodes}, got {self.master_node}")
@@ -128,14 +147,30 @@ class CanConfig:
 
     @classmethod
     def make(cls, nodes: Sequence[int], scales: JointScale | Sequence[JointScale],
-             buses: Sequence[int] | None = None, **options: object) -> CanConfig:
-        """One joint per node id, with one scale for all or one each, on bus 0 or ``buses[i]``."""
-        per = [scales] * len(nodes) if isinstance(scales, JointScale) else list(scales)
-        on = [0] * len(nodes) if buses is None else list(buses)
-        if len(per) != len(nodes) or len(on) != len(nodes):
-            raise ConfigError(f"give one JointScale and one bus per joint ({len(nodes)}), got {len(per)} and {len(on)}")
-        joints = tuple(CanJoint(n, s, bus=b) for n, s, b in zip(nodes, per, on, strict=True))
+             buses: Sequence[int] | None = None, names: Sequence[str | None] | None = None,
+             **options: object) -> CanConfig:
+        """One joint per node id, with one scale for all or one each, on bus 0 or ``buses[i]``,
+        named ``names[i]`` (default: unnamed)."""
+        n = len(nodes)
+        per = [scales] * n if isinstance(scales, JointScale) else list(scales)
+        on = [0] * n if buses is None else list(buses)
+        called = [None] * n if names is None else list(names)
+        if len(per) != n or len(on) != n or len(called) != n:
+            raise ConfigError(f"give one JointScale, one bus and one name per joint ({n}), got {len(per)}, "
+                              f"{len(on)} and {len(called)}")
+        joints = tuple(CanJoint(node, s, bus=b, name=name) for node, s, b, name in zip(nodes, per, on, called,
+                                                                                         strict=True))
         return cls(joints, **options)  # type: ignore[arg-type]
+
+    def joint_label(self, joint: int) -> str:
+        """How errors name joint ``joint`` (0-based): "joint 2", or "joint 2 'elbow'" when named."""
+        name = self.joints[joint].name
+        return f"joint {joint + 1}" + ("" if name is None else f" {name!r}")
+
+    @property
+    def scales(self) -> tuple[JointScale, ...]:
+        """Each joint's scale, in joint order."""
+        return tuple(j.scale for j in self.joints)
 
     @property
     def bus_count(self) -> int:

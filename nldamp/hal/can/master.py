@@ -1,7 +1,7 @@
 """The cyclic path on the buses: one exchange per control period, no SDO, no helper threads.
 
 The joints may be spread over several buses (at 1 kHz three CST drives do not fit one 1 Mbit/s
-bus) and the sensor may be on any of them. An exchange (DESIGN §4 cycle), all in the caller's
+bus) and the sensor may be on any of them. An exchange (docs/can.md, the cycle), all in the caller's
 thread:
 
 1. everything already received is handled first: EMCY, heartbeats and error frames are
@@ -38,47 +38,26 @@ import numpy as np
 
 from nldamp.clock import Clock
 from nldamp.errors import ConfigError, DeviceFault, FrameError
-from nldamp.hal.can.codec import (
-    CW_DISABLE_VOLTAGE,
-    CW_QUICK_STOP,
+from nldamp.hal.can.ati import AtiOp, ati_id, decode_ati_sg_even, decode_ati_sg_odd, encode_ati_request, join_ati_gauges
+from nldamp.hal.can.canopen301 import (
     TPDO1_BASE,
     TPDO2_BASE,
-    AtiOp,
-    DriveState,
     Emcy,
-    FrameKind,
     NmtCommand,
     NmtState,
-    ati_id,
-    classify,
-    counts_per_s_to_rad_per_s,
-    counts_to_rad,
-    decode_ati_sg_even,
-    decode_ati_sg_odd,
     decode_emcy,
     decode_heartbeat,
-    decode_tpdo1,
-    decode_tpdo2,
-    drive_state,
-    encode_ati_request,
     encode_heartbeat,
     encode_nmt,
-    encode_rpdo1,
     encode_sync,
-    from_message,
-    join_ati_gauges,
-    permille_to_torque,
-    to_message,
-    torque_to_permille,
 )
+from nldamp.hal.can.cia402 import Command, DriveState, decode_tpdo1, decode_tpdo2, drive_state, encode_rpdo1
+from nldamp.hal.can.classify import classify
 from nldamp.hal.can.config import CanConfig
+from nldamp.hal.can.frame import FrameKind, from_message, is_bus_off, to_message
+from nldamp.hal.can.scaling import counts_per_s_to_rad_per_s, counts_to_rad, permille_to_torque, torque_to_permille
 
 log = logging.getLogger(__name__)
-
-#: SocketCAN error classes in the ID of an error frame (linux/can/error.h)
-CAN_ERR_BUSOFF = 0x040
-CAN_ERR_CRTL = 0x004
-
 
 @dataclass
 class BusStats:
@@ -104,12 +83,13 @@ class BusStats:
 class _Drive:
     """What the master knows of one drive."""
 
-    __slots__ = ("bus", "controlword", "heartbeat", "joint", "limit", "nmt", "node", "position", "scale", "seq",
-                 "seq1", "seq2", "stamp", "statusword", "torque", "velocity")
+    __slots__ = ("bus", "controlword", "heartbeat", "joint", "label", "limit", "nmt", "node", "position", "scale",
+                 "seq", "seq1", "seq2", "stamp", "statusword", "torque", "velocity")
 
     def __init__(self, node: int, joint: int, config: CanConfig) -> None:
         j = config.joints[joint]
         self.node, self.joint, self.scale, self.limit, self.bus = node, joint, j.scale, j.permille_limit, j.bus
+        self.label = config.joint_label(joint)  #: "joint 2", or "joint 2 'elbow'" when the joint has a name
         self.statusword: int | None = None
         self.torque = 0
         self.position: int | None = None
@@ -119,7 +99,7 @@ class _Drive:
         self.seq = -1
         self.heartbeat: float | None = None
         self.nmt: NmtState | None = None
-        self.controlword = CW_DISABLE_VOLTAGE
+        self.controlword: int = Command.DISABLE_VOLTAGE
 
     @property
     def state(self) -> DriveState | None:
@@ -196,7 +176,7 @@ class CanMaster:
         if self.watch_state and self.fault is None:
             for d in self.drives:
                 if d.seq1 == self.seq and d.state is not DriveState.OPERATION_ENABLED:
-                    self._latch(f"drive {d.node} (joint {d.joint + 1}) left operation enabled: "
+                    self._latch(f"drive {d.node} ({d.label}) left operation enabled: "
                                 f"{d.state.value if d.state else '?'} (statusword {d.statusword:#06x})",
                                 "drive_state", d.joint, node=d.node, statusword=d.statusword)
         if self.fault is not None:
@@ -293,7 +273,7 @@ class CanMaster:
         if code == 0:
             log.info("drive %d: EMCY error reset", d.node)
             return
-        self._latch(f"drive {d.node} (joint {d.joint + 1}) EMCY {code:#06x}, error register {register:#04x}",
+        self._latch(f"drive {d.node} ({d.label}) EMCY {code:#06x}, error register {register:#04x}",
                     "emcy", d.joint, node=d.node, error_code=code, register=register)
 
     def _heartbeat_of(self, d: _Drive, state: NmtState) -> None:
@@ -303,13 +283,13 @@ class CanMaster:
         # after this drive's first TPDO (it is operational then) can report a change
         if state is not NmtState.OPERATIONAL and d.seq1 >= 0:
             what = "rebooted (boot-up message)" if state is NmtState.BOOTUP else f"is NMT {state.name.lower()}"
-            self._latch(f"drive {d.node} (joint {d.joint + 1}) {what}", "nmt_state", d.joint, node=d.node,
+            self._latch(f"drive {d.node} ({d.label}) {what}", "nmt_state", d.joint, node=d.node,
                         nmt=state.name)
 
     def _error_frame(self, msg: can.Message) -> None:
         self.stats.error_frames += 1
         cid = msg.arbitration_id
-        if cid & CAN_ERR_BUSOFF:
+        if is_bus_off(msg):
             self._latch(f"bus {msg.channel or '?'}: bus-off", "bus_off", None, error_class=cid)
         else:
             log.warning("CAN error frame on %s: class %#x, data %s", msg.channel, cid, bytes(msg.data).hex())
@@ -341,7 +321,7 @@ class CanMaster:
         if self.fault is None:
             for d in self.drives:
                 if d.heartbeat is not None and now - d.heartbeat > cfg.heartbeat_timeout:
-                    self._latch(f"drive {d.node} (joint {d.joint + 1}): no heartbeat for "
+                    self._latch(f"drive {d.node} ({d.label}): no heartbeat for "
                                 f"{(now - d.heartbeat) * 1e3:.0f} ms (timeout {cfg.heartbeat_timeout * 1e3:.0f} ms)",
                                 "heartbeat_lost", d.joint, node=d.node)
 
@@ -351,7 +331,7 @@ class CanMaster:
         for d in self.drives:
             cw = words if isinstance(words, int) else words[d.node]
             pm = 0 if permille is None else permille[d.node]
-            if self.fault is not None and cw != CW_QUICK_STOP:
+            if self.fault is not None and cw != Command.QUICK_STOP:
                 return  # the latch has sent quick stop to every drive
             d.controlword = cw
             self._send(self.buses[d.bus], to_message(encode_rpdo1(d.node, cw, pm)))
@@ -380,7 +360,7 @@ class CanMaster:
         self.fault = DeviceFault(message, kind, joint, **values)
         log.error("CAN fault latched: %s", message, extra={"fault_kind": kind, "joint": joint, "values": values})
         self.watch_state = False
-        self.send_controlwords(CW_QUICK_STOP)  # every axis, at the next SYNC
+        self.send_controlwords(Command.QUICK_STOP)  # every axis, at the next SYNC
 
     def reset(self) -> None:
         """Clear the latch (an explicit reset); the drives' own faults are reset by the enable walk."""

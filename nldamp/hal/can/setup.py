@@ -3,7 +3,7 @@
 * :func:`configure_drives` — every drive over SDO (the ``canopen`` package as SDO client, its
   receive thread running only for the duration of the set-up): checks that it is a CiA 402 drive
   with cyclic synchronous torque and the rated torque the joint scale assumes, selects CST,
-  writes the SYNC and interpolation period, maps the PDOs of :mod:`.codec` (synchronous, every
+  writes the SYNC and interpolation period, maps the PDOs of :mod:`.cia402` (synchronous, every
   SYNC) and switches every other PDO off, sets heartbeat producer, consumer of our heartbeat and
   the reaction to losing it; then NMT start.
 * :func:`read_ati` — the ATI sensor's serial number, firmware, active calibration, counts per
@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import struct
 import time
 from collections.abc import Callable
@@ -25,30 +26,10 @@ from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 from numpy.typing import NDArray
 
 from nldamp.errors import BackendError, ConfigError, FrameError
-from nldamp.hal.can.codec import (
-    ATI_FORCE_UNITS,
-    ATI_TORQUE_UNITS,
-    MODE_CST,
-    OD_ABORT_CONNECTION_OPTION,
-    OD_COMM_CYCLE_PERIOD,
-    OD_CONSUMER_HEARTBEAT,
-    OD_INTERPOLATION_PERIOD,
-    OD_MODES_OF_OPERATION,
-    OD_PRODUCER_HEARTBEAT,
-    OD_RATED_TORQUE,
-    OD_TARGET_TORQUE,
-    OD_TORQUE_OFFSET,
-    PDO_TRANSMISSION_SYNC,
-    RPDO1_BASE,
-    RPDO1_MAPPING,
-    TPDO1_BASE,
-    TPDO1_MAPPING,
-    TPDO2_BASE,
-    TPDO2_MAPPING,
+from nldamp.hal.can.ati import (
+    FORCE_UNIT_SI,
+    TORQUE_UNIT_SI,
     AtiOp,
-    Frame,
-    NmtCommand,
-    PdoEntry,
     ati_id,
     decode_ati_calibration,
     decode_ati_counts,
@@ -57,31 +38,43 @@ from nldamp.hal.can.codec import (
     decode_ati_serial,
     decode_ati_units,
     encode_ati_request,
-    encode_nmt,
-    from_message,
-    interpolation_period,
-    to_message,
 )
-from nldamp.hal.can.config import AtiConfig, CanConfig, CanJoint
+from nldamp.hal.can.canopen301 import (
+    ABORT_NO_OBJECT,
+    MAP_OFFSET,
+    OD_COMM_CYCLE_PERIOD,
+    OD_CONSUMER_HEARTBEAT,
+    OD_DEVICE_TYPE,
+    OD_IDENTITY,
+    OD_PRODUCER_HEARTBEAT,
+    OD_TPDO1_COMM,
+    OD_UNUSED_PDO_COMMS,
+    PDO_INVALID,
+    PDO_NO_RTR,
+    PDO_TRANSMISSION_SYNC,
+    NmtCommand,
+    encode_nmt,
+    map_value,
+)
+from nldamp.hal.can.cia402 import (
+    CST_PDOS,
+    DEVICE_PROFILE,
+    MODE_CST,
+    OD_ABORT_CONNECTION_OPTION,
+    OD_INTERPOLATION_PERIOD,
+    OD_MODES_DISPLAY,
+    OD_MODES_OF_OPERATION,
+    OD_RATED_TORQUE,
+    OD_SUPPORTED_MODES,
+    OD_TARGET_TORQUE,
+    OD_TORQUE_OFFSET,
+    SUPPORTED_MODES_CST,
+    interpolation_period,
+)
+from nldamp.hal.can.config import AtiConfig, CanConfig
+from nldamp.hal.can.frame import Frame, from_message, to_message
 
 log = logging.getLogger(__name__)
-
-OD_DEVICE_TYPE = 0x1000
-OD_IDENTITY = 0x1018
-OD_SUPPORTED_MODES = 0x6502
-OD_MODES_DISPLAY = 0x6061
-PDO_INVALID = 1 << 31
-PDO_NO_RTR = 1 << 30
-ABORT_NO_OBJECT = 0x0602_0000
-
-#: (communication index, mapping index, default COB-ID base, mapping) of the PDOs we use
-PDOS: tuple[tuple[int, int, int, tuple[PdoEntry, ...]], ...] = (
-    (0x1400, 0x1600, RPDO1_BASE, RPDO1_MAPPING),
-    (0x1800, 0x1A00, TPDO1_BASE, TPDO1_MAPPING),
-    (0x1801, 0x1A01, TPDO2_BASE, TPDO2_MAPPING),
-)
-#: the PDOs a drive may ship enabled that we switch off: RPDO2..4, TPDO3..4
-UNUSED_PDOS = (0x1401, 0x1402, 0x1403, 0x1802, 0x1803)
 
 
 @dataclass(frozen=True)
@@ -140,23 +133,36 @@ class _Sdo:
         return self._call("write", index, sub, lambda: self.node.sdo.download(index, sub, data), optional)[0]
 
 
-def _configure_one(sdo: _Sdo, joint: CanJoint, config: CanConfig) -> DriveInfo:
-    node = joint.node
+def _check_drive(sdo: _Sdo, joint: int, config: CanConfig) -> DriveInfo:
+    """What the drive of ``joint`` (0-based) is: a CiA 402 drive with CST and the rated torque its
+    joint's scale assumes, or a ConfigError naming the joint, the node and both values."""
+    j = config.joints[joint]
+    node, scale, label = j.node, j.scale, config.joint_label(joint)
     device_type = sdo.value(OD_DEVICE_TYPE)
-    if device_type & 0xFFFF != 402:
-        raise ConfigError(f"node {node} is not a CiA 402 drive: device type 0x1000 = {device_type:#010x}")
+    if device_type & 0xFFFF != DEVICE_PROFILE:
+        raise ConfigError(f"{label}: node {node} is not a CiA 402 drive: device type 0x1000 = {device_type:#010x}")
     vendor_id, product_code, revision, serial = (sdo.value(OD_IDENTITY, s) for s in range(1, 5))
     modes = sdo.value(OD_SUPPORTED_MODES)
-    if not modes & 1 << (MODE_CST - 1):
-        raise ConfigError(f"drive {node} does not support cyclic synchronous torque mode: 0x6502 = {modes:#010x}")
+    if not modes & SUPPORTED_MODES_CST:
+        raise ConfigError(f"{label}: drive {node} does not support cyclic synchronous torque mode: 0x6502 = "
+                          f"{modes:#010x}")
     rated = sdo.value(OD_RATED_TORQUE)
     # the joint's rated torque is 0x6076 × gear × efficiency: an efficiency of 0.5..1 is plausible
-    ideal = rated / 1000.0 * joint.scale.gear_ratio
-    if rated <= 0 or not 0.5 * ideal <= joint.scale.rated_torque <= 1.01 * ideal:
-        raise ConfigError(f"drive {node}: motor rated torque 0x6076 = {rated} mN m × gear {joint.scale.gear_ratio:g} "
-                          f"= {ideal:g} N m at the joint, but the scale says rated_torque "
-                          f"{joint.scale.rated_torque:g} N m (allowed: 0.5..1.01 of it, for the gear's efficiency): "
-                          f"fix the scale in the configuration")
+    ideal = rated / 1000.0 * scale.gear_ratio
+    if rated <= 0 or not 0.5 * ideal <= scale.rated_torque <= 1.01 * ideal:
+        low, high = math.ceil(scale.motor_rated_torque_mnm / 1.01), 2 * scale.motor_rated_torque_mnm
+        raise ConfigError(f"{label}: drive {node} reports motor rated torque 0x6076 = {rated} mN m, × gear "
+                          f"{scale.gear_ratio:g} = {ideal:g} N m at the joint, but the joint's scale says "
+                          f"rated_torque {scale.rated_torque:g} N m: expected 0x6076 = "
+                          f"{scale.motor_rated_torque_mnm} mN m (rated_torque / gear; {low}..{high} allowed for the "
+                          f"gear's efficiency). Fix the joint's scale in the configuration, or put the joint's own "
+                          f"drive at node {node}")
+    return DriveInfo(node, vendor_id, product_code, revision, serial, rated)
+
+
+def _select_cst(sdo: _Sdo, config: CanConfig) -> None:
+    """Cyclic synchronous torque at the SYNC period."""
+    node = sdo.node.id
     sdo.write(OD_MODES_OF_OPERATION, 0, "<b", MODE_CST)
     shown = sdo.value(OD_MODES_DISPLAY, 0, "<b")
     if shown != MODE_CST:
@@ -167,58 +173,71 @@ def _configure_one(sdo: _Sdo, joint: CanJoint, config: CanConfig) -> DriveInfo:
     ip_value, ip_index = interpolation_period(config.period)
     sdo.write(OD_INTERPOLATION_PERIOD, 1, "<B", ip_value)
     sdo.write(OD_INTERPOLATION_PERIOD, 2, "<b", ip_index)
-    for comm in UNUSED_PDOS:  # only bit 31 changes: the COB-ID stays what the drive has
+
+
+def _map_pdos(sdo: _Sdo, node: int) -> None:
+    """The PDOs of :data:`~.cia402.CST_PDOS`, synchronous, at their default COB-IDs; every other one off.
+    Each is made invalid while its mapping is written, as CiA 301 requires."""
+    for comm in OD_UNUSED_PDO_COMMS:  # only bit 31 changes: the COB-ID stays what the drive has
         cob = sdo.read(comm, 1, optional=True)
         if cob is not None and not cob & PDO_INVALID:
             sdo.write(comm, 1, "<I", cob | PDO_INVALID)
-    for comm, mapping_index, base, mapping in PDOS:
-        transmit = comm >= 0x1800
+    for comm, base, mapping in CST_PDOS:
+        mapping_index = comm + MAP_OFFSET
+        rtr = PDO_NO_RTR if comm >= OD_TPDO1_COMM else 0  # a TPDO answers no remote request
         cob = base + node
-        sdo.write(comm, 1, "<I", PDO_INVALID | (PDO_NO_RTR if transmit else 0) | cob)
+        sdo.write(comm, 1, "<I", PDO_INVALID | rtr | cob)
         sdo.write(mapping_index, 0, "<B", 0)
-        for i, (index, sub, bits) in enumerate(mapping, start=1):
-            sdo.write(mapping_index, i, "<I", index << 16 | sub << 8 | bits)
+        for i, entry in enumerate(mapping, start=1):
+            sdo.write(mapping_index, i, "<I", map_value(entry))
         sdo.write(mapping_index, 0, "<B", len(mapping))
         sdo.write(comm, 2, "<B", PDO_TRANSMISSION_SYNC)
-        sdo.write(comm, 1, "<I", (PDO_NO_RTR if transmit else 0) | cob)
-    sdo.write(OD_TARGET_TORQUE, 0, "<h", 0)
+        sdo.write(comm, 1, "<I", rtr | cob)
+
+
+def _configure_one(sdo: _Sdo, joint: int, config: CanConfig) -> DriveInfo:
+    info = _check_drive(sdo, joint, config)
+    _select_cst(sdo, config)
+    _map_pdos(sdo, info.node)
+    sdo.write(OD_TARGET_TORQUE, 0, "<h", 0)  # zero torque and offset until the cyclic path
     sdo.write(OD_TORQUE_OFFSET, 0, "<h", 0, optional=True)
     hb_ms = round(config.heartbeat_period * 1e3)
     sdo.write(OD_PRODUCER_HEARTBEAT, 0, "<H", hb_ms)
     sdo.write(OD_CONSUMER_HEARTBEAT, 1, "<I", config.master_node << 16 | round(config.heartbeat_timeout * 1e3))
     sdo.write(OD_ABORT_CONNECTION_OPTION, 0, "<h", config.abort_connection_option)
-    return DriveInfo(node, vendor_id, product_code, revision, serial, rated)
+    return info
 
 
 def configure_drives(buses: list[can.BusABC], config: CanConfig) -> list[DriveInfo]:
     """Configure every drive of ``config`` over SDO on its bus and start them (NMT operational)."""
     infos: dict[int, DriveInfo] = {}
     for i, bus in enumerate(buses):
-        joints = [j for j in config.joints if j.bus == i]
+        joints = [k for k, j in enumerate(config.joints) if j.bus == i]
         if joints:
             infos.update({d.node: d for d in _configure_bus(bus, joints, config)})
     return [infos[j.node] for j in config.joints]
 
 
-def _configure_bus(bus: can.BusABC, joints: list[CanJoint], config: CanConfig) -> list[DriveInfo]:
-    """The drives on one bus. They are first sent to pre-operational (they may still be
-    operational from an earlier run). canopen's notifier thread reads ``bus`` during the set-up
-    only; afterwards the bus belongs to the cyclic path alone."""
+def _configure_bus(bus: can.BusABC, joints: list[int], config: CanConfig) -> list[DriveInfo]:
+    """The drives of ``joints`` (indices), all on one bus. They are first sent to pre-operational
+    (they may still be operational from an earlier run). canopen's notifier thread reads ``bus``
+    during the set-up only; afterwards the bus belongs to the cyclic path alone."""
+    nodes = [config.joints[k].node for k in joints]
     network = canopen.Network(bus)
     network.NOTIFIER_CYCLE = 0.02  # its receive thread stops within 20 ms
     network.connect()
     try:
-        for j in joints:
-            network.send_message(*_nmt(NmtCommand.PRE_OPERATIONAL, j.node))
+        for n in nodes:
+            network.send_message(*_nmt(NmtCommand.PRE_OPERATIONAL, n))
         infos = []
-        for j in joints:
-            node = network.add_node(j.node, canopen.ObjectDictionary())  # type: ignore[no-untyped-call]
-            infos.append(_configure_one(_Sdo(node, config.sdo_timeout), j, config))
-            log.info("drive %d: vendor %#010x product %#010x revision %#010x serial %#010x, rated %d mN m",
-                     *(getattr(infos[-1], f) for f in ("node", "vendor_id", "product_code", "revision", "serial",
-                                                       "rated_torque_mnm")))
-        for j in joints:
-            network.send_message(*_nmt(NmtCommand.START, j.node))
+        for k, n in zip(joints, nodes, strict=True):
+            remote = network.add_node(n, canopen.ObjectDictionary())  # type: ignore[no-untyped-call]
+            infos.append(_configure_one(_Sdo(remote, config.sdo_timeout), k, config))
+            log.info("%s, drive %d: vendor %#010x product %#010x revision %#010x serial %#010x, rated %d mN m",
+                     config.joint_label(k), *(getattr(infos[-1], f) for f in (
+                         "node", "vendor_id", "product_code", "revision", "serial", "rated_torque_mnm")))
+        for n in nodes:
+            network.send_message(*_nmt(NmtCommand.START, n))
         return infos
     finally:
         if network.notifier is not None:
@@ -233,14 +252,6 @@ def _nmt(command: NmtCommand, node: int) -> tuple[int, bytes]:
 
 # ============================================================================================
 # the ATI sensor
-
-#: unit code → factor to N and to N m
-FORCE_UNIT_SI = {"lbf": 4.4482216152605, "N": 1.0, "klbf": 4448.2216152605, "kN": 1000.0, "kgf": 9.80665,
-                 "gf": 0.00980665}
-TORQUE_UNIT_SI = {"lbf-in": 0.112984829027617, "lbf-ft": 1.3558179483314, "N-m": 1.0, "N-mm": 1e-3,
-                  "kgf-cm": 0.0980665, "kN-m": 1000.0}
-assert set(FORCE_UNIT_SI) == set(ATI_FORCE_UNITS.values()) and set(TORQUE_UNIT_SI) == set(ATI_TORQUE_UNITS.values())
-
 
 @dataclass(frozen=True)
 class AtiInfo:

@@ -1,0 +1,102 @@
+"""Between a drive's units and SI at the joint: torque in ‰ of rated torque, position in encoder
+counts, velocity in counts/s, each joint with its own :class:`JointScale` (docs/can.md).
+
+Both sides use the same functions: the master turns what the drives report into joint values
+and the torque commands into ‰, the simulated drives the other way round, so a round trip is
+exact to the quantisation step.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from nldamp._validate import positive
+from nldamp.errors import ConfigError, FrameError
+from nldamp.hal.can.frame import INT16_MAX, INT32_MAX, INT32_MIN, check_int
+
+
+@dataclass(frozen=True, slots=True)
+class JointScale:
+    """How one drive's units map to the joint.
+
+    rated_torque [N m]: the joint torque at 1000 ‰ — the motor rated torque 0x6076 [mN m] / 1000
+    × the gear ratio (× efficiency) when the drive reports motor torque; counts_per_rev: encoder
+    counts per motor revolution; gear_ratio: motor revolutions per joint revolution; direction:
+    +1, or −1 when positive joint motion and torque are negative on the drive; offset [rad]: the
+    joint angle at position count 0.
+    """
+
+    rated_torque: float
+    counts_per_rev: float
+    gear_ratio: float = 1.0
+    direction: int = 1
+    offset: float = 0.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "rated_torque", positive("rated_torque [N m]", self.rated_torque))
+        object.__setattr__(self, "counts_per_rev", positive("counts_per_rev", self.counts_per_rev))
+        object.__setattr__(self, "gear_ratio", positive("gear_ratio", self.gear_ratio))
+        if isinstance(self.direction, bool) or self.direction not in (1, -1):
+            raise ConfigError(f"direction must be +1 or -1, got {self.direction!r}")
+        object.__setattr__(self, "direction", int(self.direction))
+        try:
+            offset = float(self.offset)
+        except (TypeError, ValueError):
+            offset = math.nan
+        if isinstance(self.offset, bool) or not math.isfinite(offset):
+            raise ConfigError(f"offset [rad] must be a finite number, got {self.offset!r}")
+        object.__setattr__(self, "offset", offset)
+
+    @property
+    def rad_per_count(self) -> float:
+        """Joint angle per encoder count [rad]: 2π / (counts per rev × gear ratio)."""
+        return 2.0 * math.pi / (self.counts_per_rev * self.gear_ratio)
+
+    @property
+    def motor_rated_torque_mnm(self) -> int:
+        """The motor rated torque 0x6076 [mN m] of a drive behind a loss-free gear: rated_torque /
+        gear ratio, in mN m (what a simulated drive of this joint reports)."""
+        return round(self.rated_torque / self.gear_ratio * 1000.0)
+
+
+def torque_to_permille(tau: float, scale: JointScale, *, limit: int = INT16_MAX) -> int:
+    """Target torque [‰ of rated] for a joint torque ``tau`` [N m], rounded and clamped to
+    ±``limit`` (≤ INT16; e.g. the drive's max torque 0x6072). A non-finite torque is never
+    turned into a command: FrameError."""
+    if not math.isfinite(tau):
+        raise FrameError(f"torque command must be finite, got {tau!r}")
+    lim = check_int("torque limit [‰]", limit, 0, INT16_MAX)
+    pm = round(scale.direction * tau / scale.rated_torque * 1000.0)
+    return max(-lim, min(lim, pm))
+
+
+def permille_to_torque(permille: int, scale: JointScale) -> float:
+    """Joint torque [N m] of a drive torque [‰ of rated]."""
+    return scale.direction * permille * scale.rated_torque / 1000.0
+
+
+def counts_to_rad(counts: int, scale: JointScale) -> float:
+    """Joint angle [rad] of a position actual [counts]."""
+    return scale.direction * counts * scale.rad_per_count + scale.offset
+
+
+def rad_to_counts(q: float, scale: JointScale) -> int:
+    """Position [counts] of a joint angle [rad], rounded; beyond INT32 raises FrameError."""
+    if not math.isfinite(q):
+        raise FrameError(f"joint angle must be finite, got {q!r}")
+    return check_int("position [counts]", round(scale.direction * (q - scale.offset) / scale.rad_per_count),
+                      INT32_MIN, INT32_MAX)
+
+
+def counts_per_s_to_rad_per_s(velocity: int, scale: JointScale) -> float:
+    """Joint velocity [rad/s] of a velocity actual [counts/s]."""
+    return scale.direction * velocity * scale.rad_per_count
+
+
+def rad_per_s_to_counts_per_s(qd: float, scale: JointScale) -> int:
+    """Velocity [counts/s] of a joint velocity [rad/s], rounded; beyond INT32 raises FrameError."""
+    if not math.isfinite(qd):
+        raise FrameError(f"joint velocity must be finite, got {qd!r}")
+    return check_int("velocity [counts/s]", round(scale.direction * qd / scale.rad_per_count),
+                      INT32_MIN, INT32_MAX)
