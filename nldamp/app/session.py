@@ -59,12 +59,13 @@ def make_loop(robot: Robot, sensor: ForceSensor, model: ArmModel, law: ForceLaw,
 def paper_loop(scenario: Scenario, law: ForceLaw, robot: Robot, sensor: ForceSensor, clock: Clock,
                rate_hz: float, ideal: bool = False, force_ramp: float | None = None,
                observer: Callable[[np.void], None] | None = None, limits: SafetyLimits | None = None,
-               model: ArmModel | None = None) -> ControlLoop:
+               model: ArmModel | None = None, chain: ChainParams | None = None) -> ControlLoop:
     """The loop of the paper scenario on any backend's devices.
 
     ideal: no filter, F_r stepped, no tare — the settings of ``nldamp simulate --rate``; else the
     Kalman filter, F_r ramped and the sensor tared at start. limits: default :func:`paper_limits`.
     model: the controller's arm model (default the scenario's closed-form arm; e.g. a URDF one).
+    chain: the sensor's mounting and the tool it carries (default: neither).
     """
     period, _ = periods(scenario, rate_hz)
     ramp = force_ramp if force_ramp is not None else (math.inf if ideal else LoopConfig.force_ramp)
@@ -72,7 +73,7 @@ def paper_loop(scenario: Scenario, law: ForceLaw, robot: Robot, sensor: ForceSen
     filt: TaskFilter = PassThrough(3) if ideal else WrenchKalman(KalmanParams(period=period))
     inner = scenario_inner_gains(scenario, config.rate_hz).gains
     loop = make_loop(robot, sensor, model or scenario.arm, law, inner, clock, config,
-                     limits or paper_limits(scenario.arm.n_joints), filt)
+                     limits or paper_limits(scenario.arm.n_joints), filt, chain)
     loop.observer = observer
     return loop
 
@@ -138,11 +139,12 @@ class Session:
 
 def backend_session(scenario: Scenario, law: ForceLaw, robot: Robot, sensor: ForceSensor, clock: Clock,
                     rate_hz: float, ideal: bool = False, limits: SafetyLimits | None = None,
-                    model: ArmModel | None = None) -> Session:
-    """The paper scenario on a backend's devices, measured by its sensor."""
+                    model: ArmModel | None = None, chain: ChainParams | None = None) -> Session:
+    """The paper scenario on a backend's devices, measured by its sensor (``chain``: its mounting
+    and tool, as :func:`paper_loop`)."""
     trace = MeasuredTrace()
     loop = paper_loop(scenario, law, robot, sensor, clock, rate_hz, ideal, observer=trace, limits=limits,
-                      model=model)
+                      model=model, chain=chain)
     return Session(scenario, loop, clock, trace=trace)
 
 
