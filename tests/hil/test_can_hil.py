@@ -36,6 +36,8 @@ from nldamp.hal.can.config import EXAMPLE_SCALE, CanConfig
 from nldamp.sim.scenario import Scenario
 from tests.hil.vm import require_vcan, run_with_vcan
 from tests.integration.test_can_backend import make_rig
+from tests.integration.test_can_robot import robot_rig
+from tests.integration.three_drives import CHAIN, RATE, robot_config
 
 pytestmark = pytest.mark.hil
 
@@ -45,26 +47,41 @@ DURATION = 0.5
 
 @dataclass(frozen=True)
 class Case:
-    """One two-process run: its rate and where the devices are."""
+    """One two-process run: its rate and where the devices are; ``three_drives``: the robot whose
+    drives differ (tests/integration/three_drives.py), built from Python in both processes
+    (tests/hil/three_drives.py) instead of by the CLI's flags."""
 
     rate: float
     channels: tuple[str, ...]
     joint_buses: tuple[int, ...] = (0, 0, 0)
     sensor_bus: int = 0
+    three_drives: bool = False
 
     @property
     def flags(self) -> str:
         return (f"--channel {','.join(self.channels)} --rate {self.rate:g} --sensor-bus {self.sensor_bus} "
                 f"--joint-buses {','.join(map(str, self.joint_buses))}")
 
+    def commands(self) -> tuple[str, str]:
+        """The devices' and the controller's command lines."""
+        if self.three_drives:
+            role = f"python -m tests.hil.three_drives {{}} --channel {self.channels[0]}"
+            return role.format("devices"), role.format("run") + f" --duration {DURATION}"
+        return (f"nldamp can-sim {self.flags} --lockstep --ideal",
+                f"nldamp run --backend can {self.flags} --lockstep --ideal --duration {DURATION} --json")
+
     def config(self) -> CanConfig:
+        if self.three_drives:
+            return robot_config(1.0 / self.rate)
         return CanConfig.make((1, 2, 3), EXAMPLE_SCALE, buses=self.joint_buses, period=1.0 / self.rate,
                               sensor_bus=self.sensor_bus)
 
 
-#: 500 Hz with everything on one bus (67 %); 1 kHz with the joints split (71 % | 69 %)
+#: 500 Hz with everything on one bus (67 %); 1 kHz with the joints split (71 % | 69 %); the three
+#: different drives with the sensor mounted and a tool, at 500 Hz on one bus
 CASES = {"one-bus-500hz": Case(500.0, ("vcan0",)),
-         "two-buses-1khz": Case(1000.0, ("vcan0", "vcan1"), (0, 0, 1), 1)}
+         "two-buses-1khz": Case(1000.0, ("vcan0", "vcan1"), (0, 0, 1), 1),
+         "three-drives-500hz": Case(RATE, ("vcan0",), three_drives=True)}
 
 _RUN = """
 dumps=
@@ -72,7 +89,7 @@ for ch in {channels}; do
     candump -L -r 4194304 $ch > "$rw/{name}.$ch.log" 2> "$rw/{name}.candump.err" &
     dumps="$dumps $!"
 done
-nldamp can-sim {flags} --lockstep --ideal > "$rw/{name}.sim.out" 2> "$rw/{name}.sim.err" &
+{devices} > "$rw/{name}.sim.out" 2> "$rw/{name}.sim.err" &
 sim=$!
 i=0
 while ! grep -q ready "$rw/{name}.sim.out" 2>/dev/null; do
@@ -82,8 +99,7 @@ while ! grep -q ready "$rw/{name}.sim.out" 2>/dev/null; do
     fi
 done
 start=$(cut -d' ' -f1 /proc/uptime)
-nldamp run --backend can {flags} --lockstep --ideal --duration {duration} --json \\
-    > "$rw/{name}.run.json" 2> "$rw/{name}.run.err"
+{controller} > "$rw/{name}.run.json" 2> "$rw/{name}.run.err"
 rc_run=$?
 end=$(cut -d' ' -f1 /proc/uptime)
 kill -TERM $sim; wait $sim; rc_sim=$?
@@ -94,8 +110,8 @@ echo "run=$rc_run sim=$rc_sim start=$start end=$end" > "$rw/{name}.status"
 
 
 def _script() -> str:
-    runs = "".join(_RUN.format(name=name, channels=" ".join(c.channels), flags=c.flags, duration=DURATION)
-                   for name, c in CASES.items())
+    runs = "".join(_RUN.format(name=name, channels=" ".join(c.channels), devices=c.commands()[0],
+                               controller=c.commands()[1]) for name, c in CASES.items())
     return 'rw="$NLDAMP_HIL_RWDIR"\nrc=0\n' + runs + "exit $rc\n"
 
 
@@ -134,10 +150,14 @@ def hil(tmp_path_factory: pytest.TempPathFactory) -> HilRun:
 
 def _in_process_metrics(case: Case) -> dict[str, Any]:
     sc = Scenario(duration=DURATION)
-    r = make_rig(case.rate, case.joint_buses, case.sensor_bus, scenario=sc)
+    if case.three_drives:
+        r = robot_rig(case.config(), sc)
+    else:
+        r = make_rig(case.rate, case.joint_buses, case.sensor_bus, scenario=sc)
     try:
         robot, sensor = r.open()
-        session = backend_session(sc, PRESETS["nonlinear_damping"], robot, sensor, r.clock, case.rate, ideal=True)
+        session = backend_session(sc, PRESETS["nonlinear_damping"], robot, sensor, r.clock, case.rate, ideal=True,
+                                  chain=CHAIN if case.three_drives else None)
         return session.run().to_dict()
     finally:
         r.close()

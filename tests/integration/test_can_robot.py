@@ -3,17 +3,14 @@ offset, the sensor mounted rotated and off the flange with a tool on it — over
 ``virtual`` bus against simulated devices built from the same per-joint description, and in-process.
 
 The comparison is the one of the CAN equivalence test (tests/integration/test_can_backend.py):
-the in-process backend with the drives' one period of actuation delay, the normal force within
-0.1 N, which is what the quantisation leaves (torque in ‰ of each drive's rated torque, position
-in its counts, the gauges in counts) — over the whole run with a bare sensor, outside the impact
-with the tool (its quantised weight may move the contact by one plant step: see the test).
-Direction and offset must cancel exactly between master and drive: a sign or offset wrong on
-either side moves the arm elsewhere.
+the in-process backend with the drives' one period of actuation delay; what is left is the
+quantisation (torque in ‰ of each drive's rated torque, position and velocity in its counts, the
+gauges in counts), with tolerances derived from it. Direction and offset must cancel exactly
+between master and drive: a sign or offset wrong on either side moves the arm elsewhere.
 """
 
 from __future__ import annotations
 
-import math
 import uuid
 from dataclasses import replace
 
@@ -24,37 +21,16 @@ import pytest
 from nldamp.app.session import Session, backend_session, paper_loop
 from nldamp.clock import LockstepClock
 from nldamp.errors import ConfigError
-from nldamp.ft.chain import ChainParams
-from nldamp.ft.frames import SensorMounting, ToolLoad
 from nldamp.hal import registry
 from nldamp.hal.can.config import CanConfig, CanJoint
-from nldamp.hal.can.scaling import JointScale, counts_to_rad, rad_to_counts
+from nldamp.hal.can.scaling import counts_to_rad, rad_to_counts
 from nldamp.sim.can.devices import config_devices
 from nldamp.sim.plant import Plant
 from nldamp.sim.scenario import Scenario, trace_metrics
 from nldamp.sim.sensor import SensorModel
 from nldamp.sim.world import SimWorld
 from tests.integration.test_can_backend import LAW, Rig, SteppedBus
-
-RATE = 500.0
-#: three different drives; joint 1 carries the impact (up to 6.8 kN m: only 300 N m rated has the
-#: INT16 ‰ range for it), joint 3 the least, so it gets the coarsest encoder
-JOINTS = (
-    CanJoint(1, JointScale(rated_torque=300.0, counts_per_rev=2**20, gear_ratio=100.0, offset=-0.25), name="shoulder"),
-    CanJoint(2, JointScale(rated_torque=150.0, counts_per_rev=2**17, gear_ratio=50.0, direction=-1), name="elbow"),
-    CanJoint(3, JointScale(rated_torque=50.0, counts_per_rev=4096, gear_ratio=160.0, offset=0.5), name="wrist"),
-)
-#: the sensor rotated 90° about z, 5 cm back from the tool point toward the flange; a 1.2 kg tool
-#: with its centre of mass halfway to the tip
-MOUNTING = SensorMounting.planar(math.pi / 2, (-0.05, 0.0))
-TOOL = ToolLoad(mass=1.2, com=(0.0, -0.025, 0.0))
-CHAIN = ChainParams(MOUNTING, TOOL)
-
-
-def robot_config(period: float = 1.0 / RATE, **options: object) -> CanConfig:
-    """The master's description of the robot (lockstep: a long response timeout, which only a
-    lost frame waits for)."""
-    return CanConfig(JOINTS, period=period, **{"response_timeout": 1.0, "sdo_timeout": 0.2, **options})  # type: ignore[arg-type]
+from tests.integration.three_drives import CHAIN, JOINTS, MOUNTING, RATE, TOOL, robot_config
 
 
 def robot_rig(config: CanConfig, scenario: Scenario, loaded: bool = True, record: bool = False) -> Rig:
@@ -98,18 +74,27 @@ def test_each_simulated_drive_has_its_joints_scale() -> None:
         r.close()
 
 
+#: max |ΔF_n| [N] the quantisation can make, per case (the test's docstring)
+TOLERANCE = {False: 0.2, True: 0.8}
+
+
 @pytest.mark.parametrize("loaded", [False, True], ids=["bare-sensor", "mounted-sensor-with-tool"])
 def test_three_different_drives_over_can_are_the_in_process_arm(loaded: bool) -> None:
-    """The plant's normal force within 0.1 N of the in-process run's over the whole run, and the
-    metrics within the equivalence test's tolerances.
+    """The plant's normal force and metrics over CAN are the in-process run's, to what the
+    quantisation can do through the loop.
 
-    With the tool the F/T reading in free space is its weight, compensated by the chain: over
-    CAN that is a quantised reading (±½ gauge count, ≈ 0.01 N) where the bare sensor reads exact
-    zeros, so the approach differs by ~10⁻⁵ rad and the contact may come one plant step (100 µs)
-    later. On the steep rise (60 N in 2 ms) that shifts the force by up to 0.34 N (measured), the
-    peak by 1.2 % of F_r: with the tool the 0.1 N holds outside the impact (before the contact and
-    once settled), 0.5 N within it, the contact time within one plant step and the overshoot
-    within 2 %."""
+    Modelled as in the equivalence test, with rounding as over CAN and the phase of each grid
+    whose zero is arbitrary drawn at random: each joint's position (its offset); with the tool
+    also each gauge (the tool's weight sits anywhere between two counts). Through the in-process
+    loop at 500 Hz: bare sensor, max |ΔF_n| 0.010 ± 0.005 N (100 draws), 0.027 N at most, this run
+    0.009 N, so the equivalence test's 0.2 N holds. With the tool its quantised weight is a
+    constant error of up to ½ count per gauge (≤ 0.014 N on F_n) all through the approach, where
+    the bare sensor reads exact zeros: the force loop integrates it, the contact may come one
+    plant step (100 µs) later, and on the steep rise (60 N in 2 ms) that is 0.13 ± 0.09 N (200
+    draws), 0.40 N at most, this run 0.34 N: the tolerance 0.8 N is 8 σ above the mean, as the
+    equivalence test's, and far below the 13-24 N a missing delay makes. Contact time: exact bare,
+    within one plant step with the tool (the largest of the 200 draws); settling within 1 ms of
+    200 draws (2 ms, the equivalence test's)."""
     sc = Scenario(duration=0.6)
     r = robot_rig(robot_config(), sc, loaded, record=True)
     try:
@@ -134,15 +119,14 @@ def test_three_different_drives_over_can_are_the_in_process_arm(loaded: bool) ->
     assert np.allclose(t_can[:n], t_ref[:n], atol=1e-9)
     t_can, q_can, w_can, q_ref, w_ref = t_can[:n], q_can[:n], w_can[:n], q_ref[:n], w_ref[:n]
     plant = trace_metrics(sc, t_can, w_can)
-    assert expected.contact_time_s is not None and expected.settling_time_s is not None
+    tol = TOLERANCE[loaded]
+    assert np.max(np.abs(w_can[:, :2] @ sc.normal - w_ref[:, :2] @ sc.normal)) < tol, \
+        "CAN run differs by more than quantisation"
+    assert expected.contact_time_s is not None
     assert plant.contact_time_s == pytest.approx(expected.contact_time_s, abs=(sc.plant_dt if loaded else 0) + 1e-9)
-    assert plant.overshoot_pct == pytest.approx(expected.overshoot_pct, abs=2.0 if loaded else 1.0)
+    assert plant.overshoot_pct == pytest.approx(expected.overshoot_pct, abs=100.0 * tol / sc.force)  # peaks: ≤ tol
     assert plant.settling_time_s == pytest.approx(expected.settling_time_s, abs=2e-3)
     assert plant.final_force_n == pytest.approx(expected.final_force_n, abs=0.01)
-    df = np.abs(w_can[:, :2] @ sc.normal - w_ref[:, :2] @ sc.normal)
-    outside = (t_can < expected.contact_time_s) | (t_can > expected.settling_time_s) if loaded else np.ones(n, bool)
-    assert np.max(df[outside]) < 0.1, "CAN run differs by more than quantisation"
-    assert np.max(df) < 0.5
     # direction and offset cancel: a sign or an offset wrong on either side would be radians
     assert np.max(np.abs(q_can - q_ref)) < 1e-4
 
@@ -170,3 +154,5 @@ def test_names_must_be_distinct_and_printable() -> None:
         CanJoint(4, JOINTS[0].scale, name="")
     assert robot_config().joint_label(2) == "joint 3 'wrist'"
     assert CanConfig.make((1, 2), JOINTS[0].scale).joint_label(1) == "joint 2"
+    with pytest.raises(ConfigError, match=r"\['nodes'\] come from the CanConfig"):
+        config_devices([], robot_config(), nodes=(1, 2, 3))

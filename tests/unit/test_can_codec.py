@@ -73,11 +73,13 @@ from nldamp.hal.can.cia402 import (
     TPDO1_MAPPING,
     TPDO2_DLC,
     TPDO2_MAPPING,
+    TRANSITIONS,
     Command,
     DriveState,
     Rpdo1,
     Tpdo1,
     Tpdo2,
+    command_of,
     decode_rpdo1,
     decode_tpdo1,
     decode_tpdo2,
@@ -86,6 +88,7 @@ from nldamp.hal.can.cia402 import (
     encode_tpdo1,
     encode_tpdo2,
     next_controlword,
+    next_drive_state,
 )
 from nldamp.hal.can.classify import classify
 from nldamp.hal.can.frame import Classified, Frame, FrameKind, from_message, to_message
@@ -556,6 +559,21 @@ def test_next_controlword_toward_disabled_and_quick_stop() -> None:
         next_controlword(S.FAULT, S.SWITCHED_ON)
 
 
+def test_one_transition_table_for_master_and_drive() -> None:
+    """The controlword the master sends for a command is read back as that command by the drive,
+    and every step of the master's walk is a transition of the table the drive applies."""
+    for t in TRANSITIONS:
+        assert command_of(t.command, 0x00) is t.command
+        assert next_drive_state(t.source, t.command, 0x00, quick_stop_option=6) is t.target
+    S = DriveState
+    for state in S:
+        for target in (S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE, S.SWITCH_ON_DISABLED):
+            cw = next_controlword(state, target)
+            after = next_drive_state(state, cw, 0x00)
+            step = [t for t in TRANSITIONS if t.source is state and t.command == cw]
+            assert after is state or (len(step) == 1 and not step[0].optional and after is step[0].target)
+
+
 # ============================================================================================
 # ATI gauges ↔ wrench
 
@@ -728,6 +746,15 @@ def test_scaling_refuses_bad_values() -> None:
         JointScale(rated_torque=1.0, counts_per_rev=4096, gear_ratio=-5)
     with pytest.raises(ConfigError, match="offset"):
         JointScale(rated_torque=1.0, counts_per_rev=4096, offset=math.nan)
+    with pytest.raises(ConfigError, match="direction must be"):
+        JointScale(rated_torque=1.0, counts_per_rev=4096, direction=True)  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="offset"):
+        JointScale(rated_torque=1.0, counts_per_rev=4096, offset="0.1")  # type: ignore[arg-type]
+
+
+def test_scale_reports_the_motor_rated_torque_of_its_joint() -> None:
+    assert JointScale(rated_torque=300.0, counts_per_rev=2**17, gear_ratio=100.0).motor_rated_torque_mnm == 3000
+    assert JointScale(rated_torque=50.0, counts_per_rev=4096, gear_ratio=160.0).motor_rated_torque_mnm == 312
 
 
 scales = st.builds(JointScale, rated_torque=st.floats(0.01, 500), counts_per_rev=st.integers(1, 2**20),

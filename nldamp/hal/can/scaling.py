@@ -9,6 +9,7 @@ exact to the quantisation step.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 
 from nldamp._validate import positive
@@ -40,13 +41,9 @@ class JointScale:
         if isinstance(self.direction, bool) or self.direction not in (1, -1):
             raise ConfigError(f"direction must be +1 or -1, got {self.direction!r}")
         object.__setattr__(self, "direction", int(self.direction))
-        try:
-            offset = float(self.offset)
-        except (TypeError, ValueError):
-            offset = math.nan
-        if isinstance(self.offset, bool) or not math.isfinite(offset):
+        if isinstance(self.offset, bool) or not isinstance(self.offset, numbers.Real) or not math.isfinite(self.offset):
             raise ConfigError(f"offset [rad] must be a finite number, got {self.offset!r}")
-        object.__setattr__(self, "offset", offset)
+        object.__setattr__(self, "offset", float(self.offset))
 
     @property
     def rad_per_count(self) -> float:
