@@ -2,7 +2,8 @@
 offset, the sensor mounted rotated and off the flange with a tool on it — over CAN on python-can's
 ``virtual`` bus against simulated devices built from the same per-joint description, and in-process.
 
-The comparison is the one of the CAN equivalence test (tests/integration/test_can_backend.py):
+The comparison is the one of the CAN equivalence test (tests/integration/test_can_backend.py),
+on the rig of every CAN test (tests/integration/_can.py):
 the in-process backend with the drives' one period of actuation delay; what is left is the
 quantisation (torque in ‰ of each drive's rated torque, position and velocity in its counts, the
 gauges in counts), with tolerances derived from it. Direction and offset must cancel exactly
@@ -20,6 +21,7 @@ import pytest
 
 from nldamp.app.session import Session, backend_session, paper_loop
 from nldamp.clock import LockstepClock
+from nldamp.control import PRESETS
 from nldamp.errors import ConfigError
 from nldamp.hal import registry
 from nldamp.hal.can.config import CanConfig, CanJoint
@@ -29,8 +31,10 @@ from nldamp.sim.plant import Plant
 from nldamp.sim.scenario import Scenario, trace_metrics
 from nldamp.sim.sensor import SensorModel
 from nldamp.sim.world import SimWorld
-from tests.integration.test_can_backend import LAW, Rig, SteppedBus
+from tests.integration._can import Rig, SteppedBus
 from tests.integration.three_drives import CHAIN, JOINTS, MOUNTING, RATE, TOOL, robot_config
+
+LAW = PRESETS["nonlinear_damping"]
 
 
 def robot_rig(config: CanConfig, scenario: Scenario, loaded: bool = True, record: bool = False) -> Rig:
