@@ -29,6 +29,7 @@ from nldamp.hal.can.scaling import JointScale
 #: it; an example only: use the robot's.
 EXAMPLE_SCALE = JointScale(rated_torque=300.0, counts_per_rev=2**17, gear_ratio=100.0)
 
+
 @dataclass(frozen=True)
 class CanJoint:
     """One joint: its drive's CANopen node id, its scaling, the torque the drive may be asked

@@ -59,6 +59,7 @@ from nldamp.hal.can.scaling import counts_per_s_to_rad_per_s, counts_to_rad, per
 
 log = logging.getLogger(__name__)
 
+
 @dataclass
 class BusStats:
     """Frame counters of the cyclic path (never reset)."""
