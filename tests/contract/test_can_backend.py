@@ -16,7 +16,7 @@ from numpy.typing import ArrayLike
 from nldamp.clock import LockstepClock
 from nldamp.hal.base import ForceSensor, Robot
 from nldamp.hal.can.backend import CanForceSensor, CanRobot
-from nldamp.sim.can_devices import realistic_calibration
+from nldamp.sim.can.ati import realistic_calibration
 from nldamp.sim.sensor import REAL_SENSOR, SensorModel
 from nldamp.testing import ForceSensorContract, RobotContract
 from tests.integration._can import Rig, make_rig

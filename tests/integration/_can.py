@@ -19,7 +19,7 @@ from nldamp.clock import LockstepClock
 from nldamp.hal import registry
 from nldamp.hal.can.backend import CanForceSensor, CanRobot
 from nldamp.hal.can.config import EXAMPLE_SCALE, CanConfig
-from nldamp.sim.can_devices import SimCanDevices, scenario_devices
+from nldamp.sim.can.devices import SimCanDevices, scenario_devices
 from nldamp.sim.scenario import Scenario
 from nldamp.sim.sensor import SensorModel
 from nldamp.sim.world import SimWorld

@@ -35,11 +35,12 @@ from nldamp.control import PRESETS
 from nldamp.errors import BackendError, ConfigError, DeviceFault
 from nldamp.hal import registry
 from nldamp.hal.can.backend import CanBackend
-from nldamp.hal.can.codec import DriveState, JointScale
+from nldamp.hal.can.cia402 import DriveState
 from nldamp.hal.can.config import EXAMPLE_SCALE, AtiConfig, CanConfig
+from nldamp.hal.can.scaling import JointScale
 from nldamp.runtime.record import LoopState
 from nldamp.runtime.safety import FaultCode
-from nldamp.sim.can_devices import scenario_devices
+from nldamp.sim.can.devices import scenario_devices
 from nldamp.sim.plant import Plant
 from nldamp.sim.scenario import Scenario, simulate, trace_metrics
 from nldamp.sim.sensor import SensorModel
