@@ -11,14 +11,16 @@ import threading
 import time
 from typing import Protocol
 
-__all__ = ["Clock", "DeviceClock", "LockstepClock", "RealTimeClock"]
+from nldamp.errors import ConfigError
+
+__all__ = ["Clock", "DeviceClock", "LockstepClock", "RealTimeClock", "SyncClock"]
 
 
 class Clock(Protocol):
     """Seconds on one monotonic time line shared by the loop and its backends.
 
-    Implementations: :class:`RealTimeClock`, :class:`LockstepClock` and
-    :class:`DeviceClock`; a clock paced by a device also has ``grid(t)``, the tick the loop's deadlines
+    Implementations: :class:`RealTimeClock`, :class:`LockstepClock`, :class:`DeviceClock` and
+    :class:`SyncClock`; a clock paced by a device also has ``grid(t)``, the tick the loop's deadlines
     start from.
     """
 
@@ -42,12 +44,33 @@ class LockstepClock:
         self._t = max(self._t, float(deadline))
 
 
+class SyncClock:
+    """Time that moves only when the owner of a time base says so, e.g. simulated devices one
+    communication cycle period per SYNC (:meth:`advance`): in a lockstep run across processes the
+    devices' heartbeats and timeouts then count SYNC periods, as the master's lockstep clock does,
+    whatever the machine's speed. (Without SYNC time stands still: a master that dies is noticed
+    only by a real-time run.)"""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def now(self) -> float:
+        return self.t
+
+    def advance(self, dt: float) -> None:
+        """One step of the time base: ``dt`` [s] later."""
+        self.t += dt
+
+    def sleep_until(self, deadline: float) -> None:
+        raise ConfigError("SyncClock moves with its time base only (advance): nothing sleeps on it")
+
+
 class RealTimeClock:
     """Wall-clock seconds since the clock was made (time.perf_counter()), with sleeps that land
     on the deadline: sleep, then spin.
 
     The OS wakes a sleeping thread late by tens to hundreds of µs, so the clock sleeps until
-    ``spin`` seconds before the deadline and busy-waits the rest. DESIGN.md §4 measured 0.3 µs at
+    ``spin`` seconds before the deadline and busy-waits the rest. docs/benchmarks.md gives 0.3 µs at
     p99 with 150 µs on a quiet day; on this shared VM time.sleep has woken 350 µs late at p99,
     and a bare loop's p99 went from 142 µs (spin 150 µs) to 5 µs (300 µs): hence the default.
     """

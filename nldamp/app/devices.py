@@ -14,10 +14,10 @@ import can
 import zenoh
 
 from nldamp.app.spec import RunSpec
-from nldamp.clock import Clock, RealTimeClock
+from nldamp.clock import Clock, RealTimeClock, SyncClock
 from nldamp.errors import NldampError
 from nldamp.hal.zenoh.session import DEFAULT_ENDPOINT, open_session
-from nldamp.sim.can_devices import SimCanDevices, SyncClock, scenario_devices, serve
+from nldamp.sim.can.devices import SimCanDevices, scenario_devices, serve
 from nldamp.sim.plant import Plant
 from nldamp.sim.sensor import REAL_SENSOR, SensorModel
 from nldamp.sim.world import SimWorld

@@ -4,4 +4,5 @@ import sys
 
 from nldamp.cli import main
 
-sys.exit(main())
+if __name__ == "__main__":  # (not when imported, e.g. by the docs' autodoc)
+    sys.exit(main())
