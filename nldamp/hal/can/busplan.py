@@ -1,6 +1,6 @@
 """Which frames go on which bus every control cycle, and the worst-case bus load they make.
 
-Pure computation: the frame set is the one :mod:`.canopen301`, :mod:`.cia402` and :mod:`.ati`
+Pure computation: the frame set is the one :mod:`.canopen301`, :mod:`.cia402` and :mod:`nldamp.hal.can.ati`
 encode. Per bus and cycle: one SYNC (on a bus with drives), per joint RPDO1 (4 bytes), TPDO1 (4
 bytes) and TPDO2 (8 bytes), and for the ATI sensor one READ_SG request (0 bytes) and its two
 answers (8 and 6 bytes). Our heartbeat and each drive's heartbeat (1 byte) come once per

@@ -1,7 +1,7 @@
 """What a received frame is, on a bus that carries CANopen drives and the ATI sensor side by side.
 
 Above the protocol modules because it needs both: :mod:`.canopen301` and :mod:`.cia402` name the
-per-node COB-IDs and the PDO lengths, :mod:`.ati` the sensor's opcodes. The bus plan
+per-node COB-IDs and the PDO lengths, :mod:`nldamp.hal.can.ati` the sensor's opcodes. The bus plan
 (:mod:`.busplan`) refuses an ATI base whose IDs overlap a node's, so the two never compete for
 an ID.
 """

@@ -3,7 +3,7 @@
 A :class:`Frame` is an 11-bit ID and 0–8 data bytes. The protocol modules turn values into
 frames and back, by standard: :mod:`.canopen301` (NMT, SYNC, EMCY, heartbeat, PDO and SDO
 mechanics), :mod:`.cia402` (the drive profile: objects, process data, the state machine),
-:mod:`.ati` (the ATI Net CAN OEM F/T sensor); :mod:`.classify` names a received frame. Only
+:mod:`nldamp.hal.can.ati` (the ATI Net CAN OEM F/T sensor); :mod:`.classify` names a received frame. Only
 :func:`to_message` / :func:`from_message` and the error frames here know python-can, as
 python-can's socketcan backend keeps ``build_can_frame`` / ``dissect_can_frame`` apart from the
 socket.
