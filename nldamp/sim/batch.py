@@ -287,6 +287,9 @@ def simulate_batch(scenario: Scenario, laws: LawBatch, rate_hz: float | None = N
 
     ``progress`` is called with the fraction done (0–1) a hundred times over the run.
     """
+    # One function on purpose (105 lines): the step loop below is the controller, the plant and the metrics of
+    # every member sharing ~40 arrays of state; split into helpers, those would travel as arguments at every
+    # plant step, and the loop reads as the single run's cycle (nldamp.sim.scenario.simulate) it must equal.
     arm = _Arm(scenario)
     period, steps = periods(scenario, rate_hz)
     inner = scenario_inner_gains(scenario, 1.0 / period).gains
