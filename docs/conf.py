@@ -47,20 +47,6 @@ _EXTERNAL = sorted(set(sys.stdlib_module_names) | set(dir(builtins)) | {
     "matplotlib", "pinocchio", "pin", "mcap", "rich", "pytest", "hypothesis", "Self"}
     | set(dir(zenoh)))  # zenoh's compiled types render without their module (zenoh.Sample → "Sample")
 nitpick_ignore_regex = [(r"py:.*", rf"'?~?({'|'.join(map(re.escape, _EXTERNAL))})([.\[].*)?")]
-# References that are wrong in docstrings this change may not edit (a name another module defines, cited bare;
-# an object that moved). Each shows unlinked; qualify it in the docstring, then delete its line here.
-nitpick_ignore = [
-    ("py:data", "REAL_SENSOR"),               # nldamp/app/session.py: nldamp.sim.sensor.REAL_SENSOR
-    ("py:class", "WrenchKalman"),             # nldamp/ft/chain.py, ft/frames.py: nldamp.ft.filters.WrenchKalman
-    ("py:class", "LowPass"),                  # nldamp/ft/frames.py: nldamp.ft.filters.LowPass
-    ("py:meth", "WrenchChain.tare"),          # nldamp/ft/frames.py: nldamp.ft.chain.WrenchChain.tare
-    ("py:attr", "KalmanParams.noise_std"),    # nldamp/ft/frames.py: nldamp.ft.filters.KalmanParams.noise_std
-    ("py:func", "propagate_noise_std"),       # nldamp/ft/filters.py: nldamp.ft.frames.propagate_noise_std
-    ("py:meth", "close"),                     # nldamp/hal/base.py (module docstring): Robot.close
-    ("py:meth", "reset"),                     # nldamp/hal/can/master.py (module docstring): CanMaster.reset
-    ("py:class", "nldamp.types.Clock"),       # nldamp/sim/can_devices.py: now nldamp.clock.Clock
-]
-
 # The docstrings are plain text read in a terminal as much as here: a |x| is a magnitude, not an RST
 # substitution, and a "- item" list may follow its introducing line without a blank line. Both are rewritten
 # for the renderer; the docstrings stay as they are. (Needed by nldamp/control/{damping,metrics,stability}.py,

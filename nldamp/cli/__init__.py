@@ -1,4 +1,4 @@
-"""The ``nldamp`` command."""
+"""The nldamp command: one module per sub-command, only the chosen one imported."""
 
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 def build_parser(full: Iterable[str] = COMMANDS) -> argparse.ArgumentParser:
     """The parser of ``nldamp``: every command in ``full`` with its options, the others by name and help line."""
-    parser = argparse.ArgumentParser(prog="nldamp", description=__doc__)
+    parser = argparse.ArgumentParser(prog="nldamp", description="Robot force control with nonlinear damping.")
     sub = parser.add_subparsers(dest="command", required=True)
     wanted = set(full)
     for name, (module, summary) in COMMANDS.items():

@@ -25,7 +25,7 @@ class TaskWrench:
 
     value: filtered [N, N, N m]; rate: its filtered time derivative [per s]; raw: the unfiltered
     task wrench after bias, gravity and frame (NaN where the sample was non-finite); accepted:
-    the sample passed the gate on every axis (False: held/predicted, see :class:`WrenchKalman`);
+    the sample passed the gate on every axis (False: held/predicted, see :class:`~nldamp.ft.filters.WrenchKalman`);
     stamp [s], seq: those of the sensor sample; d2: per-axis innovation distance; reinit: the
     filter re-initialised an axis on this sample.
     """

@@ -64,7 +64,7 @@ class KalmanParams:
 
     period: T [s]. noise_std: measurement noise std per axis [N or N m], as on a data sheet at the
     sampling rate (its length sets the number of axes); see :data:`EXAMPLE_NOISE_STD_TASK` and
-    :func:`propagate_noise_std`. accel_psd: spectral density q of the force's second derivative,
+    :func:`~nldamp.ft.frames.propagate_noise_std`. accel_psd: spectral density q of the force's second derivative,
     modelled as white noise [N²/s³ or (N m)²/s³] per axis (larger: faster tracking, more noise;
     the behaviour depends on q T³/σ², so keep q ∝ σ² across axes; :meth:`noise_gain` gives the
     resulting steady-state noise reduction);

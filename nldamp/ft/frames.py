@@ -2,13 +2,14 @@
 
 One raw sensor sample becomes the task wrench F_s of eq. 1 in five steps, in this order:
 
-1. bias: w ← w_raw − b, in the sensor frame (b from :meth:`WrenchChain.tare` or the config);
+1. bias: w ← w_raw − b, in the sensor frame (b from :meth:`~nldamp.ft.chain.WrenchChain.tare` or the config);
 2. tool gravity: w ← w − w_g(R_base_sensor), what an unloaded sensor reads with the tool hanging
    below it (:func:`gravity_reading`), so a sensor touching nothing reads zero at every pose;
 3. frame: force rotated to the base frame, torque rotated and moved from the sensor origin to the
    tool point, τ_at_tool = τ_at_sensor + (p_sensor − p_tool) × F (all in the base frame);
 4. selection of the task components (default (F_x, F_y, τ_z): indices (0, 1, 5));
-5. a filter (:class:`WrenchKalman`, or the :class:`LowPass` baseline) with an outlier gate.
+5. a filter (:class:`~nldamp.ft.filters.WrenchKalman`, or the :class:`~nldamp.ft.filters.LowPass` baseline)
+   with an outlier gate.
 
 Sign convention (the backends must deliver it; the ATI backend flips signs if its raw data
 differ): a sample is the wrench the robot applies to the tool through the sensor, expressed in
@@ -212,7 +213,7 @@ def propagate_noise_std(sensor_std: ArrayLike, mounting: SensorMounting, R_base_
                         components: Sequence[int] = PLANAR_COMPONENTS) -> Vec:
     """Std of the task components given independent sensor-frame noise per axis (6,) [N, N m].
 
-    Use it to set :attr:`KalmanParams.noise_std`: a lever arm between sensor and tool point turns
+    Use it to set :attr:`~nldamp.ft.filters.KalmanParams.noise_std`: a lever arm between sensor and tool point turns
     force noise into torque noise (|p| σ_F), often far above the sensor's own torque noise.
     """
     s = axis_vector("sensor_std", sensor_std, 6, low=0.0)

@@ -5,7 +5,7 @@ fills a narrow hook (``_read``, ``_write``, ``_enable``, ``_disable``, ``_close`
 ``BusABC.recv`` does timeouts and filtering around a backend's ``_recv_internal``.
 
 Lifecycle: created (disabled) → :meth:`Robot.enable` → enabled → :meth:`Robot.disable` → disabled
-→ … → :meth:`close` → closed. Every transition is idempotent; ``close`` disables first; a closed
+→ … → :meth:`Robot.close` → closed. Every transition is idempotent; ``close`` disables first; a closed
 device refuses everything but ``close``.
 """
 

@@ -19,7 +19,7 @@ drives apply at it. Malformed frames (unknown ID, wrong DLC, bad value) are coun
 never decoded into a value. Any drive fault — an EMCY with a non-zero code, a lost heartbeat or a
 heartbeat from a drive that has left NMT operational, a drive that leaves operation enabled while
 the arm is enabled, bus-off, a failed send — is latched: every drive gets quick stop at once and
-the fault is raised (:class:`~nldamp.errors.DeviceFault`) by every exchange until :meth:`reset`.
+the fault is raised (:class:`~nldamp.errors.DeviceFault`) by every exchange until :meth:`CanMaster.reset`.
 
 Limitation (CANopen's, not ours): a PDO carries no cycle number, so a TPDO delayed past the next
 SYNC is indistinguishable from that SYNC's own and is taken as it.
