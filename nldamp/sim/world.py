@@ -34,6 +34,8 @@ class SimWorld:
         Plant(plant.arm, plant.workpiece, plant.q, plant.qd, plant.dt).advance(np.zeros(self.n_joints), 1)
         self.mounting = mounting or SensorMounting()
         self.tool = tool or ToolLoad()
+        # and the sensor's frame kernels: compiling them in a cold cache can take seconds, inside a first request
+        sensor_reading(np.zeros(3), np.eye(3), np.zeros(3), self.mounting, self.tool)
         self._noise = SensorNoise(sensor or SensorModel())
         self._tau = np.zeros(self.n_joints)
         self._braked = True
