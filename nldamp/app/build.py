@@ -25,6 +25,7 @@ from nldamp.control.position import PositionGains
 from nldamp.errors import ConfigError
 from nldamp.ft.chain import ChainParams, WrenchChain
 from nldamp.ft.filters import KalmanParams, PassThrough, TaskFilter, WrenchKalman
+from nldamp.ft.frames import SensorMounting, ToolLoad
 from nldamp.hal import registry
 from nldamp.hal.base import ForceSensor, Robot
 from nldamp.model.base import ArmModel
@@ -61,18 +62,22 @@ def make_loop(robot: Robot, sensor: ForceSensor, model: ArmModel, law: ForceLaw,
 def paper_loop(scenario: Scenario, law: ForceLaw, robot: Robot, sensor: ForceSensor, clock: Clock,
                rate_hz: float, ideal: bool = False, force_ramp: float | None = None,
                observer: Callable[[np.void], None] | None = None, limits: SafetyLimits | None = None,
-               model: ArmModel | None = None, chain: ChainParams | None = None) -> ControlLoop:
+               model: ArmModel | None = None, chain: ChainParams | None = None,
+               kalman: KalmanParams | None = None) -> ControlLoop:
     """The loop of the paper scenario on any backend's devices.
 
     ideal: no filter, F_r stepped, no tare — the settings of ``nldamp simulate --rate``; else the
-    Kalman filter, F_r ramped and the sensor tared at start. limits: default :func:`paper_limits`.
+    Kalman filter (``kalman``, default :class:`~nldamp.ft.filters.KalmanParams`'s at the period),
+    F_r ramped and the sensor tared at start. limits: default :func:`paper_limits`.
     model: the controller's arm model (default the scenario's closed-form arm; e.g. a URDF one).
     chain: the sensor's mounting and the tool it carries (default: neither).
     """
     period, _ = periods(scenario, rate_hz)
     ramp = force_ramp if force_ramp is not None else (math.inf if ideal else LoopConfig.force_ramp)
     config = LoopConfig(rate_hz=1.0 / period, force_ramp=ramp, tare_samples=0 if ideal else 100)
-    filt: TaskFilter = PassThrough(3) if ideal else WrenchKalman(KalmanParams(period=period))
+    if kalman is not None and kalman.period != period:
+        raise ConfigError(f"the Kalman filter's period {kalman.period:g} s is not the loop's {period:g} s")
+    filt: TaskFilter = PassThrough(3) if ideal else WrenchKalman(kalman or KalmanParams(period=period))
     inner = scenario_inner_gains(scenario, config.rate_hz).gains
     loop = make_loop(robot, sensor, model or scenario.arm, law, inner, clock, config,
                      limits or paper_limits(scenario.arm.n_joints), filt, chain)
@@ -82,33 +87,42 @@ def paper_loop(scenario: Scenario, law: ForceLaw, robot: Robot, sensor: ForceSen
 
 def backend_session(scenario: Scenario, law: ForceLaw, robot: Robot, sensor: ForceSensor, clock: Clock,
                     rate_hz: float, ideal: bool = False, limits: SafetyLimits | None = None,
-                    model: ArmModel | None = None, chain: ChainParams | None = None) -> Session:
+                    model: ArmModel | None = None, chain: ChainParams | None = None,
+                    kalman: KalmanParams | None = None) -> Session:
     """The paper scenario on a backend's devices, measured by its sensor (``chain``: its mounting
-    and tool, as :func:`paper_loop`)."""
+    and tool; ``kalman``: the filter's noise, as :func:`paper_loop`)."""
     trace = MeasuredTrace()
     loop = paper_loop(scenario, law, robot, sensor, clock, rate_hz, ideal, observer=trace, limits=limits,
-                      model=model, chain=chain)
+                      model=model, chain=chain, kalman=kalman)
     return Session(scenario, loop, clock, trace=trace)
 
 
 def sim_session(scenario: Scenario, law: ForceLaw, rate_hz: float, lockstep: bool = True,
                 ideal: bool = False, force_ramp: float | None = None, seed: int = 0,
-                limits: SafetyLimits | None = None, model: ArmModel | None = None) -> Session:
+                limits: SafetyLimits | None = None, model: ArmModel | None = None,
+                chain: ChainParams | None = None, kalman: KalmanParams | None = None) -> Session:
     """The paper scenario through the in-process backend.
 
     ideal: the sensor reads the contact wrench exactly, no filter, F_r stepped — the settings of
     ``nldamp simulate --rate``, which this then reproduces sample for sample. Otherwise the sensor
     is a real one (:data:`~nldamp.sim.sensor.REAL_SENSOR`: data-sheet noise, a bias the loop tares
     away at start, one sample of delay), the task wrench goes through the Kalman filter, and F_r ramps.
+    chain: the sensor's mounting and tool, on the simulated arm and in the loop (default: neither).
     """
     period, _ = periods(scenario, rate_hz)
     clock: Clock = LockstepClock() if lockstep else RealTimeClock()
     plant = Plant(scenario.arm, scenario.workpiece, scenario.q0, dt=scenario.plant_dt)
-    world = SimWorld(plant, sensor=sensor_model(ideal, seed))
+    world = SimWorld(plant, *_carried(chain), sensor=sensor_model(ideal, seed))
     # stale after more than 3 periods (3.5: clear of rounding at exactly 3)
     robot, sensor = registry.get("sim").open(world=world, clock=clock, max_age=3.5 * period)
-    loop = paper_loop(scenario, law, robot, sensor, clock, rate_hz, ideal, force_ramp, limits=limits, model=model)
+    loop = paper_loop(scenario, law, robot, sensor, clock, rate_hz, ideal, force_ramp, limits=limits, model=model,
+                      chain=chain, kalman=kalman)
     return Session(scenario, loop, clock, world=world)
+
+
+def _carried(chain: ChainParams | None) -> tuple[SensorMounting | None, ToolLoad | None]:
+    """What a simulated arm's sensor is mounted as and carries."""
+    return (None, None) if chain is None else (chain.mounting, chain.tool)
 
 
 def open_session(spec: RunSpec) -> Session:
@@ -119,11 +133,12 @@ def open_session(spec: RunSpec) -> Session:
         raise ConfigError("a run needs a control rate (loop.rate), e.g. 1000 Hz; the plant rate is for the studies")
     limits = None if spec.limits is None else spec.limits.safety_limits(scenario.arm.n_joints)
     model = spec.robot.arm_model()
+    period, _ = periods(scenario, rate)
+    chain, kalman = spec.chain(), spec.sensor.kalman(period)
     b = spec.backend
     if b.kind == "sim":
         return sim_session(scenario, law, rate, lockstep=lockstep, ideal=b.ideal, seed=b.seed, limits=limits,
-                           model=model)
-    period, _ = periods(scenario, rate)
+                           model=model, chain=chain, kalman=kalman)
     robot: Robot
     sensor: ForceSensor
     clock: Clock = LockstepClock() if lockstep else RealTimeClock()
@@ -136,10 +151,11 @@ def open_session(spec: RunSpec) -> Session:
     else:
         c = spec.can
         robot, sensor = registry.get("can").open(
-            config=c.master_config(period, lockstep), clock=clock, interface=c.interface, channel=list(c.channels),
+            config=spec.can_config(period), clock=clock, interface=c.interface, channel=list(c.channels),
             bitrate=c.bitrate, allow_overload=c.allow_overload)
     try:
-        return backend_session(scenario, law, robot, sensor, clock, rate, ideal=b.ideal, limits=limits, model=model)
+        return backend_session(scenario, law, robot, sensor, clock, rate, ideal=b.ideal, limits=limits, model=model,
+                               chain=chain, kalman=kalman)
     except BaseException:
         robot.close()
         sensor.close()

@@ -20,8 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from nldamp.app.build import paper_limits
 from nldamp.app.spec import (
     BACKENDS,
     LOG_LEVELS,
@@ -35,14 +34,18 @@ from nldamp.app.spec import (
     LoopSpec,
     RobotSpec,
     RunSpec,
+    SensorSpec,
     TaskSpec,
     TelemetrySpec,
     ZenohSpec,
 )
 from nldamp.control.controller import PRESETS
 from nldamp.errors import ConfigError, NldampError
+from nldamp.ft.filters import DEFAULT_ACCEL_PSD, EXAMPLE_NOISE_STD_TASK
+from nldamp.hal.can.config import EXAMPLE_SCALE
+from nldamp.hal.can.scaling import JointScale
 from nldamp.hal.zenoh.wire import key
-from nldamp.sim.scenario import periods
+from nldamp.sim.scenario import Scenario, periods
 
 
 @dataclass(frozen=True)
@@ -50,25 +53,54 @@ class Key:
     kind: str  #: str, bool, int, float, ints, floats, strs
     default: Any  #: None: optional, absent unless given
     help: str
-    choices: tuple[str, ...] = ()
+    choices: tuple[Any, ...] = ()
     low: float | None = None  #: lower bound of a number (each element of a list)
     above: bool = False  #: the bound is strict
     per_joint: bool = False  #: a list with one value per joint
     high: float | None = None  #: upper bound (inclusive)
     sizes: tuple[int, ...] = ()  #: the lengths a list may have (empty: any; per_joint: one per joint)
     hex: bool = False  #: written in hex in examples
+    axes: str = "x, y, φ"  #: what the values of a list of ``sizes`` are
+    required: bool = False  #: no default: must be given
 
+
+#: the paper's study: its arm (Section IV), start pose and F_r direction (docs/study.md)
+_PAPER = Scenario()
+_PAPER_JOINTS = [{"name": name, "mass": m, "length": ln} for name, m, ln in zip(
+    ("shoulder", "elbow", "wrist"), _PAPER.arm.masses, _PAPER.arm.lengths, strict=True)]
+MAX_JOINTS = 12
+
+#: the keys of each ``[[robot.joints]]`` table: the link, its drive (backend can) and its limits
+JOINT: dict[str, Key] = {
+    "name": Key("str", None, "how errors and logs name the joint"),
+    "mass": Key("float", None, "point mass at the end of the link [kg] (the simulated arm; the controller's with "
+                "model = planar)", low=0, above=True, required=True),
+    "length": Key("float", None, "link length [m]", low=0, above=True, required=True),
+    "node": Key("int", None, "CiA 402 node id of the joint's drive (default: the joint's number)", low=1, high=127),
+    "bus": Key("int", 0, "bus index of the drive: an index into can.channels", low=0),
+    "rated_torque": Key("float", EXAMPLE_SCALE.rated_torque, "joint torque at 1000 ‰ [N m]: 0x6076 × gear × "
+                        "efficiency (checked against the drive)", low=0, above=True),
+    "counts_per_rev": Key("int", int(EXAMPLE_SCALE.counts_per_rev), "encoder counts per motor revolution", low=0,
+                          above=True),
+    "gear_ratio": Key("float", EXAMPLE_SCALE.gear_ratio, "motor revolutions per joint revolution", low=0, above=True),
+    "efficiency": Key("float", 1.0, "the gear's torque efficiency", low=0, above=True, high=1.0),
+    "direction": Key("int", 1, "+1, or -1 when positive joint motion is negative on the drive", choices=(1, -1)),
+    "offset": Key("float", 0.0, "joint angle at encoder count 0 [rad]"),
+    "tau_max": Key("float", 10_000.0, "torque limit [N m]", low=0, above=True),
+    "qd_max": Key("float", 5.0, "speed limit [rad/s]", low=0, above=True),
+    "q_min": Key("float", -math.pi, "angle range, lower end [rad]"),
+    "q_max": Key("float", math.pi, "angle range, upper end [rad]"),
+    "stop_damping": Key("float", None, "joint damping of the safe stop [N m s/rad] (default 200, 100, 20 for the "
+                        "first three joints of an arm of up to three, else 50)", low=0, above=True),
+}
 
 SCHEMA: dict[str, dict[str, Key]] = {
     "robot": {
         "id": Key("str", "arm", "robot id: one segment of the Zenoh key expressions"),
-        "model": Key("str", "planar", "the controller's arm model: planar (closed form, from masses and lengths) "
-                     "or urdf (Pinocchio)", choices=MODELS),
+        "model": Key("str", "planar", "the controller's arm model: planar (closed form, from the joints' masses and "
+                     "lengths) or urdf (Pinocchio)", choices=MODELS),
         "urdf": Key("str", "", "model = urdf: the URDF file (joints about its base z: the planar task)"),
         "tool_frame": Key("str", "tool", "model = urdf: the frame whose x, y, yaw are the task"),
-        "masses": Key("floats", [10.0, 8.0, 6.0], "point mass at the end of each link [kg] (also the simulated arm "
-                      "and the task's start pose with model = urdf)", low=0, above=True),
-        "lengths": Key("floats", [1.0, 0.8, 0.6], "link lengths [m]", low=0, above=True, per_joint=True),
         "gravity": Key("float", 9.81, "gravity along −y of the base frame [m/s²]", low=0),
     },
     "backend": {
@@ -84,10 +116,6 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "interface": Key("str", "socketcan", "python-can interface"),
         "channels": Key("strs", ["can0"], "the buses, e.g. [\"can0\", \"can1\"]"),
         "bitrate": Key("int", 1_000_000, "nominal bit rate, for the bus plan [bit/s]", low=0, above=True),
-        "nodes": Key("ints", [1, 2, 3], "CiA 402 node id of each joint's drive", low=1, per_joint=True,
-                     high=127),
-        "joint_buses": Key("ints", None, "bus index of each joint (default all on the first)", low=0,
-                           per_joint=True),
         "sensor_bus": Key("int", 0, "bus index of the ATI sensor", low=0),
         "ati_base": Key("int", 0x68, "ATI base CAN id (outside the CANopen ranges)", low=0, hex=True,
                         high=0x7F),
@@ -104,29 +132,41 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "horizon": Key("floats", None, "h override of the improved law [s], x, y, φ (≥ 0)", low=0,
                        sizes=(1, 3)),
     },
+    "sensor": {
+        "rotation": Key("floats", [0.0, 0.0, 0.0], "the sensor frame in the tool frame: roll, pitch, yaw [rad] about "
+                        "the fixed x, y, z axes (a URDF origin's rpy)", sizes=(3,), axes="roll, pitch, yaw"),
+        "offset": Key("floats", [0.0, 0.0, 0.0], "the sensor's origin in the tool frame [m]", sizes=(3,),
+                      axes="x, y, z"),
+        "tool_mass": Key("float", 0.0, "the tool the sensor carries [kg]: its weight is removed", low=0),
+        "tool_com": Key("floats", [0.0, 0.0, 0.0], "the tool's centre of mass in the sensor frame [m]", sizes=(3,),
+                        axes="x, y, z"),
+        "noise_std": Key("floats", list(EXAMPLE_NOISE_STD_TASK), "the noise the Kalman filter assumes on F_x, F_y "
+                         "[N], τ_z [N m]: std per sample", low=0, above=True, sizes=(3,), axes="F_x, F_y, τ_z"),
+        "accel_psd": Key("floats", list(DEFAULT_ACCEL_PSD), "the filter's spectral density of the force's second "
+                         "derivative [N²/s³, (N m)²/s³]: larger tracks faster", low=0, above=True, sizes=(3,),
+                         axes="F_x, F_y, τ_z"),
+    },
     "task": {
-        "force": Key("float", 20.0, "|F_r| along the surface normal [N]", low=0, above=True),
-        "tilt": Key("float", 0.1,
-                    "the surface normal is at φ(q0) − tilt [rad]: the direction of F_r on every backend"),
-        "gap": Key("float", 0.05, "tool tip to surface at the start pose [m] (the simulators' workpiece)",
+        "force": Key("float", 20.0, "|F_r| [N]", low=0, above=True),
+        "direction": Key("floats", [float(x) for x in _PAPER.normal], "F_r's direction (x, y) in the base frame, "
+                         "into the workpiece (default: the paper's study, 0.1 rad off the tool at q0)", sizes=(2,),
+                         axes="x, y"),
+        "q0": Key("floats", list(_PAPER.q0), "the simulators' start pose [rad] (default: the paper's)",
+                  per_joint=True),
+        "gap": Key("float", 0.05, "tool tip to surface along F_r at the start pose [m] (the simulators' workpiece)",
                    low=0, above=True),
         "stiffness": Key("float", 10_000.0, "the workpiece's contact stiffness k_f [N/m]: the inner loop's speed rule "
-                         "ω_p = 5√(k_f / 1 kg), and the workpiece of backend sim", low=0, above=True),
+                         "ω_p = 5√(k_f / 1 kg), and the simulators' workpiece", low=0, above=True),
         "duration": Key("float", 0.0, "seconds to run; 0: until SIGTERM (the service)", low=0),
     },
     "limits": {
         "max_force": Key("float", 150.0, "contact force |F_xy| that stops the arm [N]", low=0, above=True),
         "max_moment": Key("float", 20.0, "contact moment |τ_z| that stops the arm [N m]", low=0, above=True),
-        "tau_max": Key("floats", [10_000.0] * 3, "joint torque limit [N m]", low=0, above=True, per_joint=True),
-        "qd_max": Key("floats", [5.0] * 3, "joint speed limit [rad/s]", low=0, above=True, per_joint=True),
-        "q_min": Key("floats", [-math.pi] * 3, "joint angle lower limit [rad]", per_joint=True),
-        "q_max": Key("floats", [math.pi] * 3, "joint angle upper limit [rad]", per_joint=True),
-        "stop_damping": Key("floats", [200.0, 100.0, 20.0], "joint damping of the safe stop [N m s/rad]", low=0,
-                            above=True, per_joint=True),
     },
     "loop": {
         "rate": Key("float", 1000.0, "control rate [Hz]", low=0, above=True),
-        "lockstep": Key("bool", False, "simulated time instead of the wall clock (sim, zenoh, can-sim)"),
+        "lockstep": Key("bool", False, "simulated time instead of the wall clock (sim, zenoh; can on virtual buses: "
+                         "can-sim)"),
         "rt": Key("bool", False, "SCHED_FIFO and mlockall for the control thread (refusals are logged)"),
         "cpu": Key("int", None, "pin the control thread to this CPU", low=0),
     },
@@ -158,25 +198,40 @@ class RunConfig:
 
 def _spec(values: dict[str, dict[str, Any]]) -> RunSpec:
     """The run a checked file says: every table a section, as `nldamp run`'s flags would say it."""
-    r, b, z, c, ctl, task, lim, loop, tel = (values[s] for s in ("robot", "backend", "zenoh", "can", "controller",
-                                                                 "task", "limits", "loop", "telemetry"))
+    r, b, z, c, ctl, sen, task, lim, loop, tel = (
+        values[s] for s in ("robot", "backend", "zenoh", "can", "controller", "sensor", "task", "limits", "loop",
+                            "telemetry"))
+    joints = r["joints"]
+
+    def each(key: str) -> tuple[Any, ...]:
+        return tuple(j[key] for j in joints)
+
+    scales = tuple(JointScale(j["rated_torque"], j["counts_per_rev"], j["gear_ratio"], j["direction"], j["offset"],
+                              j["efficiency"]) for j in joints)
     duration = task["duration"]
     return RunSpec(
-        robot=RobotSpec(r["id"], tuple(JointSpec(m, ln) for m, ln in zip(r["masses"], r["lengths"], strict=True)),
-                        r["gravity"], r["model"], r["urdf"], r["tool_frame"]),
+        robot=RobotSpec(r["id"], tuple(JointSpec(j["mass"], j["length"], j["name"]) for j in joints), r["gravity"],
+                        r["model"], r["urdf"], r["tool_frame"]),
         backend=BackendSpec(b["kind"], b["ideal"], b["seed"]),
         zenoh=ZenohSpec(connect=z["connect"] if b["kind"] == "zenoh" else None, config=z["config"] or None),
-        can=CanSpec(c["interface"], tuple(c["channels"]), c["bitrate"], tuple(c["nodes"]), c["joint_buses"],
-                    c["sensor_bus"], c["ati_base"], c["response_timeout"], c["allow_overload"]),
+        can=CanSpec(c["interface"], tuple(c["channels"]), c["bitrate"], each("node"), each("bus"), c["sensor_bus"],
+                    c["ati_base"], c["response_timeout"], c["allow_overload"], scales),
         controller=ControllerSpec(ctl["preset"], ctl["ka"], ctl["kv"], ctl["alpha"], ctl["sigma"], ctl["horizon"]),
+        sensor=SensorSpec(sen["rotation"], sen["offset"], sen["tool_mass"], sen["tool_com"], sen["noise_std"],
+                          sen["accel_psd"]),
         # duration 0: until stopped; the scenario is then sized by `nldamp run`'s default duration
-        task=TaskSpec(task["force"], task["gap"], task["tilt"], task["stiffness"], duration or TaskSpec.duration,
-                      until_stopped=duration == 0),
-        limits=LimitsSpec(lim["max_force"], lim["max_moment"], lim["tau_max"], lim["qd_max"], lim["q_min"],
-                          lim["q_max"], lim["stop_damping"]),
+        task=TaskSpec(task["force"], task["gap"], stiffness=task["stiffness"], duration=duration or TaskSpec.duration,
+                      until_stopped=duration == 0, direction=task["direction"], q0=task["q0"]),
+        limits=LimitsSpec(lim["max_force"], lim["max_moment"], each("tau_max"), each("qd_max"), each("q_min"),
+                          each("q_max"), each("stop_damping")),
         loop=LoopSpec(loop["rate"], loop["lockstep"], loop["rt"], loop["cpu"]),
         telemetry=TelemetrySpec(tel["enabled"], tel["listen"] or None, tel["every"]),
         logging=LoggingSpec(values["logging"]["level"]))
+
+
+def _spec_can(values: dict[str, dict[str, Any]]) -> CanSpec:
+    c = values["can"]
+    return CanSpec(c["interface"], tuple(c["channels"]))
 
 
 def _check(where: str, k: Key, v: Any, n: int) -> str | None:
@@ -199,10 +254,10 @@ def _check(where: str, k: Key, v: Any, n: int) -> str | None:
         if k.per_joint and len(v) != n:
             return f"{where}: expected {n} values (one per joint), got {len(v)}: {v!r}"
         if k.sizes and len(v) not in k.sizes:
-            return f"{where}: expected {' or '.join(map(str, k.sizes))} values (x, y, φ), got {len(v)}: {v!r}"
+            return f"{where}: expected {' or '.join(map(str, k.sizes))} values ({k.axes}), got {len(v)}: {v!r}"
         items = v
     if k.choices and v not in k.choices:
-        return f"{where}: {v!r} is not one of {', '.join(k.choices)}"
+        return f"{where}: {v!r} is not one of {', '.join(map(str, k.choices))}"
     if k.kind in ("int", "float", "ints", "floats"):
         for x in items:
             x = float(x)
@@ -216,6 +271,43 @@ def _check(where: str, k: Key, v: Any, n: int) -> str | None:
     return None
 
 
+def _table(where: str, keys: dict[str, Key], given: dict[str, Any], n: int, defaults: dict[str, Any],
+           errors: list[str]) -> dict[str, Any]:
+    """A table's values, ``defaults`` (else the keys') for those not given; its problems added to ``errors``."""
+    for name in given:
+        if name not in keys:
+            errors.append(f"{where}.{name}: unknown key (allowed: {', '.join(keys)})")
+    values: dict[str, Any] = {}
+    for name, k in keys.items():
+        if name in given:
+            problem = _check(f"{where}.{name}", k, given[name], n)
+            if problem:
+                errors.append(problem)
+            values[name] = given[name]
+        elif k.required:
+            errors.append(f"{where}.{name}: missing ({k.help})")
+            values[name] = None
+        else:
+            values[name] = defaults.get(name, k.default)
+    return values
+
+
+def _joints(given: Any, errors: list[str]) -> list[dict[str, Any]]:
+    """The ``[[robot.joints]]`` tables, each with its defaults filled in (the paper's arm if none is given)."""
+    if given is None:
+        given = _PAPER_JOINTS
+    if not isinstance(given, list) or not given or not all(isinstance(j, dict) for j in given):
+        errors.append(f"robot.joints: expected one [[robot.joints]] table per joint, got {given!r}"[:300])
+        given = _PAPER_JOINTS
+    if len(given) > MAX_JOINTS:
+        errors.append(f"robot.joints: expected at most {MAX_JOINTS} joints, got {len(given)}")
+        given = given[:MAX_JOINTS]
+    n = len(given)
+    damping = paper_limits(n).stop_damping
+    return [_table(f"robot.joints[{i}]", JOINT, j, n, {"node": i + 1, "stop_damping": float(damping[i])}, errors)
+            for i, j in enumerate(given)]
+
+
 def parse(data: dict[str, Any], source: str = "<config>") -> RunConfig:
     """Check a TOML document's tables; a RunConfig, or ConfigError with every problem found."""
     errors: list[str] = []
@@ -224,43 +316,48 @@ def parse(data: dict[str, Any], source: str = "<config>") -> RunConfig:
             errors.append(f"[{section}]: unknown table (allowed: {', '.join(SCHEMA)})")
         elif not isinstance(data[section], dict):
             errors.append(f"{section}: expected a table [{section}], got {data[section]!r}")
-    masses = data.get("robot", {}).get("masses", SCHEMA["robot"]["masses"].default) if isinstance(
-        data.get("robot", {}), dict) else []
-    n = len(masses) if isinstance(masses, list) and masses else 3
+    robot = data.get("robot", {})
+    robot = dict(robot) if isinstance(robot, dict) else {}
+    joints = _joints(robot.pop("joints", None), errors)
+    n = len(joints)
     values: dict[str, dict[str, Any]] = {}
     for section, keys in SCHEMA.items():
-        given = data.get(section, {})
-        given = given if isinstance(given, dict) else {}
-        for name in given:
-            if name not in keys:
-                errors.append(f"{section}.{name}: unknown key (allowed: {', '.join(keys)})")
-        values[section] = {}
-        for name, k in keys.items():
-            if name in given:
-                problem = _check(f"{section}.{name}", k, given[name], n)
-                if problem:
-                    errors.append(problem)
-                values[section][name] = given[name]
-            else:
-                default = k.default
-                if isinstance(default, list) and k.per_joint and len(default) != n and section == "limits":
-                    default = [default[0] if name != "stop_damping" else 50.0] * n  # (an arm of another size)
-                values[section][name] = default
+        given = robot if section == "robot" else data.get(section, {})
+        values[section] = _table(section, keys, given if isinstance(given, dict) else {}, n, {}, errors)
+    values["robot"]["joints"] = joints
     bad = {e.split(":")[0].split("[")[0] for e in errors}  # keys already wrong: no cross-checks on them
 
     def ok(*keys: str) -> bool:
         return not any(k in bad for k in keys)
 
-    lim = values["limits"]
-    if ok("limits.q_min", "limits.q_max"):
-        for i, (lo, hi) in enumerate(zip(lim["q_min"], lim["q_max"], strict=True)):
-            if lo >= hi:
-                errors.append(f"limits.q_min[{i}] = {lo!r} is not below limits.q_max[{i}] = {hi!r}")
+    joints = values["robot"]["joints"]
+    task = data.get("task")
+    if len(joints) != len(_PAPER.q0) and not (isinstance(task, dict) and "q0" in task):
+        errors.append(f"task.q0: the paper's start pose is for 3 joints, the robot has {len(joints)}: give its start "
+                      f"pose, one angle [rad] per joint")
+    if ok("robot.joints"):
+        for i, j in enumerate(joints):
+            if j["q_min"] >= j["q_max"]:
+                errors.append(f"robot.joints[{i}].q_min = {j['q_min']!r} is not below q_max = {j['q_max']!r}")
+        for what in ("name", "node"):
+            given = [j[what] for j in joints if j[what] is not None]
+            twice = sorted({x for x in given if given.count(x) > 1}, key=str)
+            if twice:
+                errors.append(f"robot.joints: two joints have the {what} {', '.join(map(repr, twice))}: each needs "
+                              f"its own")
+        channels = values["can"]["channels"]
+        if ok("can.channels") and values["backend"]["kind"] == "can":
+            for i, j in enumerate(joints):
+                if j["bus"] >= len(channels):
+                    errors.append(f"robot.joints[{i}].bus = {j['bus']}: can.channels has {len(channels)} bus(es), "
+                                  f"0..{len(channels) - 1}")
     if ok("robot.model", "robot.urdf") and values["robot"]["model"] == "urdf" and not values["robot"]["urdf"]:
         errors.append("robot.urdf: model = urdf needs the URDF file's path")
-    if ok("backend.kind", "loop.lockstep") and values["backend"]["kind"] == "can" and values["loop"]["lockstep"]:
-        errors.append("loop.lockstep: a real CAN bus runs in real time (lockstep needs `nldamp can-sim`): "
-                      "set it false, or leave it for can-sim")
+    if ok("backend.kind", "loop.lockstep", "can.interface", "can.channels") and values["backend"]["kind"] == "can" \
+            and values["loop"]["lockstep"] is True and not _spec_can(values).virtual:
+        errors.append("loop.lockstep: a real CAN bus runs in real time; lockstep (time moved by the master) is for "
+                      "simulated devices on virtual buses (can.interface = \"virtual\", or socketcan vcan*): set it "
+                      "false")
     tel = values["telemetry"]
     if tel["enabled"] is True and not tel["listen"] and not values["zenoh"]["config"]:
         errors.append("telemetry.enabled: needs telemetry.listen (a loopback endpoint) or zenoh.config (a router)")
@@ -290,11 +387,19 @@ def _build_errors(values: dict[str, dict[str, Any]]) -> list[str]:
         errors.append(f"controller.horizon: a gain of the improved law, not of preset {ctrl['preset']!r}; "
                       "set controller.preset = \"improved\" or drop it")
         return errors  # (no spec holds such a law)
-    spec = _spec(values)
     try:
-        periods(spec.scenario(), spec.loop.rate)
+        spec = _spec(values)
     except ConfigError as exc:
-        errors.append(f"robot/task/loop: {exc}")
+        return [*errors, f"robot/sensor: {exc}"]
+    try:
+        scenario = spec.scenario()
+    except ConfigError as exc:
+        errors.append(f"task: {exc}")
+    else:
+        try:
+            periods(scenario, spec.loop.rate)
+        except ConfigError as exc:
+            errors.append(f"loop.rate: {exc}")
     try:
         spec.robot.arm_model()
     except NldampError as exc:
@@ -303,11 +408,10 @@ def _build_errors(values: dict[str, dict[str, Any]]) -> list[str]:
         try:
             spec.limits.safety_limits(spec.robot.n_joints)
         except ConfigError as exc:
-            errors.append(f"limits: {exc}")
+            errors.append(f"robot.joints: {exc}")
     if spec.backend.kind == "can":
         try:
-            spec.can.master_config(1.0 / values["loop"]["rate"], lockstep=False).plan(
-                spec.can.buses(), allow_overload=spec.can.allow_overload)
+            spec.can_config(1.0 / values["loop"]["rate"]).plan(spec.can.buses(), allow_overload=spec.can.allow_overload)
         except (ConfigError, TypeError, ValueError) as exc:
             errors.append(f"can: {exc}")
     return errors
@@ -335,25 +439,36 @@ def _toml(k: Key, v: Any) -> str:
     if k.hex and isinstance(v, int):
         return f"0x{v:02X}"
     if isinstance(v, float):
-        return repr(float(np.round(v, 6)))
+        return repr(float(v))  # the shortest text that reads back as the same number
     return repr(v)
 
 
+def _lines(keys: dict[str, Key], values: dict[str, Any]) -> list[str]:
+    """A table's keys, each with its value (or commented out if it has none) and its meaning."""
+    lines = []
+    for name, k in keys.items():
+        v = values.get(name, k.default)
+        line = f"{name} = {_toml(k, v)}" if v is not None else f"# {name} = …"
+        lines.append(f"{line:<44} # {k.help}")
+    return lines
+
+
 def example(backend: str = "sim") -> str:
-    """A commented config for ``backend`` (sim, zenoh, can) with every key at its default."""
+    """A commented config for ``backend`` (sim, zenoh, can) with every key at its default: the paper's arm."""
     if backend not in SCHEMA["backend"]["kind"].choices:
         raise ConfigError(f"backend {backend!r} is not one of {', '.join(SCHEMA['backend']['kind'].choices)}")
-    override: dict[tuple[str, str], Any] = {("backend", "kind"): backend}
-    if backend == "can":  # 3 joints + the sensor at 1 kHz need two 1 Mbit/s buses (README: 71 | 69 %)
-        override.update({("can", "channels"): ["can0", "can1"], ("can", "joint_buses"): [0, 0, 1],
-                         ("can", "sensor_bus"): 1, ("loop", "rt"): True, ("loop", "cpu"): 1})
+    override: dict[str, dict[str, Any]] = {"backend": {"kind": backend}}
+    buses = [0, 0, 0]
+    if backend == "can":  # 3 joints + the sensor at 1 kHz need two 1 Mbit/s buses (docs/can.md: 71 | 69 %)
+        buses = [0, 0, 1]
+        override.update({"can": {"channels": ["can0", "can1"], "sensor_bus": 1}, "loop": {"rt": True, "cpu": 1}})
     lines = [f"# nldamp run --config FILE — backend {backend}. Written by `nldamp config example --backend "
              f"{backend}`;", "# checked by `nldamp config check FILE`. Keys left out take the defaults shown.", ""]
+    damping = paper_limits(len(_PAPER_JOINTS)).stop_damping
     for section, keys in SCHEMA.items():
-        lines.append(f"[{section}]")
-        for name, k in keys.items():
-            v = override.get((section, name), k.default)
-            line = f"{name} = {_toml(k, v)}" if v is not None else f"# {name} = …"
-            lines.append(f"{line:<44} # {k.help}")
-        lines.append("")
+        lines += [f"[{section}]", *_lines(keys, override.get(section, {})), ""]
+        if section == "robot":  # the joints, from the base out
+            for i, joint in enumerate(_PAPER_JOINTS):
+                given = {**joint, "node": i + 1, "bus": buses[i], "stop_damping": float(damping[i])}
+                lines += ["[[robot.joints]]", *_lines(JOINT, given), ""]
     return "\n".join(lines)

@@ -17,7 +17,7 @@ from nldamp.app.spec import RunSpec
 from nldamp.clock import Clock, RealTimeClock, SyncClock
 from nldamp.errors import NldampError
 from nldamp.hal.zenoh.session import DEFAULT_ENDPOINT, open_session
-from nldamp.sim.can.devices import SimCanDevices, scenario_devices, serve
+from nldamp.sim.can.devices import SimCanDevices, config_devices, serve
 from nldamp.sim.plant import Plant
 from nldamp.sim.sensor import REAL_SENSOR, SensorModel
 from nldamp.sim.world import SimWorld
@@ -44,7 +44,9 @@ class ZenohDevices:
         in real time at ``rate`` [Hz], holding a safe torque ``hold_after`` [s] without a command."""
         scenario = spec.scenario()
         plant = Plant(scenario.arm, scenario.workpiece, scenario.q0, dt=scenario.plant_dt)
-        world = SimWorld(plant, sensor=sensor_model(spec.backend.ideal, spec.backend.seed), record=False)
+        chain = spec.chain()
+        world = SimWorld(plant, chain.mounting, chain.tool, sensor_model(spec.backend.ideal, spec.backend.seed),
+                         record=False)
         endpoint = listen or (None if spec.zenoh.config else DEFAULT_ENDPOINT)
         session = open_session(listen=endpoint, config_file=spec.zenoh.config)
         try:
@@ -74,18 +76,18 @@ class CanDevices:
 
     @classmethod
     def open(cls, spec: RunSpec, period: float) -> CanDevices:
-        """The buses opened and the devices on them, SYNC every ``period`` [s] until the master writes its own."""
-        c = spec.can
+        """The buses opened and the robot's devices on them (its drives with their scales, its sensor
+        with the tool), SYNC every ``period`` [s] until the master writes its own."""
+        c, chain = spec.can, spec.chain()
+        robot = spec.can_config(period)  # checked before any bus is opened
         try:
             buses = [can.Bus(interface=c.interface, channel=ch) for ch in c.channels]
         except (can.CanError, OSError, ValueError) as exc:
             raise NldampError(f"cannot open CAN interface {c.interface} channel(s) {list(c.channels)}: {exc}") from exc
         clock: Clock = SyncClock() if spec.loop.lockstep else RealTimeClock()
         try:
-            peers = scenario_devices(buses, spec.scenario(), nodes=c.nodes, period=period,
-                                     sensor_model=sensor_model(spec.backend.ideal, spec.backend.seed),
-                                     ati_base=c.ati_base, clock=clock, joint_buses=c.joint_buses,
-                                     sensor_bus=c.sensor_bus).peers
+            peers = config_devices(buses, robot, spec.scenario(), mounting=chain.mounting, tool=chain.tool,
+                                   sensor_model=sensor_model(spec.backend.ideal, spec.backend.seed), clock=clock).peers
         except NldampError:
             for b in buses:
                 b.shutdown()

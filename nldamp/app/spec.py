@@ -23,8 +23,12 @@ import numpy as np
 from nldamp.control.controller import PRESETS
 from nldamp.control.force_loop import ForceLaw
 from nldamp.errors import ConfigError
+from nldamp.ft.chain import ChainParams
+from nldamp.ft.filters import DEFAULT_ACCEL_PSD, EXAMPLE_NOISE_STD_TASK, KalmanParams
+from nldamp.ft.frames import SensorMounting, ToolLoad
 from nldamp.hal.can.busplan import Bus
 from nldamp.hal.can.config import EXAMPLE_SCALE, AtiConfig, CanConfig
+from nldamp.hal.can.scaling import JointScale
 from nldamp.model.base import ArmModel
 from nldamp.model.pinocchio_arm import PinocchioArm
 from nldamp.model.planar import PAPER_ARM, PlanarArm
@@ -47,10 +51,12 @@ def _floats(values: Sequence[float] | None) -> tuple[float, ...] | None:
 
 @dataclass(frozen=True)
 class JointSpec:
-    """One link of the planar arm, from the base out: the point mass at its end [kg], its length [m]."""
+    """One link of the planar arm, from the base out: the point mass at its end [kg], its length [m],
+    and the joint's name (None: known by its number), which errors and logs use."""
 
     mass: float
     length: float
+    name: str | None = None
 
 
 @dataclass(frozen=True)
@@ -75,6 +81,10 @@ class RobotSpec:
     @property
     def n_joints(self) -> int:
         return len(self.joints)
+
+    @property
+    def names(self) -> tuple[str | None, ...]:
+        return tuple(j.name for j in self.joints)
 
     def planar_arm(self) -> PlanarArm:
         """The closed-form arm of the joints: the simulated one, and the controller's with model = planar."""
@@ -118,9 +128,10 @@ class ZenohSpec:
 @dataclass(frozen=True)
 class CanSpec:
     """Backend can: the python-can interface and the buses (bus 0, bus 1, …); the nominal bit rate of
-    the bus plan [bit/s]; the CANopen node id of each joint's drive and its bus (None: all on bus 0);
-    the ATI sensor's bus and base id; how long a cycle waits for its frames [s] (None: half a
-    period, 1 s in lockstep); and whether to run on a plan loaded above 90 %."""
+    the bus plan [bit/s]; the CANopen node id of each joint's drive, its bus (None: all on bus 0) and
+    its scale (None: :data:`~nldamp.hal.can.config.EXAMPLE_SCALE` for every joint, the simulated
+    drives' default); the ATI sensor's bus and base id; how long a cycle waits for its frames [s]
+    (None: half a period, 1 s in lockstep); and whether to run on a plan loaded above 90 %."""
 
     interface: str = "socketcan"
     channels: tuple[str, ...] = ("can0",)
@@ -131,19 +142,28 @@ class CanSpec:
     ati_base: int = 0x68
     response_timeout: float | None = None
     allow_overload: bool = False
+    scales: tuple[JointScale, ...] | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "channels", tuple(self.channels))
         object.__setattr__(self, "nodes", tuple(self.nodes))
         if self.joint_buses is not None:
             object.__setattr__(self, "joint_buses", tuple(self.joint_buses))
+        if self.scales is not None:
+            object.__setattr__(self, "scales", tuple(self.scales))
 
-    def master_config(self, period: float, lockstep: bool) -> CanConfig:
-        """The drives and the sensor as the master sets them up, SYNC every ``period`` [s]; the joints
-        scaled as the simulated drives ship (:data:`~nldamp.hal.can.config.EXAMPLE_SCALE`)."""
+    @property
+    def virtual(self) -> bool:
+        """Every bus is a virtual one (python-can's, or SocketCAN vcan): no real drive can be on it."""
+        return self.interface == "virtual" or (self.interface == "socketcan"
+                                               and all(ch.startswith("vcan") for ch in self.channels))
+
+    def master_config(self, period: float, lockstep: bool,
+                      names: tuple[str | None, ...] | None = None) -> CanConfig:
+        """The drives (named ``names``) and the sensor as the master sets them up, SYNC every ``period`` [s]."""
         timeout = self.response_timeout if self.response_timeout is not None else (1.0 if lockstep else None)
-        return CanConfig.make(self.nodes, EXAMPLE_SCALE, buses=self.joint_buses, period=period,
-                              sensor=AtiConfig(base=self.ati_base), sensor_bus=self.sensor_bus,
+        return CanConfig.make(self.nodes, self.scales or EXAMPLE_SCALE, buses=self.joint_buses, names=names,
+                              period=period, sensor=AtiConfig(base=self.ati_base), sensor_bus=self.sensor_bus,
                               response_timeout=timeout)
 
     def buses(self) -> list[Bus]:
@@ -186,12 +206,46 @@ class ControllerSpec:
 
 
 @dataclass(frozen=True)
+class SensorSpec:
+    """The F/T sensor on the tool: its frame in the tool frame (roll, pitch, yaw [rad] about the fixed
+    x, y, z axes, as a URDF origin; its origin [m]); the tool it carries (mass [kg], centre of mass in
+    the sensor frame [m]), whose weight the chain removes and the simulators' sensor feels; the noise
+    the Kalman filter assumes on the task wrench (F_x, F_y [N], τ_z [N m]: std per sample and the
+    spectral density of the force's second derivative, :class:`~nldamp.ft.filters.KalmanParams`)."""
+
+    rotation: tuple[float, ...] = (0.0, 0.0, 0.0)
+    offset: tuple[float, ...] = (0.0, 0.0, 0.0)
+    tool_mass: float = 0.0
+    tool_com: tuple[float, ...] = (0.0, 0.0, 0.0)
+    noise_std: tuple[float, ...] = EXAMPLE_NOISE_STD_TASK
+    accel_psd: tuple[float, ...] = DEFAULT_ACCEL_PSD
+
+    def __post_init__(self) -> None:
+        for name in ("rotation", "offset", "tool_com", "noise_std", "accel_psd"):
+            object.__setattr__(self, name, _floats(getattr(self, name)))
+        self.chain(9.81)  # checked here: a bad mounting or tool is the sensor section's error
+        KalmanParams(1.0, self.noise_std, self.accel_psd)
+
+    def chain(self, gravity: float) -> ChainParams:
+        """The mounting and the tool under gravity [m/s²] along −y of the base frame."""
+        return ChainParams(self.mounting(), ToolLoad(self.tool_mass, self.tool_com, (0.0, -gravity, 0.0)))
+
+    def mounting(self) -> SensorMounting:
+        return SensorMounting.from_rpy(self.rotation, self.offset)
+
+    def kalman(self, period: float) -> KalmanParams:
+        """The filter's parameters at a control period [s]."""
+        return KalmanParams(period, self.noise_std, self.accel_psd)
+
+
+@dataclass(frozen=True)
 class TaskSpec:
     """Approach and press: |F_r| along the surface normal [N]; the gap from tool tip to surface at the
-    start pose [m] and the tilt φ(q0) − φ_n of the surface normal [rad] (the direction of F_r on every
-    backend); the workpiece's contact stiffness k_f [N/m] (the inner loop's speed rule ω_p = 5√(k_f /
-    1 kg), and the simulated workpiece); how long [s] — or until stopped (SIGTERM: the service; the
-    duration then only sizes the scenario)."""
+    start pose [m]; F_r's direction — a vector (x, y) in the base frame, or (None) the tilt φ(q0) − φ_n
+    of the surface normal [rad] from the tool's angle at the start pose; the workpiece's contact
+    stiffness k_f [N/m] (the inner loop's speed rule ω_p = 5√(k_f / 1 kg), and the simulated
+    workpiece); how long [s] — or until stopped (SIGTERM: the service; the duration then only sizes
+    the scenario); the simulators' start pose q0 [rad] (None: the paper's)."""
 
     force: float = 20.0
     gap: float = 0.05
@@ -199,6 +253,12 @@ class TaskSpec:
     stiffness: float = 10_000.0
     duration: float = 1.5
     until_stopped: bool = False
+    direction: tuple[float, ...] | None = None
+    q0: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "direction", _floats(self.direction))
+        object.__setattr__(self, "q0", _floats(self.q0))
 
 
 @dataclass(frozen=True)
@@ -268,6 +328,7 @@ class RunSpec:
     zenoh: ZenohSpec = field(default_factory=ZenohSpec)
     can: CanSpec = field(default_factory=CanSpec)
     controller: ControllerSpec = field(default_factory=ControllerSpec)
+    sensor: SensorSpec = field(default_factory=SensorSpec)
     task: TaskSpec = field(default_factory=TaskSpec)
     limits: LimitsSpec | None = None
     loop: LoopSpec = field(default_factory=LoopSpec)
@@ -282,5 +343,14 @@ class RunSpec:
     def scenario(self) -> Scenario:
         """The paper's approach-and-press task with this arm and task."""
         t = self.task
-        return Scenario(arm=self.robot.planar_arm(), duration=t.duration, force=t.force, gap=t.gap, tilt=t.tilt,
-                        k_f=t.stiffness)
+        return Scenario(arm=self.robot.planar_arm(), q0=Scenario.q0 if t.q0 is None else t.q0, duration=t.duration,
+                        force=t.force, gap=t.gap, tilt=t.tilt,
+                        direction=None if t.direction is None else (t.direction[0], t.direction[1]), k_f=t.stiffness)
+
+    def chain(self) -> ChainParams:
+        """The sensor's mounting and tool under this robot's gravity."""
+        return self.sensor.chain(self.robot.gravity)
+
+    def can_config(self, period: float) -> CanConfig:
+        """The robot's drives and sensor as the CAN master (and ``nldamp can-sim``) sets them up."""
+        return self.can.master_config(period, self.loop.lockstep, self.robot.names)

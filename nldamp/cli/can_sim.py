@@ -7,9 +7,11 @@ import json
 import signal
 import threading
 
+from nldamp.app.config import load
 from nldamp.app.devices import CanDevices
-from nldamp.app.spec import CanSpec, LoopSpec
-from nldamp.cli.common import Subparsers, add_can_args, add_device_args, device_spec, number
+from nldamp.app.spec import CanSpec, LoopSpec, RunSpec
+from nldamp.cli.common import Subparsers, add_can_args, add_device_args, defaults, device_spec, number
+from nldamp.errors import NldampError
 
 
 def add_parser(subparsers: Subparsers[argparse.ArgumentParser], summary: str) -> argparse.ArgumentParser:
@@ -20,6 +22,10 @@ def add_parser(subparsers: Subparsers[argparse.ArgumentParser], summary: str) ->
                     "sensor, answering any master — `nldamp run --backend can`, canopen, can-utils. The plant "
                     "advances one period on every SYNC. Runs until SIGTERM/SIGINT (or --duration), then "
                     "prints its frame counters as JSON.")
+    p.add_argument("--config", default=None, metavar="FILE.toml",
+                   help="serve the robot a `nldamp run --config` file describes (backend.kind = can): its joints' "
+                        "drives (node, bus, scale), its sensor and tool, its task's start pose and workpiece, on "
+                        "its buses, at its rate, lockstep if it says so; no other option beside it but --duration")
     add_can_args(p)
     p.add_argument("--rate", type=number("rate [Hz]", 0.0), default=500.0, metavar="HZ",
                    help="the SYNC rate the drives ship with (the master writes its own, 0x1006; default 500)")
@@ -33,11 +39,28 @@ def add_parser(subparsers: Subparsers[argparse.ArgumentParser], summary: str) ->
     return p
 
 
+def _spec(args: argparse.Namespace) -> RunSpec:
+    """The devices the flags, or the --config file, describe."""
+    if args.config is None:
+        can = CanSpec(args.interface, tuple((args.channel or "vcan0").split(",")), nodes=args.nodes,
+                      joint_buses=args.joint_buses, sensor_bus=args.sensor_bus, ati_base=args.ati_base)
+        return device_spec(args, can=can, loop=LoopSpec(rate=args.rate, lockstep=args.lockstep))
+    given = defaults(add_parser)
+    extra = sorted(k for k, v in vars(args).items() if k not in ("command", "config", "duration") and v != given[k])
+    if extra:
+        raise NldampError(f"with --config the file describes the devices; drop "
+                          f"{', '.join('--' + x.replace('_', '-') for x in extra)}")
+    spec = load(args.config).spec
+    if spec.backend.kind != "can":
+        raise NldampError(f"{args.config}: backend.kind is {spec.backend.kind!r}: can-sim serves a robot on CAN "
+                          f"(backend.kind = \"can\")")
+    return spec
+
+
 def main(args: argparse.Namespace) -> int:
-    can = CanSpec(args.interface, tuple((args.channel or "vcan0").split(",")), nodes=args.nodes,
-                  joint_buses=args.joint_buses, sensor_bus=args.sensor_bus, ati_base=args.ati_base)
-    spec = device_spec(args, can=can, loop=LoopSpec(rate=args.rate, lockstep=args.lockstep))
-    period = 1.0 / args.rate
+    spec = _spec(args)
+    rate = spec.loop.rate or 500.0
+    period = 1.0 / rate
     devices = CanDevices.open(spec, period)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -45,10 +68,11 @@ def main(args: argparse.Namespace) -> int:
 
     def ready() -> None:
         names = " and ".join(b.channel_info for b in devices.buses)
-        print(f"can-sim: {len(args.nodes)} CiA 402 drives (nodes {args.nodes}) and an ATI sensor at base "
-              f"{args.ati_base:#04x} on {names}, "
-              f"{'lockstep (time moves with SYNC)' if args.lockstep else 'real time'}, period {period * 1e3:g} ms: "
-              "ready", flush=True)
+        c = spec.can
+        print(f"can-sim: {len(c.nodes)} CiA 402 drives (nodes {list(c.nodes)}) and an ATI sensor at base "
+              f"{c.ati_base:#04x} on {names}, "
+              f"{'lockstep (time moves with SYNC)' if spec.loop.lockstep else 'real time'}, period "
+              f"{period * 1e3:g} ms: ready", flush=True)
 
     print(json.dumps(devices.serve(stop, args.duration, ready)), flush=True)
     return 0

@@ -21,6 +21,9 @@ from nldamp.model.base import Mat, Vec
 #: Example per-axis noise std of a small 6-axis sensor sampled at 1 kHz, of the order given for
 #: the ATI Mini45 (≈ 0.06 N force, ≈ 0.0013 N m torque). An example only: use your sensor's sheet.
 EXAMPLE_NOISE_STD_TASK = (0.06, 0.06, 0.0013)
+#: the default spectral density of the force's second derivative: noise gain ≈ 0.74 at 1 kHz,
+#: passes impacts, stops spikes
+DEFAULT_ACCEL_PSD = (1.0e6, 1.0e6, 1.0e3)
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,7 +81,7 @@ class KalmanParams:
 
     period: float
     noise_std: ArrayLike = EXAMPLE_NOISE_STD_TASK
-    accel_psd: ArrayLike = (1.0e6, 1.0e6, 1.0e3)  # noise gain ≈ 0.74 at 1 kHz: passes impacts, stops spikes
+    accel_psd: ArrayLike = DEFAULT_ACCEL_PSD
     gate_probability: float = 0.999
     max_rejects: int = 1
     initial_rate_std: ArrayLike = 1.0e3

@@ -112,6 +112,18 @@ class SensorMounting:
         off[: o.shape[0]] = o
         return cls(_planar_tool_pose(0.0, 0.0, float(angle))[0], off)
 
+    @classmethod
+    def from_rpy(cls, rpy: ArrayLike = (0.0, 0.0, 0.0), offset: ArrayLike = (0.0, 0.0, 0.0)) -> SensorMounting:
+        """The sensor frame as a URDF ``<origin rpy xyz>`` in the tool frame: rotated by roll,
+        pitch, yaw [rad] about the fixed x, y, z axes (R = R_z(yaw) R_y(pitch) R_x(roll)), its
+        origin at ``offset`` [m]."""
+        r, p, y = axis_vector("mounting rpy [rad]", rpy, 3)
+        cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+        Rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+        Ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+        Rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+        return cls(Rz @ Ry @ Rx, offset)
+
     @property
     def rotation(self) -> Mat:
         """R_tool_sensor, as an array."""

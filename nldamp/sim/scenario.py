@@ -34,6 +34,9 @@ class Scenario:
     q0: tuple[float, ...] = (0.3, 0.9, 0.6)
     gap: float = 0.05          #: distance from the tool tip to the surface along n [m]
     tilt: float = 0.1          #: φ0 − φ_n: how far the tool starts from perpendicular [rad]
+    #: F_r's direction (x, y) in the base frame, the workpiece's inward normal: if given, φ_n = its
+    #: angle and ``tilt`` is set to φ0 − φ_n
+    direction: tuple[float, float] | None = None
     force: float = 20.0        #: |F_r| along n [N]
     k_f: float = 10_000.0      #: [N/m]
     k_tau: float = 50.0        #: [N m/rad]
@@ -48,10 +51,24 @@ class Scenario:
         positive("force", self.force)
         positive("duration", self.duration)
         positive("plant_dt", self.plant_dt)
-        if not math.isfinite(self.tilt) or abs(self.tilt) >= math.pi / 2:
-            raise ConfigError(f"tilt must be within ±π/2 rad, got {self.tilt!r}")
         tip = self.arm.pose(np.array(self.q0))
-        phi_n = float(tip[2]) - self.tilt
+        if self.direction is None:
+            if not math.isfinite(self.tilt) or abs(self.tilt) >= math.pi / 2:
+                raise ConfigError(f"tilt must be within ±π/2 rad, got {self.tilt!r}")
+            phi_n = float(tip[2]) - self.tilt
+        else:
+            d = tuple(float(x) for x in self.direction)
+            if len(d) != 2 or not all(map(math.isfinite, d)) or math.hypot(*d) == 0.0:
+                raise ConfigError(f"the force direction must be a finite, non-zero (x, y), got {self.direction!r}")
+            object.__setattr__(self, "direction", d)
+            # atan2 of the unit normal of an angle gives that angle back: a direction written from
+            # this scenario's own normal reproduces it exactly
+            phi_n = math.atan2(d[1], d[0])
+            tilt = math.remainder(float(tip[2]) - phi_n, 2.0 * math.pi)
+            if abs(tilt) >= math.pi / 2:
+                raise ConfigError(f"the force direction {d} is {tilt:+.3f} rad from the tool's angle at the start "
+                                  "pose: the tool would press with its side (within ±π/2 rad)")
+            object.__setattr__(self, "tilt", tilt)
         n = np.array([math.cos(phi_n), math.sin(phi_n)])
         point = tip[:2] + self.gap * n
         reach = float(n @ point)  # the base's distance to the surface along its normal

@@ -37,7 +37,7 @@ from nldamp.sim.scenario import Scenario
 from tests.hil.vm import require_vcan, run_with_vcan
 from tests.integration._can import make_rig
 from tests.integration.test_can_robot import robot_rig
-from tests.integration.three_drives import CHAIN, RATE, robot_config
+from tests.integration.three_drives import CHAIN, FILE, RATE, SPEC, robot_config
 
 pytestmark = pytest.mark.hil
 
@@ -48,8 +48,8 @@ DURATION = 0.5
 @dataclass(frozen=True)
 class Case:
     """One two-process run: its rate and where the devices are; ``three_drives``: the robot whose
-    drives differ (tests/integration/three_drives.py), built from Python in both processes
-    (tests/hil/three_drives.py) instead of by the CLI's flags."""
+    drives differ, described by a config file (tests/integration/three_drives.toml) that both
+    processes read instead of the CLI's flags."""
 
     rate: float
     channels: tuple[str, ...]
@@ -65,8 +65,8 @@ class Case:
     def commands(self) -> tuple[str, str]:
         """The devices' and the controller's command lines."""
         if self.three_drives:
-            role = f"python -m tests.hil.three_drives {{}} --channel {self.channels[0]}"
-            return role.format("devices"), role.format("run") + f" --duration {DURATION}"
+            assert SPEC.task.duration == DURATION and SPEC.can.channels == self.channels
+            return f"nldamp can-sim --config {FILE}", f"nldamp run --config {FILE} --json"
         return (f"nldamp can-sim {self.flags} --lockstep --ideal",
                 f"nldamp run --backend can {self.flags} --lockstep --ideal --duration {DURATION} --json")
 
@@ -149,7 +149,7 @@ def hil(tmp_path_factory: pytest.TempPathFactory) -> HilRun:
 
 
 def _in_process_metrics(case: Case) -> dict[str, Any]:
-    sc = Scenario(duration=DURATION)
+    sc = SPEC.scenario() if case.three_drives else Scenario(duration=DURATION)
     if case.three_drives:
         r = robot_rig(case.config(), sc)
     else:

@@ -441,15 +441,23 @@ def test_a_saturated_gauge_is_a_sensor_fault_not_a_small_force(rig: Rig) -> None
         sensor.read()
 
 
-def test_a_gear_efficiency_in_the_scale_is_accepted() -> None:
-    r = make_rig()
-    try:
-        r.config = CanConfig.make(NODES, JointScale(rated_torque=270.0, counts_per_rev=2**17, gear_ratio=100.0),
-                                  period=2e-3, response_timeout=1.0)  # 3 N m × 100 × 0.9
-        robot, _ = r.open()
-        assert len(robot.drives) == 3
-    finally:
-        r.close()
+def test_a_gear_efficiency_in_the_scale_is_accepted_and_a_missing_one_refused() -> None:
+    """The drives report 3000 mN m behind 100:1: 270 N m at the joint is right with an efficiency of
+    0.9 and wrong without one (the commands would be 10 % off)."""
+    scale = JointScale(rated_torque=270.0, counts_per_rev=2**17, gear_ratio=100.0, efficiency=0.9)
+    for given, error in ((scale, None), (replace(scale, efficiency=1.0), r"joint 1: drive 1 reports .*expected "
+                                                                        r"0x6076 = 2700 mN m")):
+        r = make_rig()
+        try:
+            r.config = CanConfig.make(NODES, given, period=2e-3, response_timeout=1.0)
+            if error is None:
+                robot, _ = r.open()
+                assert len(robot.drives) == 3
+            else:
+                with pytest.raises(ConfigError, match=error):
+                    r.open()
+        finally:
+            r.close()
 
 
 def test_a_noisy_real_sensor_runs_through_the_kalman_filter() -> None:

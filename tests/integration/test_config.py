@@ -34,11 +34,29 @@ def test_the_examples_in_deploy_are_what_config_example_writes_and_pass_the_chec
     assert load(path).get("backend", "kind") == backend
 
 
+def _joints(last: str) -> str:
+    """Three joints, the last with ``last`` added."""
+    return "".join(f"[[robot.joints]]\nmass = 1.0\nlength = 0.5\nname = \"j{i}\"\n" for i in range(2)) + \
+        f"[[robot.joints]]\nmass = 1.0\nlength = 0.5\n{last}\n"
+
+
 BAD = [  # (TOML, the message) — each fails with its key, its value and what is allowed
     ("[nonsense]\nx = 1", "[nonsense]: unknown table (allowed: robot, backend"),
-    ("[robot]\nmass = [1.0]", "robot.mass: unknown key (allowed: id, model, urdf, tool_frame, masses"),
+    ("[robot]\nmass = [1.0]", "robot.mass: unknown key (allowed: id, model, urdf, tool_frame, gravity)"),
+    ("[robot]\njoints = 3", "robot.joints: expected one [[robot.joints]] table per joint, got 3"),
+    ("[[robot.joints]]\nmass = 1.0", "robot.joints[0].length: missing (link length [m])"),
+    ("[[robot.joints]]\nmass = 1.0\nlength = -1.0", "robot.joints[0].length: expected > 0, got -1.0"),
+    ("[[robot.joints]]\nmass = 1.0\nlength = 1.0\nmas = 2.0", "robot.joints[0].mas: unknown key (allowed: name, "
+                                                             "mass, length, node, bus, rated_torque"),
+    (_joints("direction = 2"), "robot.joints[2].direction: 2 is not one of 1, -1"),
+    (_joints("efficiency = 1.5"), "robot.joints[2].efficiency: expected > 0 and ≤ 1, got 1.5"),
+    (_joints("q_min = 1.0\nq_max = 0.5"), "robot.joints[2].q_min = 1.0 is not below q_max = 0.5"),
+    (_joints("node = 1"), "robot.joints: two joints have the node 1: each needs its own"),
+    (_joints('name = "j1"'), "robot.joints: two joints have the name 'j1': each needs its own"),
+    (_joints("bus = 1") + '[backend]\nkind = "can"',
+     "robot.joints[2].bus = 1: can.channels has 1 bus(es), 0..0"),
+    ("[[robot.joints]]\nmass = 1.0\nlength = 1.0", "task.q0: the paper's start pose is for 3 joints, the robot has 1"),
     ("[robot]\nmodel = \"sdf\"", "robot.model: 'sdf' is not one of planar, urdf"),
-    ("[robot]\nlengths = [1.0, 0.8]", "robot.lengths: expected 3 values (one per joint), got 2"),
     ("[backend]\nkind = \"ros\"", "backend.kind: 'ros' is not one of sim, zenoh, can"),
     ("[controller]\nkv = [-20.0]", "controller.kv: expected ≥ 0, got [-20.0]"),
     ("[controller]\nsigma = [0.3, 0.3]", "controller.sigma: expected 1 or 3 values (x, y, φ), got 2"),
@@ -48,13 +66,17 @@ BAD = [  # (TOML, the message) — each fails with its key, its value and what i
     ("[controller]\nhorizon = [0.01]", "controller.horizon: a gain of the improved law, not of preset "
                                        "'nonlinear_damping'"),
     ("[task]\nforce = \"20 N\"", "task.force: expected a number, got '20 N'"),
-    ("[limits]\ntau_max = [100.0, 100.0]", "limits.tau_max: expected 3 values (one per joint), got 2"),
-    ("[limits]\nq_min = [0.0, 0.0, 0.0]\nq_max = [1.0, 0.0, 1.0]",
-     "limits.q_min[1] = 0.0 is not below limits.q_max[1]"),
+    ("[limits]\ntau_max = [100.0, 100.0]", "limits.tau_max: unknown key (allowed: max_force, max_moment)"),
+    ("[task]\ndirection = [1.0]", "task.direction: expected 2 values (x, y), got 1"),
+    ("[task]\ndirection = [0.0, -1.0]", "task: the force direction (0.0, -1.0) is -2.912 rad from the tool's angle"),
+    ("[task]\nq0 = [0.1, 0.2]", "task.q0: expected 3 values (one per joint), got 2"),
+    ("[sensor]\nrotation = [0.0, 1.0]", "sensor.rotation: expected 3 values (roll, pitch, yaw), got 2"),
+    ("[sensor]\ntool_mass = -1", "sensor.tool_mass: expected ≥ 0, got -1"),
     ("[loop]\nrate = -1000", "loop.rate: expected > 0, got -1000"),
     ("[loop]\nrt = \"yes\"", "loop.rt: expected true or false, got 'yes'"),
-    ("[backend]\nkind = \"can\"\n[loop]\nlockstep = true", "loop.lockstep: a real CAN bus runs in real time"),
-    ("[can]\nnodes = [1, 2]", "can.nodes: expected 3 values (one per joint), got 2"),
+    ("[backend]\nkind = \"can\"\n[loop]\nlockstep = true", "loop.lockstep: a real CAN bus runs in real time; "
+                                                           "lockstep (time moved by the master) is for simulated"),
+    ("[can]\nnodes = [1, 2]", "can.nodes: unknown key (allowed: interface, channels"),
     ("[can]\nchannels = []", "can.channels: expected a list of strings, got []"),
     ("[telemetry]\nenabled = true", "telemetry.enabled: needs telemetry.listen (a loopback endpoint) or zenoh.config"),
     ("[telemetry]\nenabled = true\nlisten = \"tcp/0.0.0.0:7448\"",

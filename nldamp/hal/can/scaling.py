@@ -22,10 +22,10 @@ class JointScale:
     """How one drive's units map to the joint.
 
     rated_torque [N m]: the joint torque at 1000 ‰ — the motor rated torque 0x6076 [mN m] / 1000
-    × the gear ratio (× efficiency) when the drive reports motor torque; counts_per_rev: encoder
-    counts per motor revolution; gear_ratio: motor revolutions per joint revolution; direction:
-    +1, or −1 when positive joint motion and torque are negative on the drive; offset [rad]: the
-    joint angle at position count 0.
+    × the gear ratio × the gear's efficiency when the drive reports motor torque; counts_per_rev:
+    encoder counts per motor revolution; gear_ratio: motor revolutions per joint revolution;
+    direction: +1, or −1 when positive joint motion and torque are negative on the drive; offset
+    [rad]: the joint angle at position count 0; efficiency: the gear's torque efficiency (0, 1].
     """
 
     rated_torque: float
@@ -33,6 +33,7 @@ class JointScale:
     gear_ratio: float = 1.0
     direction: int = 1
     offset: float = 0.0
+    efficiency: float = 1.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "rated_torque", positive("rated_torque [N m]", self.rated_torque))
@@ -44,6 +45,10 @@ class JointScale:
         if isinstance(self.offset, bool) or not isinstance(self.offset, numbers.Real) or not math.isfinite(self.offset):
             raise ConfigError(f"offset [rad] must be a finite number, got {self.offset!r}")
         object.__setattr__(self, "offset", float(self.offset))
+        eff = positive("efficiency", self.efficiency)
+        if eff > 1.0:
+            raise ConfigError(f"efficiency must be in (0, 1] (a gear gives no torque), got {self.efficiency!r}")
+        object.__setattr__(self, "efficiency", eff)
 
     @property
     def rad_per_count(self) -> float:
@@ -52,9 +57,14 @@ class JointScale:
 
     @property
     def motor_rated_torque_mnm(self) -> int:
-        """The motor rated torque 0x6076 [mN m] of a drive behind a loss-free gear: rated_torque /
-        gear ratio, in mN m (what a simulated drive of this joint reports)."""
-        return round(self.rated_torque / self.gear_ratio * 1000.0)
+        """The motor rated torque 0x6076 [mN m] of this joint's drive: rated_torque / (gear ratio ×
+        efficiency), in mN m (what the drive must report; a simulated drive of this joint does)."""
+        return round(self.motor_rated_torque_exact_mnm)
+
+    @property
+    def motor_rated_torque_exact_mnm(self) -> float:
+        """rated_torque / (gear ratio × efficiency) [mN m], unrounded."""
+        return self.rated_torque / (self.gear_ratio * self.efficiency) * 1000.0
 
 
 def torque_to_permille(tau: float, scale: JointScale, *, limit: int = INT16_MAX) -> int:

@@ -13,7 +13,6 @@
 from __future__ import annotations
 
 import logging
-import math
 import struct
 import time
 from collections.abc import Callable
@@ -147,16 +146,14 @@ def _check_drive(sdo: _Sdo, joint: int, config: CanConfig) -> DriveInfo:
         raise ConfigError(f"{label}: drive {node} does not support cyclic synchronous torque mode: 0x6502 = "
                           f"{modes:#010x}")
     rated = sdo.value(OD_RATED_TORQUE)
-    # the joint's rated torque is 0x6076 × gear × efficiency: an efficiency of 0.5..1 is plausible
-    ideal = rated / 1000.0 * scale.gear_ratio
-    if rated <= 0 or not 0.5 * ideal <= scale.rated_torque <= 1.01 * ideal:
-        low, high = math.ceil(scale.motor_rated_torque_mnm / 1.01), 2 * scale.motor_rated_torque_mnm
+    # 0x6076 is whole mN m: the description's rated torque must be the drive's to that rounding
+    if abs(rated - scale.motor_rated_torque_exact_mnm) > 0.5 + 1e-9 * rated:
+        at_joint = rated / 1000.0 * scale.gear_ratio * scale.efficiency
         raise ConfigError(f"{label}: drive {node} reports motor rated torque 0x6076 = {rated} mN m, × gear "
-                          f"{scale.gear_ratio:g} = {ideal:g} N m at the joint, but the joint's scale says "
-                          f"rated_torque {scale.rated_torque:g} N m: expected 0x6076 = "
-                          f"{scale.motor_rated_torque_mnm} mN m (rated_torque / gear; {low}..{high} allowed for the "
-                          f"gear's efficiency). Fix the joint's scale in the configuration, or put the joint's own "
-                          f"drive at node {node}")
+                          f"{scale.gear_ratio:g} × efficiency {scale.efficiency:g} = {at_joint:g} N m at the joint, "
+                          f"but the joint's scale says rated_torque {scale.rated_torque:g} N m: expected 0x6076 = "
+                          f"{scale.motor_rated_torque_mnm} mN m. Fix the joint's scale in the configuration "
+                          f"(rated_torque, gear_ratio, efficiency), or put the joint's own drive at node {node}")
     return DriveInfo(node, vendor_id, product_code, revision, serial, rated)
 
 
