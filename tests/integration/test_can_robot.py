@@ -1,6 +1,7 @@
 """A robot whose drives differ: each joint its own rated torque, encoder, gear, direction and zero
 offset, the sensor mounted rotated and off the flange with a tool on it — over CAN on python-can's
-``virtual`` bus against simulated devices built from the same per-joint description, and in-process.
+``virtual`` bus against simulated devices built from the same description (tests/integration/three_drives.toml),
+and in-process.
 
 The comparison is the one of the CAN equivalence test (tests/integration/test_can_backend.py),
 on the rig of every CAN test (tests/integration/_can.py):
@@ -138,7 +139,7 @@ def test_three_different_drives_over_can_are_the_in_process_arm(loaded: bool) ->
 
 def test_a_drive_with_another_rated_torque_is_refused_naming_the_joint() -> None:
     """The elbow's description says 150 N m at the joint; its drive reports 0x6076 for 100 N m behind
-    the 50:1 gear (a gear efficiency down to 0.5 is allowed: 0x6076 for up to 300 N m passes)."""
+    the 50:1 gear."""
     sc = Scenario(duration=0.1)
     devices_side = robot_config()
     wrong = replace(JOINTS[1], scale=replace(JOINTS[1].scale, rated_torque=100.0))

@@ -159,8 +159,9 @@ def test_the_spec_comes_from_a_service_config(tmp_path: Path) -> None:
 
 def test_a_tune_from_a_service_config_keeps_its_arm_rate_and_limits(tmp_path: Path,
                                                                     capsys: pytest.CaptureFixture[str]) -> None:
-    text = (SIM_CONFIG.read_text().replace("masses = [10.0, 8.0, 6.0]", "masses = [9.0, 7.0, 5.0]")
-            .replace("tau_max = [10000.0, 10000.0, 10000.0]", "tau_max = [2500.0, 2500.0, 2500.0]"))
+    text = SIM_CONFIG.read_text().replace("tau_max = 10000.0 ", "tau_max = 2500.0 ")
+    for heavy, light in (("10.0", "9.0"), ("8.0", "7.0"), ("6.0", "5.0")):
+        text = text.replace(f"mass = {heavy} ", f"mass = {light} ")
     path = tmp_path / "robot.toml"
     path.write_text(text)
     assert main(["tune", "--config", str(path), "--grid", "coarse", "--generations", "0", "--duration", "0.5",

@@ -1,0 +1,98 @@
+"""A robot described in one config file, run as the file says on every side: the in-process simulator carries
+the file's sensor mounting and tool, and `nldamp can-sim --config`'s devices (nldamp/app/devices.py) serve the
+file's drives to the CAN backend the same file sets up (tests/integration/three_drives.toml), here on python-can's
+virtual bus with the device side in its own thread, as the two processes of tests/hil/test_can_hil.py do on vcan.
+"""
+
+from __future__ import annotations
+
+import threading
+import uuid
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nldamp.app.build import backend_session, open_session
+from nldamp.app.devices import CanDevices
+from nldamp.app.spec import BackendSpec, SensorSpec
+from nldamp.cli import main
+from nldamp.control import PRESETS
+from tests.integration.test_can_robot import robot_rig
+from tests.integration.three_drives import CHAIN, FILE, RATE, SPEC
+
+SIM_FILE = Path(__file__).resolve().parents[2] / "deploy" / "nldamp-sim.toml"
+
+
+def _f_n(spec_sensor: SensorSpec) -> tuple[np.ndarray, dict[str, float]]:
+    spec = replace(SPEC, backend=BackendSpec("sim", ideal=True), sensor=spec_sensor,
+                   task=replace(SPEC.task, duration=0.4))
+    session = open_session(spec)
+    try:
+        metrics = session.run()
+    finally:
+        session.close()
+    assert not session.loop.report.faults
+    assert session.world is not None
+    _, _, w = session.world.trace()
+    return w[:, :2] @ spec.scenario().normal, metrics.to_dict()
+
+
+def test_the_files_sensor_and_tool_are_on_the_simulated_arm_and_removed_by_the_chain() -> None:
+    """The tool weighs 11.8 N: carried by the simulated sensor and not removed, or removed but not carried, it is
+    a force error of that size on the whole approach. Both sides from the file: the plant's contact force is
+    the bare sensor's to rounding (the tool's weight is subtracted as it was added, ~1e-15 of 12 N per sample,
+    through a loop that does not amplify it in-process)."""
+    loaded, m_loaded = _f_n(SPEC.sensor)
+    bare, m_bare = _f_n(SensorSpec())
+    assert SPEC.sensor.tool_mass == 1.2 and SPEC.sensor.rotation[2] == pytest.approx(np.pi / 2)
+    assert np.max(np.abs(loaded - bare)) < 1e-6
+    assert m_loaded["contact_time_s"] == m_bare["contact_time_s"]
+
+
+def test_can_sim_serves_the_robot_the_file_describes_to_the_backend_the_file_sets_up() -> None:
+    """The file's devices (each drive its node, scale and 0x6076; the sensor mounted, with the tool) and the
+    master the file sets up, in lockstep: set-up passes only if every drive reports the rated torque of its
+    joint's scale, and the force response is the one of the stepped in-process rig built from the same file
+    (the HIL test's comparison and tolerances)."""
+    spec = replace(SPEC, can=replace(SPEC.can, interface="virtual", channels=(uuid.uuid4().hex,)))
+    devices = CanDevices.open(spec, 1.0 / RATE)
+    stop, ready = threading.Event(), threading.Event()
+    server = threading.Thread(target=devices.serve, args=(stop, None, ready.set), daemon=True)
+    server.start()
+    try:
+        assert ready.wait(10.0)
+        session = open_session(spec)
+        try:
+            robot = session.loop.robot
+            assert [d.rated_torque_mnm for d in robot.drives] == [3000, 3000, 312]  # type: ignore[attr-defined]
+            got = session.run().to_dict()
+        finally:
+            session.close()
+        assert not session.loop.report.faults
+    finally:
+        stop.set()
+        server.join(10.0)
+    sc = SPEC.scenario()
+    r = robot_rig(SPEC.can_config(1.0 / RATE), sc)
+    try:
+        robot, sensor = r.open()
+        expected = backend_session(sc, PRESETS["nonlinear_damping"], robot, sensor, r.clock, RATE, ideal=True,
+                                   chain=CHAIN).run().to_dict()
+    finally:
+        r.close()
+    assert got["contact_time_s"] == pytest.approx(expected["contact_time_s"], abs=1e-9)
+    assert got["overshoot_pct"] == pytest.approx(expected["overshoot_pct"], abs=0.5)
+    assert got["final_force_n"] == pytest.approx(expected["final_force_n"], abs=0.03)
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--config", str(FILE), "--rate", "1000"], "with --config the file describes the devices; drop --rate"),
+    (["--config", str(FILE), "--nodes", "4,5,6"], "drop --nodes"),
+    (["--config", str(SIM_FILE)], "backend.kind is 'sim': can-sim serves a robot on CAN"),
+])
+def test_can_sim_takes_the_robot_from_the_file_alone(argv: list[str], message: str,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["can-sim", *argv]) == 2
+    assert message in capsys.readouterr().err
