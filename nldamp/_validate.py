@@ -37,6 +37,14 @@ def positive(name: str, value: float) -> float:
     return v
 
 
+def nonnegative(name: str, value: float) -> float:
+    """A finite scalar ≥ 0."""
+    v = float(value)
+    if not np.isfinite(v) or v < 0.0:
+        raise ConfigError(f"{name} must be ≥ 0, got {value!r}")
+    return v
+
+
 def whole(name: str, value: object, low: int = 0) -> int:
     """An integer ≥ low (bools and floats refused: 2.5 samples or True periods are mistakes)."""
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 
@@ -28,6 +29,7 @@ from nldamp.ft.filters import KalmanParams, PassThrough, TaskFilter, WrenchKalma
 from nldamp.ft.frames import SensorMounting, ToolLoad
 from nldamp.hal import registry
 from nldamp.hal.base import ForceSensor, Robot
+from nldamp.hal.can.config import CanConfig
 from nldamp.model.base import ArmModel
 from nldamp.runtime.loop import ControlLoop, LoopConfig
 from nldamp.runtime.safety import SafetyLimits
@@ -43,7 +45,8 @@ def paper_limits(n: int) -> SafetyLimits:
     1 (ρ jumps to α and brakes the reference at ≈ 360 m/s²), 8.5 kN m with the real sensor's
     sample of delay, and about 400 N m more per 100 µs of latency in real time; the limit is
     10 kN m, and a command above it is clipped for up to saturation_time before it is a fault.
-    The stop damping [N m s/rad] brings the arm to rest in a few tenths of a second.
+    The stop damping [N m s/rad] brings the arm to rest in a few tenths of a second. On CAN the
+    drives' own peak torques bound it further (:func:`open_session`).
     """
     damping = np.array([200.0, 100.0, 20.0])[:n] if n <= 3 else 50.0
     return SafetyLimits.make(n, q_min=-math.pi, q_max=math.pi, qd_max=5.0, tau_max=10_000.0, max_force=150.0,
@@ -125,6 +128,13 @@ def _carried(chain: ChainParams | None) -> tuple[SensorMounting | None, ToolLoad
     return (None, None) if chain is None else (chain.mounting, chain.tool)
 
 
+def within_drives(limits: SafetyLimits, config: CanConfig) -> SafetyLimits:
+    """``limits`` with each joint's torque limit at most what its drive can be asked for (its peak:
+    32 767 ‰ of rated torque): the supervisor must see the saturation the drive would hide."""
+    peak = np.array([j.scale.peak_torque for j in config.joints])
+    return replace(limits, tau_max=np.minimum(limits.tau_max, peak))
+
+
 def open_session(spec: RunSpec) -> Session:
     """The spec's run on its backend, ready to run; a backend opened here is closed again if the rest fails."""
     scenario, law, lockstep = spec.scenario(), spec.controller.law(), spec.loop.lockstep
@@ -149,10 +159,11 @@ def open_session(spec: RunSpec) -> Session:
             zenoh_config=spec.zenoh.config)
         clock = robot.clock
     else:
-        c = spec.can
+        c, config = spec.can, spec.can_config(period)
+        limits = within_drives(limits or paper_limits(scenario.arm.n_joints), config)
         robot, sensor = registry.get("can").open(
-            config=spec.can_config(period), clock=clock, interface=c.interface, channel=list(c.channels),
-            bitrate=c.bitrate, allow_overload=c.allow_overload)
+            config=config, clock=clock, interface=c.interface, channel=list(c.channels), bitrate=c.bitrate,
+            allow_overload=c.allow_overload)
     try:
         return backend_session(scenario, law, robot, sensor, clock, rate, ideal=b.ideal, limits=limits, model=model,
                                chain=chain, kalman=kalman)

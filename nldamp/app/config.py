@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,9 +44,23 @@ from nldamp.control.controller import PRESETS
 from nldamp.errors import ConfigError, NldampError
 from nldamp.ft.filters import DEFAULT_ACCEL_PSD, EXAMPLE_NOISE_STD_TASK
 from nldamp.hal.can.config import EXAMPLE_SCALE
+from nldamp.hal.can.frame import INT16_MAX
 from nldamp.hal.can.scaling import JointScale
 from nldamp.hal.zenoh.wire import key
+from nldamp.runtime.safety import OVERSHOOT_MARGIN
 from nldamp.sim.scenario import Scenario, periods
+
+MAX_JOINTS = 12
+MAX_BUSES = 8
+MAX_TEXT = 256  #: the longest string a key takes (a path: 4096)
+MAX_FILE = 1 << 20  #: the largest config file read [bytes]
+TURN = 2.0 * math.pi
+
+
+def _show(v: Any) -> str:
+    """A value as an error message quotes it: its repr, cut short (a hostile file may hold megabytes)."""
+    text = repr(v)
+    return text if len(text) <= 80 else text[:77] + "…"
 
 
 @dataclass(frozen=True)
@@ -62,118 +77,139 @@ class Key:
     hex: bool = False  #: written in hex in examples
     axes: str = "x, y, φ"  #: what the values of a list of ``sizes`` are
     required: bool = False  #: no default: must be given
+    max_len: int = MAX_TEXT  #: the longest string (str, strs)
 
 
 #: the paper's study: its arm (Section IV), start pose and F_r direction (docs/study.md)
 _PAPER = Scenario()
 _PAPER_JOINTS = [{"name": name, "mass": m, "length": ln} for name, m, ln in zip(
     ("shoulder", "elbow", "wrist"), _PAPER.arm.masses, _PAPER.arm.lengths, strict=True)]
-MAX_JOINTS = 12
 
 #: the keys of each ``[[robot.joints]]`` table: the link, its drive (backend can) and its limits
 JOINT: dict[str, Key] = {
-    "name": Key("str", None, "how errors and logs name the joint"),
+    "name": Key("str", None, "how errors and logs name the joint", max_len=64),
     "mass": Key("float", None, "point mass at the end of the link [kg] (the simulated arm; the controller's with "
-                "model = planar)", low=0, above=True, required=True),
-    "length": Key("float", None, "link length [m]", low=0, above=True, required=True),
+                "model = planar)", low=0, above=True, high=1e4, required=True),
+    "length": Key("float", None, "link length [m]", low=0, above=True, high=10.0, required=True),
     "node": Key("int", None, "CiA 402 node id of the joint's drive (default: the joint's number)", low=1, high=127),
-    "bus": Key("int", 0, "bus index of the drive: an index into can.channels", low=0),
+    "bus": Key("int", 0, "bus index of the drive: an index into can.channels", low=0, high=MAX_BUSES - 1),
     "rated_torque": Key("float", EXAMPLE_SCALE.rated_torque, "joint torque at 1000 ‰ [N m]: 0x6076 × gear × "
-                        "efficiency (checked against the drive)", low=0, above=True),
+                        "efficiency (checked against the drive)", low=0, above=True, high=1e5),
     "counts_per_rev": Key("int", int(EXAMPLE_SCALE.counts_per_rev), "encoder counts per motor revolution", low=0,
-                          above=True),
-    "gear_ratio": Key("float", EXAMPLE_SCALE.gear_ratio, "motor revolutions per joint revolution", low=0, above=True),
+                          above=True, high=2**32),
+    "gear_ratio": Key("float", EXAMPLE_SCALE.gear_ratio, "motor revolutions per joint revolution", low=0, above=True,
+                        high=1e4),
     "efficiency": Key("float", 1.0, "the gear's torque efficiency", low=0, above=True, high=1.0),
     "direction": Key("int", 1, "+1, or -1 when positive joint motion is negative on the drive", choices=(1, -1)),
-    "offset": Key("float", 0.0, "joint angle at encoder count 0 [rad]"),
-    "tau_max": Key("float", 10_000.0, "torque limit [N m]", low=0, above=True),
-    "qd_max": Key("float", 5.0, "speed limit [rad/s]", low=0, above=True),
-    "q_min": Key("float", -math.pi, "angle range, lower end [rad]"),
-    "q_max": Key("float", math.pi, "angle range, upper end [rad]"),
+    "offset": Key("float", 0.0, "joint angle at encoder count 0 [rad]", low=-TURN, high=TURN),
+    "tau_max": Key("float", None, "torque limit [N m], at most what the drive's target torque can carry, "
+                   "32.767 × rated_torque (the default)", low=0, above=True),
+    "qd_max": Key("float", 5.0, "speed limit [rad/s]", low=0, above=True, high=100.0),
+    "q_min": Key("float", -math.pi, "angle range, lower end [rad] (within a turn each way)", low=-TURN,
+                 high=TURN),
+    "q_max": Key("float", math.pi, "angle range, upper end [rad]", low=-TURN, high=TURN),
     "stop_damping": Key("float", None, "joint damping of the safe stop [N m s/rad] (default 200, 100, 20 for the "
-                        "first three joints of an arm of up to three, else 50)", low=0, above=True),
+                        "first three joints of an arm of up to three, else 50)", low=0, above=True, high=1e5),
 }
 
 SCHEMA: dict[str, dict[str, Key]] = {
     "robot": {
-        "id": Key("str", "arm", "robot id: one segment of the Zenoh key expressions"),
+        "id": Key("str", "arm", "robot id: one segment of the Zenoh key expressions", max_len=64),
         "model": Key("str", "planar", "the controller's arm model: planar (closed form, from the joints' masses and "
                      "lengths) or urdf (Pinocchio)", choices=MODELS),
-        "urdf": Key("str", "", "model = urdf: the URDF file (joints about its base z: the planar task)"),
+        "urdf": Key("str", "", "model = urdf: the URDF file (joints about its base z: the planar task)",
+                    max_len=4096),
         "tool_frame": Key("str", "tool", "model = urdf: the frame whose x, y, yaw are the task"),
-        "gravity": Key("float", 9.81, "gravity along −y of the base frame [m/s²]", low=0),
+        "gravity": Key("float", 9.81, "gravity along −y of the base frame [m/s²]", low=0, high=50.0),
     },
     "backend": {
         "kind": Key("str", "sim", "where the arm is", choices=BACKENDS),
         "ideal": Key("bool", False, "exact sensor, no filter, F_r stepped (simulation studies)"),
-        "seed": Key("int", 0, "seed of the simulated sensor noise (sim)"),
+        "seed": Key("int", 0, "seed of the simulated sensor noise (sim)", low=0, high=2**63 - 1),
     },
     "zenoh": {
         "connect": Key("str", "tcp/127.0.0.1:7447", "the simulator's endpoint (kind = zenoh)"),
-        "config": Key("str", "", "a Zenoh config file for every session (a router, mTLS: deploy/zenoh)"),
+        "config": Key("str", "", "a Zenoh config file for every session (a router, mTLS: deploy/zenoh)",
+                      max_len=4096),
     },
     "can": {
         "interface": Key("str", "socketcan", "python-can interface"),
-        "channels": Key("strs", ["can0"], "the buses, e.g. [\"can0\", \"can1\"]"),
-        "bitrate": Key("int", 1_000_000, "nominal bit rate, for the bus plan [bit/s]", low=0, above=True),
-        "sensor_bus": Key("int", 0, "bus index of the ATI sensor", low=0),
+        "channels": Key("strs", ["can0"], "the buses, e.g. [\"can0\", \"can1\"]", sizes=tuple(range(1, MAX_BUSES + 1)),
+                        axes="bus names", max_len=15),
+        "bitrate": Key("int", 1_000_000, "nominal bit rate, for the bus plan [bit/s]", low=0, above=True,
+                       high=1_000_000),
+        "sensor_bus": Key("int", 0, "bus index of the ATI sensor", low=0, high=MAX_BUSES - 1),
         "ati_base": Key("int", 0x68, "ATI base CAN id (outside the CANopen ranges)", low=0, hex=True,
                         high=0x7F),
         "response_timeout": Key("float", None, "seconds to wait for a cycle's frames (default half a period)",
-                                low=0, above=True),
+                                low=0, above=True, high=10.0),
         "allow_overload": Key("bool", False, "run even if the bus plan's load is above 90 %"),
     },
     "controller": {
         "preset": Key("str", "nonlinear_damping", "force law", choices=tuple(PRESETS)),
-        "ka": Key("floats", None, "K_Ap override, x, y, φ (> 0)", low=0, above=True, sizes=(1, 3)),
-        "kv": Key("floats", None, "K_Vp override, x, y, φ (≥ 0)", low=0, sizes=(1, 3)),
-        "alpha": Key("floats", None, "α override, x, y, φ (≥ 0)", low=0, sizes=(1, 3)),
-        "sigma": Key("floats", None, "σ override, x, y, φ (> 0)", low=0, above=True, sizes=(1, 3)),
-        "horizon": Key("floats", None, "h override of the improved law [s], x, y, φ (≥ 0)", low=0,
+        "ka": Key("floats", None, "K_Ap override, x, y, φ (> 0)", low=0, above=True, high=1e6, sizes=(1, 3)),
+        "kv": Key("floats", None, "K_Vp override, x, y, φ (≥ 0)", low=0, high=1e6, sizes=(1, 3)),
+        "alpha": Key("floats", None, "α override, x, y, φ (≥ 0)", low=0, high=1e6, sizes=(1, 3)),
+        "sigma": Key("floats", None, "σ override, x, y, φ (> 0)", low=0, above=True, high=100.0, sizes=(1, 3)),
+        "horizon": Key("floats", None, "h override of the improved law [s], x, y, φ (≥ 0)", low=0, high=1.0,
                        sizes=(1, 3)),
     },
     "sensor": {
         "rotation": Key("floats", [0.0, 0.0, 0.0], "the sensor frame in the tool frame: roll, pitch, yaw [rad] about "
-                        "the fixed x, y, z axes (a URDF origin's rpy)", sizes=(3,), axes="roll, pitch, yaw"),
+                        "the fixed x, y, z axes (a URDF origin's rpy)", sizes=(3,), axes="roll, pitch, yaw",
+                        low=-TURN, high=TURN),
         "offset": Key("floats", [0.0, 0.0, 0.0], "the sensor's origin in the tool frame [m]", sizes=(3,),
-                      axes="x, y, z"),
-        "tool_mass": Key("float", 0.0, "the tool the sensor carries [kg]: its weight is removed", low=0),
+                      axes="x, y, z", low=-1.0, high=1.0),
+        "tool_mass": Key("float", 0.0, "the tool the sensor carries [kg]: its weight is removed", low=0,
+                         high=100.0),
         "tool_com": Key("floats", [0.0, 0.0, 0.0], "the tool's centre of mass in the sensor frame [m]", sizes=(3,),
-                        axes="x, y, z"),
+                        axes="x, y, z", low=-1.0, high=1.0),
         "noise_std": Key("floats", list(EXAMPLE_NOISE_STD_TASK), "the noise the Kalman filter assumes on F_x, F_y "
-                         "[N], τ_z [N m]: std per sample", low=0, above=True, sizes=(3,), axes="F_x, F_y, τ_z"),
+                         "[N], τ_z [N m]: std per sample", low=0, above=True, high=1e3, sizes=(3,),
+                         axes="F_x, F_y, τ_z"),
         "accel_psd": Key("floats", list(DEFAULT_ACCEL_PSD), "the filter's spectral density of the force's second "
-                         "derivative [N²/s³, (N m)²/s³]: larger tracks faster", low=0, above=True, sizes=(3,),
+                         "derivative [N²/s³, (N m)²/s³]: larger tracks faster", low=0, above=True, high=1e12,
+                         sizes=(3,),
                          axes="F_x, F_y, τ_z"),
     },
     "task": {
-        "force": Key("float", 20.0, "|F_r| [N]", low=0, above=True),
+        "force": Key("float", 20.0, "|F_r| [N]: × (1 + limits.overshoot_margin) at most limits.max_force", low=0,
+                     above=True),
         "direction": Key("floats", [float(x) for x in _PAPER.normal], "F_r's direction (x, y) in the base frame, "
                          "into the workpiece (default: the paper's study, 0.1 rad off the tool at q0)", sizes=(2,),
-                         axes="x, y"),
-        "q0": Key("floats", list(_PAPER.q0), "the simulators' start pose [rad] (default: the paper's)",
-                  per_joint=True),
+                         axes="x, y", low=-1e3, high=1e3),
+        "q0": Key("floats", list(_PAPER.q0), "the simulators' start pose [rad] (default: the paper's), within the "
+                  "joints' ranges", per_joint=True, low=-TURN, high=TURN),
         "gap": Key("float", 0.05, "tool tip to surface along F_r at the start pose [m] (the simulators' workpiece)",
-                   low=0, above=True),
+                   low=0, above=True, high=2.0),
         "stiffness": Key("float", 10_000.0, "the workpiece's contact stiffness k_f [N/m]: the inner loop's speed rule "
-                         "ω_p = 5√(k_f / 1 kg), and the simulators' workpiece", low=0, above=True),
-        "duration": Key("float", 0.0, "seconds to run; 0: until SIGTERM (the service)", low=0),
+                         "ω_p = 5√(k_f / 1 kg), and the simulators' workpiece; at most 1e8, what the plant's 100 µs "
+                         "step resolves on a 1 kg tip (ω dt = 1)", low=0, above=True, high=1e8),
+        "duration": Key("float", 0.0, "seconds to run; 0: until SIGTERM (the service); a finite run keeps its trace "
+                        "for the metrics: at most an hour", low=0, high=3600.0),
     },
     "limits": {
-        "max_force": Key("float", 150.0, "contact force |F_xy| that stops the arm [N]", low=0, above=True),
-        "max_moment": Key("float", 20.0, "contact moment |τ_z| that stops the arm [N m]", low=0, above=True),
+        "max_force": Key("float", 150.0, "contact force |F_xy| that stops the arm [N]", low=0, above=True,
+                          high=1e4),
+        "max_moment": Key("float", 20.0, "contact moment |τ_z| that stops the arm [N m]", low=0, above=True,
+                           high=1e3),
+        "overshoot_margin": Key("float", OVERSHOOT_MARGIN, "how far the law may overshoot F_r at impact, as a fraction "
+                                "of |F_r|, without reaching max_force: the paper's controller overshoots by 1.2 to "
+                                "1.9 (docs/study.md)", low=0, high=10.0),
     },
     "loop": {
-        "rate": Key("float", 1000.0, "control rate [Hz]", low=0, above=True),
+        "rate": Key("float", 1000.0, "control rate [Hz]: divides the plant rate 10 kHz", low=0, above=True,
+                     high=10_000.0),
         "lockstep": Key("bool", False, "simulated time instead of the wall clock (sim, zenoh; can on virtual buses: "
                          "can-sim)"),
         "rt": Key("bool", False, "SCHED_FIFO and mlockall for the control thread (refusals are logged)"),
-        "cpu": Key("int", None, "pin the control thread to this CPU", low=0),
+        "cpu": Key("int", None, "pin the control thread to this CPU (one this process may run on)", low=0,
+                    high=4095),
     },
     "telemetry": {
         "enabled": Key("bool", False, "publish telemetry and serve commands over Zenoh"),
         "listen": Key("str", "", "a loopback endpoint to serve them at; empty: through [zenoh] config"),
-        "every": Key("int", 10, "publish every N-th cycle", low=1),
+        "every": Key("int", 10, "publish every N-th cycle", low=1, high=10_000),
     },
     "logging": {
         "level": Key("str", "info", "log level", choices=LOG_LEVELS),
@@ -223,7 +259,7 @@ def _spec(values: dict[str, dict[str, Any]]) -> RunSpec:
         task=TaskSpec(task["force"], task["gap"], stiffness=task["stiffness"], duration=duration or TaskSpec.duration,
                       until_stopped=duration == 0, direction=task["direction"], q0=task["q0"]),
         limits=LimitsSpec(lim["max_force"], lim["max_moment"], each("tau_max"), each("qd_max"), each("q_min"),
-                          each("q_max"), each("stop_damping")),
+                          each("q_max"), each("stop_damping"), lim["overshoot_margin"]),
         loop=LoopSpec(loop["rate"], loop["lockstep"], loop["rt"], loop["cpu"]),
         telemetry=TelemetrySpec(tel["enabled"], tel["listen"] or None, tel["every"]),
         logging=LoggingSpec(values["logging"]["level"]))
@@ -237,7 +273,7 @@ def _spec_can(values: dict[str, dict[str, Any]]) -> CanSpec:
 def _check(where: str, k: Key, v: Any, n: int) -> str | None:
     """The problem with value v of key k, or None."""
     def bad(expected: str) -> str:
-        return f"{where}: expected {expected}, got {v!r}"
+        return f"{where}: expected {expected}, got {_show(v)}"
 
     scalar: dict[str, type | tuple[type, ...]] = {"str": str, "bool": bool, "int": int, "float": (int, float)}
     if k.kind in scalar:
@@ -252,12 +288,15 @@ def _check(where: str, k: Key, v: Any, n: int) -> str | None:
             return bad({"ints": "a list of integers", "floats": "a list of numbers", "strs": "a list of strings"}
                        [k.kind])
         if k.per_joint and len(v) != n:
-            return f"{where}: expected {n} values (one per joint), got {len(v)}: {v!r}"
+            return f"{where}: expected {n} values (one per joint), got {len(v)}: {_show(v)}"
         if k.sizes and len(v) not in k.sizes:
-            return f"{where}: expected {' or '.join(map(str, k.sizes))} values ({k.axes}), got {len(v)}: {v!r}"
+            sizes = f"{k.sizes[0]} to {k.sizes[-1]}" if len(k.sizes) > 2 else " or ".join(map(str, k.sizes))
+            return f"{where}: expected {sizes} values ({k.axes}), got {len(v)}: {_show(v)}"
         items = v
     if k.choices and v not in k.choices:
-        return f"{where}: {v!r} is not one of {', '.join(map(str, k.choices))}"
+        return f"{where}: {_show(v)} is not one of {', '.join(map(str, k.choices))}"
+    if k.kind in ("str", "strs") and any(len(x) > k.max_len or not x.isprintable() for x in items):
+        return bad(f"printable text of at most {k.max_len} characters")
     if k.kind in ("int", "float", "ints", "floats"):
         for x in items:
             x = float(x)
@@ -265,8 +304,10 @@ def _check(where: str, k: Key, v: Any, n: int) -> str | None:
                 return bad("finite numbers")
             too_low = k.low is not None and (x <= k.low if k.above else x < k.low)
             if too_low or (k.high is not None and x > k.high):
-                low = "" if k.low is None else f"{'> ' if k.above else '≥ '}{k.low:g}"
-                high = "" if k.high is None else f"≤ {k.high:g}"
+                def num(b: float) -> str:
+                    return str(int(b)) if k.kind in ("int", "ints") else f"{b:g}"
+                low = "" if k.low is None else f"{'> ' if k.above else '≥ '}{num(k.low)}"
+                high = "" if k.high is None else f"≤ {num(k.high)}"
                 return bad(" and ".join(b for b in (low, high) if b))
     return None
 
@@ -304,8 +345,17 @@ def _joints(given: Any, errors: list[str]) -> list[dict[str, Any]]:
         given = given[:MAX_JOINTS]
     n = len(given)
     damping = paper_limits(n).stop_damping
-    return [_table(f"robot.joints[{i}]", JOINT, j, n, {"node": i + 1, "stop_damping": float(damping[i])}, errors)
-            for i, j in enumerate(given)]
+    joints = [_table(f"robot.joints[{i}]", JOINT, j, n, {"node": i + 1, "stop_damping": float(damping[i])}, errors)
+              for i, j in enumerate(given)]
+    for i, j in enumerate(joints):
+        rated = j["rated_torque"]
+        peak = JointScale(rated, 1).peak_torque if isinstance(rated, int | float) and rated > 0 else None
+        if j["tau_max"] is None:
+            j["tau_max"] = peak
+        elif peak is not None and isinstance(j["tau_max"], int | float) and j["tau_max"] > peak:
+            errors.append(f"robot.joints[{i}].tau_max = {j['tau_max']!r} N m is above what its drive can be asked for: "
+                          f"{INT16_MAX} ‰ of rated_torque {rated!r} N m = {peak:g} N m")
+    return joints
 
 
 def parse(data: dict[str, Any], source: str = "<config>") -> RunConfig:
@@ -400,6 +450,18 @@ def _build_errors(values: dict[str, dict[str, Any]]) -> list[str]:
             periods(scenario, spec.loop.rate)
         except ConfigError as exc:
             errors.append(f"loop.rate: {exc}")
+        if spec.limits is not None:
+            problem = spec.limits.safety_limits(spec.robot.n_joints).reference_problem(scenario.f_ref)
+            if problem:
+                errors.append(f"task.force: {problem}")
+    for i, (q, j) in enumerate(zip(values["task"]["q0"], values["robot"]["joints"], strict=True)):
+        if not j["q_min"] < q < j["q_max"]:
+            errors.append(f"task.q0[{i}] = {q!r} is outside robot.joints[{i}]'s range ({j['q_min']!r}, "
+                          f"{j['q_max']!r}): the arm would fault at its first cycle")
+    cpu = values["loop"]["cpu"]
+    if cpu is not None and cpu not in os.sched_getaffinity(0):
+        errors.append(f"loop.cpu: CPU {cpu} is not one this process may run on "
+                      f"({', '.join(map(str, sorted(os.sched_getaffinity(0))))})")
     try:
         spec.robot.arm_model()
     except NldampError as exc:
@@ -421,11 +483,17 @@ def load(path: str | Path) -> RunConfig:
     p = Path(path)
     try:
         with p.open("rb") as f:
-            data = tomllib.load(f)
+            raw = f.read(MAX_FILE + 1)
     except OSError as exc:
         raise ConfigError(f"cannot read the config {str(path)!r}: {exc.strerror}") from exc
+    if len(raw) > MAX_FILE:
+        raise ConfigError(f"{path}: larger than {MAX_FILE} bytes: not a config file")
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: not TOML: {exc}") from exc
+    except RecursionError:
+        raise ConfigError(f"{path}: not a config file: values nested too deeply") from None
     return parse(data, str(path))
 
 
@@ -469,6 +537,7 @@ def example(backend: str = "sim") -> str:
         lines += [f"[{section}]", *_lines(keys, override.get(section, {})), ""]
         if section == "robot":  # the joints, from the base out
             for i, joint in enumerate(_PAPER_JOINTS):
-                given = {**joint, "node": i + 1, "bus": buses[i], "stop_damping": float(damping[i])}
+                given = {**joint, "node": i + 1, "bus": buses[i], "tau_max": EXAMPLE_SCALE.peak_torque,
+                         "stop_damping": float(damping[i])}
                 lines += ["[[robot.joints]]", *_lines(JOINT, given), ""]
     return "\n".join(lines)

@@ -4,7 +4,7 @@ A queryable at ``nldamp/v1/<robot>/cmd``; a request is a small JSON object (comm
 people type them), the reply says whether it was accepted::
 
     {"command": "set_force", "force": [0.0, -20.0, 0.0]}   → {"ok": true}
-    {"command": "set_force", "force": [0, -900, 0]}         → {"ok": false, "reason": "… above the limits …"}
+    {"command": "set_force", "force": [0, -900, 0]}         → {"ok": false, "reason": "… would reach the limits …"}
     {"command": "disable"} | {"command": "enable"} | {"command": "reset"}
 
 Every command is checked here (shape, values, the configured limits) and refused with a reason;

@@ -303,9 +303,9 @@ class ControlLoop:
         f = np.asarray(f_ref, dtype=float)
         if f.shape != (3,) or not np.all(np.isfinite(f)):
             raise ConfigError(f"force reference must be 3 finite values (F_x, F_y, τ_z), got {f_ref!r}")
-        if math.hypot(f[0], f[1]) > self.limits.max_force or abs(f[2]) > self.limits.max_moment:
-            raise ConfigError(f"force reference {f.tolist()} is above the limits (|F_xy| ≤ {self.limits.max_force:g} N,"
-                              f" |τ_z| ≤ {self.limits.max_moment:g} N m)")
+        problem = self.limits.reference_problem(f)
+        if problem:
+            raise ConfigError(f"force reference {f.tolist()} refused: {problem}")
         return f
 
     def _run_commands(self) -> None:
@@ -332,7 +332,8 @@ class ControlLoop:
     def run(self, f_ref: Vec, duration: float | None = None, cycles: int | None = None,
             should_stop: Callable[[], bool] | None = None) -> LoopReport:
         """Run cycles until ``duration`` [s] or ``cycles`` elapse or ``should_stop()`` is true; a
-        force reference above the limits is refused (ConfigError) before anything moves."""
+        force reference the law's overshoot would take past the limits is refused (ConfigError)
+        before anything moves."""
         f_target = self._checked_reference(f_ref)
         if self.state is LoopState.IDLE:
             self.start()

@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from nldamp._jit import jit
-from nldamp._validate import axis_vector, positive
+from nldamp._validate import axis_vector, nonnegative, positive
 from nldamp.errors import ConfigError
 from nldamp.model.base import Vec
 
@@ -63,6 +63,13 @@ class Fault:
                   extra={"fault_code": str(self.code), "joint": self.joint, "values": self.values})
 
 
+#: how far a force law may overshoot F_r at impact, as a fraction of |F_r|, before it settles: a
+#: reference is refused unless |F_r| (1 + margin) stays within the force limit. The paper's
+#: nonlinear controller overshoots by 1.2 (ideal sensor) to 1.9 (a real one) in its study, 58 N
+#: for 20 N (docs/study.md): 2 keeps that reference inside the default 150 N with room to spare.
+OVERSHOOT_MARGIN = 2.0
+
+
 @dataclass(frozen=True)
 class SafetyLimits:
     """Limits checked every cycle; any violation is a latched fault and a safe stop.
@@ -73,6 +80,8 @@ class SafetyLimits:
     stop_timeout [s] after the fault (a stop of bounded duration). A torque command above tau_max
     is clipped to it, as a drive saturates; saturation lasting longer than saturation_time [s] is
     a fault (the paper's law asks for kN m for a millisecond or two at impact, which is clipped).
+    A force reference must leave overshoot_margin × |F_r| below the force and moment limits
+    (:data:`OVERSHOOT_MARGIN`, :meth:`reference_problem`).
     """
 
     q_min: Vec
@@ -86,12 +95,25 @@ class SafetyLimits:
     rest_speed: float = 0.01
     stop_timeout: float = 1.0
     saturation_time: float = 0.02
+    overshoot_margin: float = OVERSHOOT_MARGIN
+
+    def reference_problem(self, f_ref: Vec) -> str | None:
+        """Why the force reference (F_x, F_y, τ_z) would trip these limits by the law's overshoot, or None."""
+        m = 1.0 + self.overshoot_margin
+        force, moment = math.hypot(f_ref[0], f_ref[1]), abs(f_ref[2])
+        if force * m > self.max_force or moment * m > self.max_moment:
+            return (f"|F_r| = {force:g} N, |τ_zr| = {moment:g} N m with the law's overshoot (× {m:g}) would reach "
+                    f"the limits |F_xy| ≤ {self.max_force:g} N, |τ_z| ≤ {self.max_moment:g} N m: at most "
+                    f"{self.max_force / m:g} N and {self.max_moment / m:g} N m (limits.overshoot_margin "
+                    f"{self.overshoot_margin:g})")
+        return None
 
     @classmethod
     def make(cls, n: int, q_min: ArrayLike = -math.pi, q_max: ArrayLike = math.pi, qd_max: ArrayLike = 3.0,
              tau_max: ArrayLike = 1000.0, max_force: float = 150.0, max_moment: float = 20.0,
              stop_damping: ArrayLike = 50.0, stop_ramp: float = 0.05, rest_speed: float = 0.01,
-             stop_timeout: float = 1.0, saturation_time: float = 0.02) -> SafetyLimits:
+             stop_timeout: float = 1.0, saturation_time: float = 0.02,
+             overshoot_margin: float = OVERSHOOT_MARGIN) -> SafetyLimits:
         lo = axis_vector("q_min", q_min, n)
         hi = axis_vector("q_max", q_max, n)
         if np.any(lo >= hi):
@@ -101,7 +123,7 @@ class SafetyLimits:
                    positive("max_force", max_force), positive("max_moment", max_moment),
                    axis_vector("stop_damping", stop_damping, n, low=0.0), positive("stop_ramp", stop_ramp),
                    positive("rest_speed", rest_speed), positive("stop_timeout", stop_timeout),
-                   positive("saturation_time", saturation_time))
+                   positive("saturation_time", saturation_time), nonnegative("overshoot_margin", overshoot_margin))
 
 
 @jit

@@ -75,7 +75,7 @@ def test_set_force_is_checked_then_ramped_to(running: Running) -> None:
 
 
 @pytest.mark.parametrize(("msg", "reason"), [
-    ({"command": "set_force", "force": [0.0, -900.0, 0.0]}, "above the limits"),
+    ({"command": "set_force", "force": [0.0, -900.0, 0.0]}, "would reach the limits"),
     ({"command": "set_force", "force": [0.0, "x", 0.0]}, "set_force needs force"),
     ({"command": "set_force", "force": [0.0, 1.0]}, "set_force needs force"),
     ({"command": "set_force", "force": [0.0, float("nan"), 0.0]}, "finite"),
@@ -133,7 +133,7 @@ def test_nldamp_run_serves_telemetry_and_commands() -> None:
                 reply = json.loads(replies[0].ok.payload.to_bytes())
                 break
             time.sleep(0.1)
-        assert reply.get("ok") is False and "above the limits" in str(reply.get("reason"))
+        assert reply.get("ok") is False and "would reach the limits" in str(reply.get("reason"))
         sub.undeclare()
     finally:
         client.close()  # type: ignore[no-untyped-call]

@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from nldamp.app.config import example, load, parse
+from nldamp.cli import main
 from nldamp.errors import ConfigError
 from nldamp.model.planar import PAPER_ARM, PlanarArm
 from tests.integration._zenoh import REPO, endpoint
@@ -45,7 +46,7 @@ BAD = [  # (TOML, the message) — each fails with its key, its value and what i
     ("[robot]\nmass = [1.0]", "robot.mass: unknown key (allowed: id, model, urdf, tool_frame, gravity)"),
     ("[robot]\njoints = 3", "robot.joints: expected one [[robot.joints]] table per joint, got 3"),
     ("[[robot.joints]]\nmass = 1.0", "robot.joints[0].length: missing (link length [m])"),
-    ("[[robot.joints]]\nmass = 1.0\nlength = -1.0", "robot.joints[0].length: expected > 0, got -1.0"),
+    ("[[robot.joints]]\nmass = 1.0\nlength = -1.0", "robot.joints[0].length: expected > 0 and ≤ 10, got -1.0"),
     ("[[robot.joints]]\nmass = 1.0\nlength = 1.0\nmas = 2.0", "robot.joints[0].mas: unknown key (allowed: name, "
                                                              "mass, length, node, bus, rated_torque"),
     (_joints("direction = 2"), "robot.joints[2].direction: 2 is not one of 1, -1"),
@@ -58,21 +59,46 @@ BAD = [  # (TOML, the message) — each fails with its key, its value and what i
     ("[[robot.joints]]\nmass = 1.0\nlength = 1.0", "task.q0: the paper's start pose is for 3 joints, the robot has 1"),
     ("[robot]\nmodel = \"sdf\"", "robot.model: 'sdf' is not one of planar, urdf"),
     ("[backend]\nkind = \"ros\"", "backend.kind: 'ros' is not one of sim, zenoh, can"),
-    ("[controller]\nkv = [-20.0]", "controller.kv: expected ≥ 0, got [-20.0]"),
+    ("[controller]\nkv = [-20.0]", "controller.kv: expected ≥ 0 and ≤ 1e+06, got [-20.0]"),
     ("[controller]\nsigma = [0.3, 0.3]", "controller.sigma: expected 1 or 3 values (x, y, φ), got 2"),
     ("[controller]\npreset = \"pid\"", "controller.preset: 'pid' is not one of high_damping"),
     ("[task]\nforce = 0", "task.force: expected > 0, got 0"),
-    ("[task]\nstiffness = -1.0", "task.stiffness: expected > 0, got -1.0"),
+    ("[task]\nstiffness = -1.0", "task.stiffness: expected > 0 and ≤ 1e+08, got -1.0"),
     ("[controller]\nhorizon = [0.01]", "controller.horizon: a gain of the improved law, not of preset "
                                        "'nonlinear_damping'"),
     ("[task]\nforce = \"20 N\"", "task.force: expected a number, got '20 N'"),
-    ("[limits]\ntau_max = [100.0, 100.0]", "limits.tau_max: unknown key (allowed: max_force, max_moment)"),
+    ("[limits]\ntau_max = [100.0, 100.0]", "limits.tau_max: unknown key (allowed: max_force, max_moment"),
+    # bounds: nothing that removes a limit, nothing the run would refuse or crash on
+    (_joints("tau_max = 1e308"), "robot.joints[2].tau_max = 1e+308 N m is above what its drive can be asked for: "
+                                 "32767 ‰ of rated_torque 300.0 N m = 9830.1 N m"),
+    (_joints("rated_torque = 50.0\ntau_max = 2000.0"), "robot.joints[2].tau_max = 2000.0 N m is above"),
+    (_joints("qd_max = 1e308"), "robot.joints[2].qd_max: expected > 0 and ≤ 100, got 1e+308"),
+    (_joints("q_max = 1e308"), "robot.joints[2].q_max: expected ≥ -6.28319 and ≤ 6.28319, got 1e+308"),
+    ("[[robot.joints]]\nmass = 1e308\nlength = 1.0", "robot.joints[0].mass: expected > 0 and ≤ 10000, got 1e+308"),
+    ("[limits]\nmax_force = 1e308", "limits.max_force: expected > 0 and ≤ 10000, got 1e+308"),
+    ("[limits]\nmax_moment = 1e308", "limits.max_moment: expected > 0 and ≤ 1000, got 1e+308"),
+    ("[robot]\ngravity = 1e308", "robot.gravity: expected ≥ 0 and ≤ 50, got 1e+308"),
+    ("[task]\nstiffness = 1e308", "task.stiffness: expected > 0 and ≤ 1e+08, got 1e+308"),
+    ("[task]\nduration = 1e12", "task.duration: expected ≥ 0 and ≤ 3600, got 1000000000000.0"),
+    ("[backend]\nseed = -1", "backend.seed: expected ≥ 0 and ≤ 9223372036854775807, got -1"),
+    ("[loop]\ncpu = 100000000000000000000000", "loop.cpu: expected ≥ 0 and ≤ 4095, got 100000000000000000000000"),
+    ("[loop]\ncpu = 4095", "loop.cpu: CPU 4095 is not one this process may run on"),
+    ("[task]\nforce = 60.0", "task.force: |F_r| = 60 N, |τ_zr| = 0 N m with the law's overshoot (× 3) would reach the "
+                            "limits |F_xy| ≤ 150 N, |τ_z| ≤ 20 N m: at most 50 N"),
+    ("[task]\nforce = 80.0\n[limits]\novershoot_margin = 1.0", "task.force: |F_r| = 80 N, |τ_zr| = 0 N m with the "
+                                                               "law's overshoot (× 2)"),
+    ("[task]\nq0 = [0.3, 0.9, 3.5]", "task.q0[2] = 3.5 is outside robot.joints[2]'s range (-3.141592653589793, "
+                                    "3.141592653589793): the arm would fault at its first cycle"),
+    ("[robot]\nid = \"" + "a" * 100 + "\"", "robot.id: expected printable text of at most 64 characters, got 'aaaa"),
+    ("[robot]\nid = \"a\\u0007b\"", "robot.id: expected printable text of at most 64 characters, got 'a\\x07b'"),
+    ("[can]\nchannels = [" + ", ".join(['"vcan0"'] * 9) + "]",
+     "can.channels: expected 1 to 8 values (bus names), got 9"),
     ("[task]\ndirection = [1.0]", "task.direction: expected 2 values (x, y), got 1"),
     ("[task]\ndirection = [0.0, -1.0]", "task: the force direction (0.0, -1.0) is -2.912 rad from the tool's angle"),
     ("[task]\nq0 = [0.1, 0.2]", "task.q0: expected 3 values (one per joint), got 2"),
     ("[sensor]\nrotation = [0.0, 1.0]", "sensor.rotation: expected 3 values (roll, pitch, yaw), got 2"),
-    ("[sensor]\ntool_mass = -1", "sensor.tool_mass: expected ≥ 0, got -1"),
-    ("[loop]\nrate = -1000", "loop.rate: expected > 0, got -1000"),
+    ("[sensor]\ntool_mass = -1", "sensor.tool_mass: expected ≥ 0 and ≤ 100, got -1"),
+    ("[loop]\nrate = -1000", "loop.rate: expected > 0 and ≤ 10000, got -1000"),
     ("[loop]\nrt = \"yes\"", "loop.rt: expected true or false, got 'yes'"),
     ("[backend]\nkind = \"can\"\n[loop]\nlockstep = true", "loop.lockstep: a real CAN bus runs in real time; "
                                                            "lockstep (time moved by the master) is for simulated"),
@@ -81,20 +107,44 @@ BAD = [  # (TOML, the message) — each fails with its key, its value and what i
     ("[telemetry]\nenabled = true", "telemetry.enabled: needs telemetry.listen (a loopback endpoint) or zenoh.config"),
     ("[telemetry]\nenabled = true\nlisten = \"tcp/0.0.0.0:7448\"",
      "telemetry.listen: 'tcp/0.0.0.0:7448' is not a loopback"),
-    ("[telemetry]\nevery = 0", "telemetry.every: expected ≥ 1, got 0"),
+    ("[telemetry]\nevery = 0", "telemetry.every: expected ≥ 1 and ≤ 10000, got 0"),
     ("[logging]\nlevel = \"loud\"", "logging.level: 'loud' is not one of debug, info, warning, error"),
 ]
 
 
 @pytest.mark.parametrize(("text", "message"), BAD, ids=[m.split(":")[0] for _, m in BAD])
-def test_a_bad_config_fails_with_its_key_value_and_what_is_allowed(text: str, message: str, tmp_path: Path) -> None:
+def test_a_bad_config_fails_with_its_key_value_and_what_is_allowed(text: str, message: str, tmp_path: Path,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """``config check`` (in-process: 50 subprocesses would take minutes) and the run refuse it alike."""
     with pytest.raises(ConfigError) as err:
         parse(tomllib.loads(text), "bad.toml")
     assert message in str(err.value)
     path = tmp_path / "bad.toml"
     path.write_text(text)
-    out = _nldamp("config", "check", str(path))
-    assert out.returncode == 2 and message in out.stderr and out.stdout == ""
+    assert main(["config", "check", str(path)]) == 2
+    out = capsys.readouterr()
+    assert message in out.err and out.out == ""
+
+
+def test_a_bad_config_ends_the_run_with_exit_2_before_anything_starts(tmp_path: Path) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text("[task]\nforce = 80.0\n[loop]\nlockstep = true\n")
+    for command in (("config", "check"), ("run", "--config")):
+        out = _nldamp(*command, str(path))
+        assert out.returncode == 2 and "task.force: |F_r| = 80 N" in out.stderr and out.stdout == ""
+        assert "Traceback" not in out.stderr
+
+
+@pytest.mark.parametrize(("content", "message"), [
+    (b"[robot]\nid = " + b"[" * 5000 + b"]" * 5000, "values nested too deeply"),
+    (b"x" * (2 << 20), "larger than 1048576 bytes"),
+    (b"\xff\xfe[robot]", "not TOML"),
+])
+def test_hostile_files_are_refused_with_a_message(content: bytes, message: str, tmp_path: Path) -> None:
+    path = tmp_path / "hostile.toml"
+    path.write_bytes(content)
+    with pytest.raises(ConfigError, match=message):
+        load(path)
 
 
 def test_every_problem_is_reported_at_once_and_files_that_are_not_toml_are_refused(tmp_path: Path) -> None:
@@ -128,7 +178,7 @@ def test_a_config_run_is_the_flags_run_and_nothing_starts_beside_other_flags(tmp
 
 def test_the_configs_limits_apply(tmp_path: Path) -> None:
     path = _config(tmp_path, "[backend]\nideal = true\n[task]\nduration = 0.5\n[loop]\nlockstep = true\nrt = false\n"
-                             "[limits]\nmax_force = 30.0\n")  # the nonlinear controller's impact peaks at 58 N
+                             "[limits]\nmax_force = 30.0\novershoot_margin = 0.0\n")  # the impact peaks at 58 N
     got = _nldamp("run", "--config", str(path), "--json")
     assert got.returncode == 1
     assert [f["code"] for f in json.loads(got.stdout)["faults"]] == ["force_limit"]

@@ -29,7 +29,8 @@ def _session(duration: float = 1.5, ideal: bool = False, **limits: float) -> Ses
     if limits:
         base = paper_limits(3)
         kw = {"q_min": base.q_min, "q_max": base.q_max, "qd_max": base.qd_max, "tau_max": base.tau_max,
-              "max_force": base.max_force, "max_moment": base.max_moment, **limits}
+              "max_force": base.max_force, "max_moment": base.max_moment,
+              "overshoot_margin": 0.0, **limits}  # these runs trip the limits on purpose
         session.loop.limits = SafetyLimits.make(3, **kw)
     return session
 

@@ -56,7 +56,8 @@ def test_can_sim_serves_the_robot_the_file_describes_to_the_backend_the_file_set
     master the file sets up, in lockstep: set-up passes only if every drive reports the rated torque of its
     joint's scale, and the force response is the one of the stepped in-process rig built from the same file
     (the HIL test's comparison and tolerances)."""
-    spec = replace(SPEC, can=replace(SPEC.can, interface="virtual", channels=(uuid.uuid4().hex,)))
+    # no limits given (as with the flags): the paper's, each joint's torque within what its drive can give
+    spec = replace(SPEC, can=replace(SPEC.can, interface="virtual", channels=(uuid.uuid4().hex,)), limits=None)
     devices = CanDevices.open(spec, 1.0 / RATE)
     stop, ready = threading.Event(), threading.Event()
     server = threading.Thread(target=devices.serve, args=(stop, None, ready.set), daemon=True)
@@ -67,6 +68,7 @@ def test_can_sim_serves_the_robot_the_file_describes_to_the_backend_the_file_set
         try:
             robot = session.loop.robot
             assert [d.rated_torque_mnm for d in robot.drives] == [3000, 3000, 312]  # type: ignore[attr-defined]
+            assert session.loop.limits.tau_max.tolist() == [9830.1, 4915.05, 1638.35]  # 32 767 ‰ of 300, 150, 50
             got = session.run().to_dict()
         finally:
             session.close()

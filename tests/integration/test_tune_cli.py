@@ -159,7 +159,7 @@ def test_the_spec_comes_from_a_service_config(tmp_path: Path) -> None:
 
 def test_a_tune_from_a_service_config_keeps_its_arm_rate_and_limits(tmp_path: Path,
                                                                     capsys: pytest.CaptureFixture[str]) -> None:
-    text = SIM_CONFIG.read_text().replace("tau_max = 10000.0 ", "tau_max = 2500.0 ")
+    text = SIM_CONFIG.read_text().replace("tau_max = 9830.1 ", "tau_max = 2500.0 ")
     for heavy, light in (("10.0", "9.0"), ("8.0", "7.0"), ("6.0", "5.0")):
         text = text.replace(f"mass = {heavy} ", f"mass = {light} ")
     path = tmp_path / "robot.toml"

@@ -56,6 +56,11 @@ class JointScale:
         return 2.0 * math.pi / (self.counts_per_rev * self.gear_ratio)
 
     @property
+    def peak_torque(self) -> float:
+        """The largest joint torque the drive can be asked for [N m]: INT16_MAX ‰ of rated torque."""
+        return self.rated_torque * INT16_MAX / 1000.0
+
+    @property
     def motor_rated_torque_mnm(self) -> int:
         """The motor rated torque 0x6076 [mN m] of this joint's drive: rated_torque / (gear ratio ×
         efficiency), in mN m (what the drive must report; a simulated drive of this joint does)."""
