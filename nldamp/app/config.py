@@ -47,7 +47,7 @@ from nldamp.hal.can.config import EXAMPLE_SCALE
 from nldamp.hal.can.frame import INT16_MAX
 from nldamp.hal.can.scaling import JointScale
 from nldamp.hal.zenoh.wire import key
-from nldamp.runtime.safety import OVERSHOOT_MARGIN
+from nldamp.runtime.safety import DIRECTION_CONE, OVERSHOOT_MARGIN
 from nldamp.sim.scenario import Scenario, periods
 
 MAX_JOINTS = 12
@@ -196,6 +196,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "overshoot_margin": Key("float", OVERSHOOT_MARGIN, "how far the law may overshoot F_r at impact, as a fraction "
                                 "of |F_r|, without reaching max_force: the paper's controller overshoots by 1.2 to "
                                 "1.9 (docs/study.md)", low=0, high=10.0),
+        "direction_cone": Key("float", DIRECTION_CONE, "how far [rad] a new F_r (a command) may turn from "
+                              "task.direction: about a dry steel contact's friction cone", low=0, high=math.pi / 2),
     },
     "loop": {
         "rate": Key("float", 1000.0, "control rate [Hz]: divides the plant rate 10 kHz", low=0, above=True,
@@ -259,7 +261,7 @@ def _spec(values: dict[str, dict[str, Any]]) -> RunSpec:
         task=TaskSpec(task["force"], task["gap"], stiffness=task["stiffness"], duration=duration or TaskSpec.duration,
                       until_stopped=duration == 0, direction=task["direction"], q0=task["q0"]),
         limits=LimitsSpec(lim["max_force"], lim["max_moment"], each("tau_max"), each("qd_max"), each("q_min"),
-                          each("q_max"), each("stop_damping"), lim["overshoot_margin"]),
+                          each("q_max"), each("stop_damping"), lim["overshoot_margin"], lim["direction_cone"]),
         loop=LoopSpec(loop["rate"], loop["lockstep"], loop["rt"], loop["cpu"]),
         telemetry=TelemetrySpec(tel["enabled"], tel["listen"] or None, tel["every"]),
         logging=LoggingSpec(values["logging"]["level"]))

@@ -32,7 +32,7 @@ from nldamp.hal.can.scaling import JointScale
 from nldamp.model.base import ArmModel
 from nldamp.model.pinocchio_arm import PinocchioArm
 from nldamp.model.planar import PAPER_ARM, PlanarArm
-from nldamp.runtime.safety import OVERSHOOT_MARGIN, SafetyLimits
+from nldamp.runtime.safety import DIRECTION_CONE, OVERSHOOT_MARGIN, SafetyLimits
 from nldamp.sim.scenario import Scenario
 
 BACKENDS = ("sim", "zenoh", "can")  #: where the arm is: the in-process simulator, `nldamp sim`, SocketCAN
@@ -265,7 +265,8 @@ class TaskSpec:
 class LimitsSpec:
     """What stops the arm (:class:`~nldamp.runtime.safety.SafetyLimits`): contact force |F_xy| [N] and
     moment |τ_z| [N m]; per joint, torque [N m], speed [rad/s], angle range [rad], and the damping of
-    the safe stop [N m s/rad]; the overshoot a force reference must leave below the force limits."""
+    the safe stop [N m s/rad]; the overshoot a force reference must leave below the force limits and
+    the cone [rad] about the task's direction it must point in."""
 
     max_force: float
     max_moment: float
@@ -275,6 +276,7 @@ class LimitsSpec:
     q_max: tuple[float, ...]
     stop_damping: tuple[float, ...]
     overshoot_margin: float = OVERSHOOT_MARGIN
+    direction_cone: float = DIRECTION_CONE
 
     def __post_init__(self) -> None:
         for name in ("tau_max", "qd_max", "q_min", "q_max", "stop_damping"):
@@ -283,7 +285,8 @@ class LimitsSpec:
     def safety_limits(self, n_joints: int) -> SafetyLimits:
         return SafetyLimits.make(n_joints, q_min=self.q_min, q_max=self.q_max, qd_max=self.qd_max,
                                  tau_max=self.tau_max, max_force=self.max_force, max_moment=self.max_moment,
-                                 stop_damping=self.stop_damping, overshoot_margin=self.overshoot_margin)
+                                 stop_damping=self.stop_damping, overshoot_margin=self.overshoot_margin,
+                                 direction_cone=self.direction_cone)
 
 
 @dataclass(frozen=True)

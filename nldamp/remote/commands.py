@@ -3,11 +3,14 @@
 A queryable at ``nldamp/v1/<robot>/cmd``; a request is a small JSON object (commands are rare and
 people type them), the reply says whether it was accepted::
 
-    {"command": "set_force", "force": [0.0, -20.0, 0.0]}   → {"ok": true}
-    {"command": "set_force", "force": [0, -900, 0]}         → {"ok": false, "reason": "… would reach the limits …"}
+    {"command": "set_force", "force": [-3.87, 29.75, 0.0]}  → {"ok": true} (30 N along the task's direction)
+    {"command": "set_force", "force": [0, -20, 0]}          → {"ok": false, "reason": "F_r points 3.012 rad from …"}
+    {"command": "set_force", "force": [0, 900, 0]}          → {"ok": false, "reason": "… would reach the limits …"}
     {"command": "disable"} | {"command": "enable"} | {"command": "reset"}
 
-Every command is checked here (shape, values, the configured limits) and refused with a reason;
+Every command is checked here (shape, values, the configured limits: F_r within the task's direction cone and
+leaving the law's overshoot below the force limit, :meth:`~nldamp.runtime.safety.SafetyLimits.reference_problem`)
+and refused with a reason;
 an accepted one runs in the loop's own thread before its next cycle (``ControlLoop.submit``):
 nothing here touches the devices. ``disable`` is a safe stop (latched, like every stop), ``reset``
 clears a latched fault, ``enable`` is ``reset`` for a loop stopped on purpose.

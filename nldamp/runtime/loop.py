@@ -194,6 +194,7 @@ class ControlLoop:
         self._cycle = 0
         self.t_active = 0.0  #: clock time of the first cycle of the last run()
         self.f_target = np.zeros(3)  #: the force reference F_r is ramped towards
+        self.task_direction: Vec | None = None  #: the unit (x, y) of the run's F_r: new ones stay near it
         self._commands: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
 
     # -- lifecycle -----------------------------------------------------------------------------
@@ -299,13 +300,17 @@ class ControlLoop:
         f = self._checked_reference(f_ref)
         self.submit(lambda: setattr(self, "f_target", f))
 
-    def _checked_reference(self, f_ref: Vec) -> Vec:
+    def _checked_reference(self, f_ref: Vec, task: bool = False) -> Vec:
+        """``f_ref`` if the limits allow it (ConfigError with the reason if not); ``task``: the run's
+        own F_r, whose direction every later one must stay near."""
         f = np.asarray(f_ref, dtype=float)
         if f.shape != (3,) or not np.all(np.isfinite(f)):
             raise ConfigError(f"force reference must be 3 finite values (F_x, F_y, τ_z), got {f_ref!r}")
-        problem = self.limits.reference_problem(f)
+        problem = self.limits.reference_problem(f, None if task else self.task_direction)
         if problem:
             raise ConfigError(f"force reference {f.tolist()} refused: {problem}")
+        if task and math.hypot(f[0], f[1]) > 0.0:
+            self.task_direction = f[:2] / math.hypot(f[0], f[1])
         return f
 
     def _run_commands(self) -> None:
@@ -334,7 +339,7 @@ class ControlLoop:
         """Run cycles until ``duration`` [s] or ``cycles`` elapse or ``should_stop()`` is true; a
         force reference the law's overshoot would take past the limits is refused (ConfigError)
         before anything moves."""
-        f_target = self._checked_reference(f_ref)
+        f_target = self._checked_reference(f_ref, task=True)
         if self.state is LoopState.IDLE:
             self.start()
         T = self.config.period

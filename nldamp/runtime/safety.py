@@ -68,6 +68,9 @@ class Fault:
 #: nonlinear controller overshoots by 1.2 (ideal sensor) to 1.9 (a real one) in its study, 58 N
 #: for 20 N (docs/study.md): 2 keeps that reference inside the default 150 N with room to spare.
 OVERSHOOT_MARGIN = 2.0
+#: how far [rad] a new force reference may turn from the task's direction (the workpiece's normal):
+#: about the friction cone of a dry steel contact (μ ≈ 0.36), outside which the tool would slide
+DIRECTION_CONE = 0.35
 
 
 @dataclass(frozen=True)
@@ -81,7 +84,8 @@ class SafetyLimits:
     is clipped to it, as a drive saturates; saturation lasting longer than saturation_time [s] is
     a fault (the paper's law asks for kN m for a millisecond or two at impact, which is clipped).
     A force reference must leave overshoot_margin × |F_r| below the force and moment limits
-    (:data:`OVERSHOOT_MARGIN`, :meth:`reference_problem`).
+    (:data:`OVERSHOOT_MARGIN`) and point within direction_cone [rad] of the task's direction
+    (:data:`DIRECTION_CONE`, :meth:`reference_problem`).
     """
 
     q_min: Vec
@@ -96,11 +100,19 @@ class SafetyLimits:
     stop_timeout: float = 1.0
     saturation_time: float = 0.02
     overshoot_margin: float = OVERSHOOT_MARGIN
+    direction_cone: float = DIRECTION_CONE
 
-    def reference_problem(self, f_ref: Vec) -> str | None:
-        """Why the force reference (F_x, F_y, τ_z) would trip these limits by the law's overshoot, or None."""
+    def reference_problem(self, f_ref: Vec, direction: Vec | None = None) -> str | None:
+        """Why the force reference (F_x, F_y, τ_z) would trip these limits by the law's overshoot, or
+        point outside the cone about the task's ``direction`` (a unit (x, y); None: any), or None."""
         m = 1.0 + self.overshoot_margin
         force, moment = math.hypot(f_ref[0], f_ref[1]), abs(f_ref[2])
+        if direction is not None and force > 0.0:
+            turn = math.acos(max(-1.0, min(1.0, (f_ref[0] * direction[0] + f_ref[1] * direction[1]) / force)))
+            if turn > self.direction_cone:
+                return (f"F_r points {turn:.3f} rad from the task's direction ({direction[0]:.4f}, "
+                        f"{direction[1]:.4f}), into the workpiece: at most {self.direction_cone:g} rad "
+                        f"(limits.direction_cone)")
         if force * m > self.max_force or moment * m > self.max_moment:
             return (f"|F_r| = {force:g} N, |τ_zr| = {moment:g} N m with the law's overshoot (× {m:g}) would reach "
                     f"the limits |F_xy| ≤ {self.max_force:g} N, |τ_z| ≤ {self.max_moment:g} N m: at most "
@@ -113,7 +125,7 @@ class SafetyLimits:
              tau_max: ArrayLike = 1000.0, max_force: float = 150.0, max_moment: float = 20.0,
              stop_damping: ArrayLike = 50.0, stop_ramp: float = 0.05, rest_speed: float = 0.01,
              stop_timeout: float = 1.0, saturation_time: float = 0.02,
-             overshoot_margin: float = OVERSHOOT_MARGIN) -> SafetyLimits:
+             overshoot_margin: float = OVERSHOOT_MARGIN, direction_cone: float = DIRECTION_CONE) -> SafetyLimits:
         lo = axis_vector("q_min", q_min, n)
         hi = axis_vector("q_max", q_max, n)
         if np.any(lo >= hi):
@@ -123,7 +135,15 @@ class SafetyLimits:
                    positive("max_force", max_force), positive("max_moment", max_moment),
                    axis_vector("stop_damping", stop_damping, n, low=0.0), positive("stop_ramp", stop_ramp),
                    positive("rest_speed", rest_speed), positive("stop_timeout", stop_timeout),
-                   positive("saturation_time", saturation_time), nonnegative("overshoot_margin", overshoot_margin))
+                   positive("saturation_time", saturation_time), nonnegative("overshoot_margin", overshoot_margin),
+                   _cone(direction_cone))
+
+
+def _cone(angle: float) -> float:
+    a = nonnegative("direction_cone [rad]", angle)
+    if a > math.pi / 2:
+        raise ConfigError(f"direction_cone must be ≤ π/2 rad (a force into the workpiece), got {angle!r}")
+    return a
 
 
 @jit

@@ -72,10 +72,16 @@ def test_set_force_is_checked_then_ramped_to(running: Running) -> None:
     assert running.ask({"command": "set_force", "force": new.tolist()}) == {"ok": True}
     wait_for(lambda: np.allclose(loop.f_target, new))
     assert loop.state is LoopState.RUNNING
+    turned = np.array([-8.0, 18.0, 0.0])  # 0.289 rad off the task's direction, inside its 0.35 rad cone
+    assert running.ask({"command": "set_force", "force": turned.tolist()}) == {"ok": True}
+    wait_for(lambda: np.allclose(loop.f_target, turned))
 
 
 @pytest.mark.parametrize(("msg", "reason"), [
-    ({"command": "set_force", "force": [0.0, -900.0, 0.0]}, "would reach the limits"),
+    ({"command": "set_force", "force": [0.0, 900.0, 0.0]}, "would reach the limits"),
+    ({"command": "set_force", "force": [0.0, 51.0, 0.0]}, "would reach the limits"),  # 51 N × 3 > 150 N
+    ({"command": "set_force", "force": [0.0, -20.0, 0.0]}, "F_r points 3.012 rad from the task's direction"),
+    ({"command": "set_force", "force": [19.83, 2.58, 0.0]}, "F_r points 1.571 rad"),  # along the surface
     ({"command": "set_force", "force": [0.0, "x", 0.0]}, "set_force needs force"),
     ({"command": "set_force", "force": [0.0, 1.0]}, "set_force needs force"),
     ({"command": "set_force", "force": [0.0, float("nan"), 0.0]}, "finite"),
@@ -128,7 +134,7 @@ def test_nldamp_run_serves_telemetry_and_commands() -> None:
         reply: dict[str, object] = {}
         for _ in range(50):
             replies = list(client.get(command_key("arm"), payload=json.dumps(
-                {"command": "set_force", "force": [0.0, -900.0, 0.0]}).encode(), timeout=0.5))
+                {"command": "set_force", "force": [0.0, 900.0, 0.0]}).encode(), timeout=0.5))
             if replies and replies[0].ok is not None:
                 reply = json.loads(replies[0].ok.payload.to_bytes())
                 break
