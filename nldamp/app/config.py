@@ -46,6 +46,7 @@ from nldamp.ft.filters import DEFAULT_ACCEL_PSD, EXAMPLE_NOISE_STD_TASK
 from nldamp.hal.can.config import EXAMPLE_SCALE
 from nldamp.hal.can.frame import INT16_MAX
 from nldamp.hal.can.scaling import JointScale
+from nldamp.hal.zenoh.session import is_loopback
 from nldamp.hal.zenoh.wire import key
 from nldamp.runtime.safety import DIRECTION_CONE, OVERSHOOT_MARGIN
 from nldamp.sim.scenario import Scenario, periods
@@ -413,8 +414,7 @@ def parse(data: dict[str, Any], source: str = "<config>") -> RunConfig:
     tel = values["telemetry"]
     if tel["enabled"] is True and not tel["listen"] and not values["zenoh"]["config"]:
         errors.append("telemetry.enabled: needs telemetry.listen (a loopback endpoint) or zenoh.config (a router)")
-    if tel["enabled"] is True and isinstance(tel["listen"], str) and tel["listen"] and not any(
-            tel["listen"].startswith(p) for p in ("tcp/127.", "tcp/[::1]:", "tcp/localhost:")):
+    if tel["enabled"] is True and isinstance(tel["listen"], str) and tel["listen"] and not is_loopback(tel["listen"]):
         errors.append(f"telemetry.listen: {tel['listen']!r} is not a loopback endpoint (tcp/127.0.0.1:PORT); other "
                       f"networks go through zenoh.config")
     zc = values["zenoh"]["config"]

@@ -23,6 +23,7 @@ from nldamp.cli.common import (
 )
 from nldamp.control.controller import PRESETS
 from nldamp.errors import NldampError
+from nldamp.hal.zenoh.session import check_loopback
 
 
 def add_parser(subparsers: Subparsers[argparse.ArgumentParser], summary: str) -> argparse.ArgumentParser:
@@ -88,6 +89,8 @@ def run_spec(args: argparse.Namespace) -> RunSpec:
         raise NldampError("--backend can needs --channel (the arm's bus, e.g. can0 or vcan0)")
     if args.telemetry and not args.zenoh_config:
         raise NldampError("--telemetry publishes through --zenoh-config (a router); on loopback use --zenoh-listen")
+    if args.zenoh_listen and not args.zenoh_config:  # refused here, before any device is opened
+        check_loopback("--zenoh-listen", args.zenoh_listen)
     can = CanSpec(args.interface, tuple(args.channel.split(",")) if args.channel else CanSpec.channels,
                   args.bitrate, args.nodes, args.joint_buses, args.sensor_bus, args.ati_base, args.response_timeout,
                   args.allow_overload)
