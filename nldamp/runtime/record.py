@@ -8,10 +8,13 @@ publishes the :data:`PUBLISHED` fields of it, recordings (:mod:`nldamp.remote.re
 from __future__ import annotations
 
 import enum
+import json
 import math
 from typing import Any
 
 import numpy as np
+
+from nldamp.errors import ConfigError
 
 
 class LoopState(enum.StrEnum):
@@ -57,3 +60,71 @@ def jsonable(v: Any) -> Any:
     if isinstance(v, np.integer):
         return int(v)
     return v
+
+
+def to_columns(rows: np.ndarray) -> dict[str, list[Any]]:
+    """Rows of :func:`cycle_dtype` as plain JSON columns, field → one value per row (a list per row for the
+    arrays), NaN and ±inf as null; :func:`from_columns` reads them back."""
+    out: dict[str, list[Any]] = {}
+    for name in rows.dtype.names or ():
+        a = rows[name]
+        if a.dtype.kind == "f":  # per column, not per value: a fault record's 256 rows in ~1 ms, not ~10
+            o = a.astype(object)
+            o[~np.isfinite(a)] = None
+            out[name] = o.tolist()
+        else:
+            out[name] = a.tolist()
+    return out
+
+
+def columns_json(rows: np.ndarray) -> str:
+    """:func:`to_columns` as a JSON object, encoded one column at a time: no single call holds the interpreter for
+    the whole record (~7 ms for 256 cycles), so a control thread waiting for it is not held that long."""
+    return "{" + ", ".join(f"{json.dumps(name)}: {json.dumps(values, allow_nan=False)}"
+                           for name, values in to_columns(rows).items()) + "}"
+
+
+def _column(name: str, values: Any, rows: int, width: int | None, kind: str) -> np.ndarray:
+    """One column of :func:`from_columns`, checked: ``rows`` values (each ``width`` of them, if not None)."""
+    if not isinstance(values, list) or len(values) != rows:
+        raise ConfigError(f"history.{name}: expected {rows} values (one per cycle), got "
+                          f"{len(values) if isinstance(values, list) else type(values).__name__}")
+    if width is not None and not all(isinstance(v, list) and len(v) == width for v in values):
+        raise ConfigError(f"history.{name}: expected {width} values per cycle")
+    flat = [x for v in values for x in v] if width is not None else values
+    if kind == "f" and not all(v is None or (isinstance(v, int | float) and not isinstance(v, bool)) for v in flat):
+        raise ConfigError(f"history.{name}: expected numbers or null")
+    if kind == "i" and not all(isinstance(v, int) and not isinstance(v, bool) for v in flat):
+        raise ConfigError(f"history.{name}: expected whole numbers")
+    if kind == "U" and not all(isinstance(v, str) for v in flat):
+        raise ConfigError(f"history.{name}: expected strings")
+    return np.array([np.nan if v is None else v for v in flat] if kind == "f" else flat)
+
+
+def from_columns(columns: Any) -> np.ndarray:
+    """The rows of :func:`to_columns`' columns, every field checked (present, one value per row, the right
+    width and type; ConfigError naming the first that is not): a record read from a file is damaged until shown
+    otherwise."""
+    if not isinstance(columns, dict) or not isinstance(columns.get("q"), list):
+        raise ConfigError("history: expected the columns of the cycle record (cycle, t, q, …)")
+    q = columns["q"]
+    n = len(q[0]) if q and isinstance(q[0], list) else 0
+    dtype = cycle_dtype(max(n, 1))
+    missing = [name for name in dtype.names or () if name not in columns]
+    if missing:
+        raise ConfigError(f"history: missing {', '.join(missing)}")
+    for name, allowed in (("state", LoopState), ("ft", FtStatus)):  # before numpy would cut them to 8 characters
+        values = columns[name]
+        bad = [v for v in values if v not in {str(a) for a in allowed}] if isinstance(values, list) else []
+        if bad:
+            raise ConfigError(f"history.{name}: {bad[0]!r} is not one of {', '.join(map(str, allowed))}")
+    rows = np.zeros(len(q), dtype=dtype)
+    for name in dtype.names or ():
+        field = dtype[name]
+        width = int(field.shape[0]) if field.shape else None
+        column = _column(name, columns[name], len(q), width, field.base.kind)
+        try:
+            rows[name] = column.reshape(rows[name].shape)
+        except (OverflowError, ValueError) as exc:  # e.g. a cycle count beyond 64 bits
+            raise ConfigError(f"history.{name}: {exc}") from None
+    return rows

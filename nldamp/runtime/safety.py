@@ -9,6 +9,8 @@ limit; once the arm has come to rest the drives are disabled (a stop category 1)
 from __future__ import annotations
 
 import enum
+import functools
+import json
 import logging
 import math
 from dataclasses import dataclass, field
@@ -21,6 +23,7 @@ from nldamp._jit import jit
 from nldamp._validate import axis_vector, nonnegative, positive
 from nldamp.errors import ConfigError
 from nldamp.model.base import Vec
+from nldamp.runtime.record import columns_json, jsonable
 
 log = logging.getLogger(__name__)
 
@@ -54,13 +57,30 @@ class Fault:
     history: np.ndarray | None = field(default=None, repr=False)  #: last cycles, oldest first
 
     def to_dict(self) -> dict[str, Any]:
-        return {"code": str(self.code), "message": self.message, "t": self.t, "cycle": self.cycle,
-                "joint": self.joint, "values": self.values,
-                "history_cycles": 0 if self.history is None else int(self.history.shape[0])}
+        """The fault without its history (a run's summary): plain JSON values."""
+        out: dict[str, Any] = jsonable({"code": str(self.code), "message": self.message, "t": self.t,
+                                        "cycle": self.cycle, "joint": self.joint, "values": self.values,
+                                        "history_cycles": 0 if self.history is None else int(self.history.shape[0])})
+        return out
+
+    @functools.cached_property
+    def history_json(self) -> str:
+        """The history as JSON columns (:func:`~nldamp.runtime.record.to_columns`; ``null`` if none), encoded once
+        for every place that keeps the record — by their threads, never the control thread: it takes ms."""
+        return "null" if self.history is None else columns_json(self.history)
+
+    @functools.cached_property
+    def record_json(self) -> bytes:
+        """The whole record as JSON: :meth:`to_dict` and ``"history"``, the columns of the last cycles — what the
+        journal, the fault file and ``…/fault`` keep (:mod:`nldamp.runtime.faultlog`)."""
+        head = json.dumps(self.to_dict(), allow_nan=False, default=str)
+        return f'{head[:-1]}, "history": {self.history_json}}}'.encode()
 
     def log(self) -> None:
+        """Log it (cheap: the journal handler encodes the history in its own thread)."""
         log.error("fault %s at t=%.4f s (cycle %d): %s", self.code, self.t, self.cycle, self.message,
-                  extra={"fault_code": str(self.code), "joint": self.joint, "values": self.values})
+                  extra={"fault_code": str(self.code), "joint": self.joint, "values": self.values,
+                         "fault_t": self.t, "fault_cycle": self.cycle, "fault": self})
 
 
 #: how far a force law may overshoot F_r at impact, as a fraction of |F_r|, before it settles: a

@@ -11,7 +11,6 @@ import re
 import shutil
 import signal
 import socket
-import struct
 import subprocess
 import sys
 import threading
@@ -27,6 +26,7 @@ from nldamp.runtime.journal import JournalHandler
 from nldamp.runtime.notify import LoopNotifier, Notifier
 from nldamp.runtime.safety import Fault, FaultCode
 from nldamp.sim.scenario import Scenario
+from tests.integration._journal import fields
 from tests.integration._zenoh import REPO, endpoint, wait_for
 
 UNIT = REPO / "deploy" / "nldamp.service"
@@ -130,23 +130,6 @@ def test_a_stalled_loop_stops_pinging_the_watchdog(notify_socket: tuple[str, soc
         notifier.close()
 
 
-def _fields(datagram: bytes) -> dict[str, str]:
-    """Parse the journal's native protocol (both forms) the way journald does."""
-    out, i = {}, 0
-    while i < len(datagram):
-        nl = datagram.index(b"\n", i)
-        line = datagram[i:nl]
-        if b"=" in line:
-            k, v = line.split(b"=", 1)
-            out[k.decode()] = v.decode()
-            i = nl + 1
-        else:
-            (size,) = struct.unpack_from("<Q", datagram, nl + 1)
-            out[line.decode()] = datagram[nl + 9:nl + 9 + size].decode()
-            i = nl + 9 + size + 1
-    return out
-
-
 def test_faults_reach_the_journal_with_their_code_joint_and_values(tmp_path: Path) -> None:
     path = str(tmp_path / "journal")
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -158,7 +141,7 @@ def test_faults_reach_the_journal_with_their_code_joint_and_values(tmp_path: Pat
     try:
         Fault(FaultCode.TORQUE_LIMIT, "joint 2 torque saturated\nfor 40 cycles", 1.25, 1250, joint=1,
               values={"tau": [1.0, 2.0, float("nan")]}).log()
-        got = _fields(sock.recv(65536))
+        got = fields(sock.recv(65536))
     finally:
         log.removeHandler(handler)
         handler.close()
