@@ -11,7 +11,7 @@ import time
 
 from nldamp.cli.common import Subparsers, add_zenoh_args, number
 from nldamp.errors import NldampError
-from nldamp.hal.zenoh.session import DEFAULT_ENDPOINT, open_session
+from nldamp.hal.zenoh.session import DEFAULT_ENDPOINT, open_session, wait_for_peer
 from nldamp.hal.zenoh.wire import key
 from nldamp.remote.monitor import Monitor
 from nldamp.remote.recording import Recorder
@@ -31,6 +31,9 @@ def add_parser(subparsers: Subparsers[argparse.ArgumentParser], summary: str) ->
     p.add_argument("--duration", type=number("duration [s]", 0.0), default=None, metavar="S",
                    help="stop after this many seconds")
     p.add_argument("--plain", action="store_true", help="JSON lines instead of the live table")
+    p.add_argument("--wait", type=number("wait [s]", 0.0, strict=False), default=5.0, metavar="S",
+                   help="how long the --connect endpoint may take to answer at start (default 5 s): nothing "
+                        "there by then is an error (exit 2), not an empty view")
     p.set_defaults(func=main)
     return p
 
@@ -48,12 +51,15 @@ def main(args: argparse.Namespace) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     end = None if args.duration is None else time.monotonic() + args.duration
-    with contextlib.ExitStack() as undo:  # closed in reverse: the monitor, the session, the file
+    with contextlib.ExitStack() as undo:  # closed in reverse: the monitor, the file, the session
+        session = open_session(connect=connect, config_file=args.zenoh_config)
+        undo.callback(session.close)
+        if connect is not None and not wait_for_peer(session, args.wait):  # before a file is made
+            raise NldampError(f"nothing answers at {connect} after {args.wait:g} s: is the robot running "
+                              f"(nldamp run --zenoh-listen {connect}), or the router? --wait S waits longer")
         recorder = Recorder(args.record) if args.record else None
         if recorder is not None:
             undo.callback(recorder.close)
-        session = open_session(connect=connect, config_file=args.zenoh_config)
-        undo.callback(session.close)
         monitor = Monitor(session, args.robot, recorder)
         undo.callback(monitor.close)
         console = Console()

@@ -5,6 +5,10 @@ robot the session can reach, e.g. through a ``zenohd`` router) and keeps, per ro
 sample, the samples lost on the way (gaps in the cycle count beyond the decimation), the period
 error and compute time of the recent cycles and the faults; :meth:`Monitor.table` draws them
 (``rich``). With a :class:`~nldamp.remote.recording.Recorder` every message also goes to an MCAP file.
+
+A fault is published once, when it happens; a monitor that comes later asks the robots for the fault they are
+latched in (the publisher's queryable on ``…/fault``): at its start, and again when a robot's first sample
+arrives (its queryable is known by then). Each fault is kept and recorded once, however often it comes.
 """
 
 from __future__ import annotations
@@ -19,7 +23,8 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from nldamp.hal.zenoh.wire import VERSION, ZenohError
+from nldamp.errors import ConfigError
+from nldamp.hal.zenoh.wire import VERSION, ZenohError, key
 from nldamp.remote.recording import Recorder
 from nldamp.remote.telemetry import decode_telemetry, fault_key, telemetry_key
 
@@ -36,10 +41,18 @@ class RobotView:
     compute: deque[float] = field(default_factory=lambda: deque(maxlen=WINDOW))
     faults: list[dict[str, Any]] = field(default_factory=list)
     received: float = field(default_factory=time.monotonic)
+    fault_ids: set[tuple[Any, ...]] = field(default_factory=set)  #: (code, cycle, t) of those in ``faults``
 
 
-def _robot_of(key: zenoh.KeyExpr) -> str:
-    return str(key).split("/")[2]  # nldamp/v1/<robot>/…
+def _robot_of(key_expr: zenoh.KeyExpr) -> str:
+    """The robot of ``nldamp/v1/<robot>/…``; ZenohError if that is not a robot id (a reply may come on any key
+    that matches the query's, wildcards and all)."""
+    robot = str(key_expr).split("/")[2]
+    try:
+        key(robot, "fault")
+    except ConfigError as exc:
+        raise ZenohError(str(exc)) from None
+    return robot
 
 
 class Monitor:
@@ -50,12 +63,22 @@ class Monitor:
         self._lock = threading.Lock()
         tel = telemetry_key(robot) if robot != "*" else f"nldamp/v{VERSION}/*/telemetry"  # key() takes no wildcard
         flt = fault_key(robot) if robot != "*" else f"nldamp/v{VERSION}/*/fault"
+        self._session = session
         self._subs = [session.declare_subscriber(tel, self._on_telemetry),
                       session.declare_subscriber(flt, self._on_fault)]
+        self._ask_latched(flt)
+
+    def _ask_latched(self, key_expr: str) -> None:
+        """Ask the robots matching ``key_expr`` for their latched fault; the replies come as faults do."""
+        self._session.get(key_expr, self._on_reply, target=zenoh.QueryTarget.ALL)
+
+    def _on_reply(self, reply: zenoh.Reply) -> None:
+        if reply.ok is not None:
+            self._on_fault(reply.ok)
 
     def _on_telemetry(self, sample: zenoh.Sample) -> None:
-        robot = _robot_of(sample.key_expr)
         try:
+            robot = _robot_of(sample.key_expr)
             msg = decode_telemetry(sample.payload.to_bytes())
         except ZenohError:
             with self._lock:
@@ -63,6 +86,7 @@ class Monitor:
             return
         with self._lock:
             view = self.robots.get(robot)
+            first = view is None or not view.latest
             if view is None:
                 view = self.robots[robot] = RobotView(msg)
             elif not view.latest:  # its fault came first
@@ -79,20 +103,27 @@ class Monitor:
             view.compute.append(msg["compute"])
             if self.recorder is not None:
                 self.recorder.telemetry(robot, msg)
+        if first:
+            self._ask_latched(fault_key(robot))
 
     def _on_fault(self, sample: zenoh.Sample) -> None:
-        robot = _robot_of(sample.key_expr)
         try:
+            robot = _robot_of(sample.key_expr)
             fault = json.loads(sample.payload.to_bytes())
             if not (isinstance(fault, dict) and {"code", "message", "t"} <= set(fault)
-                    and isinstance(fault["t"], int | float)):
+                    and isinstance(fault["code"], str) and isinstance(fault["t"], int | float)
+                    and isinstance(fault.get("cycle", 0), int)):
                 raise ValueError("not a fault record")
-        except ValueError:
+        except (ValueError, ZenohError):
             with self._lock:
                 self.malformed += 1
             return
         with self._lock:
             view = self.robots.setdefault(robot, RobotView({}))
+            identity = (fault["code"], fault.get("cycle"), fault["t"])
+            if identity in view.fault_ids:  # published and then asked for: the same fault
+                return
+            view.fault_ids.add(identity)
             view.faults.append(fault)
             if self.recorder is not None:
                 self.recorder.fault(robot, fault)

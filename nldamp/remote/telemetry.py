@@ -4,7 +4,10 @@
 cycle's ring-buffer row into the layout below and puts it on ``nldamp/v1/<robot>/telemetry`` with
 congestion control *drop*: a slow or stuck subscriber loses samples, the cycle never waits. Given
 the loop's fault list, it also puts each new fault — every one, whatever the decimation — on
-``nldamp/v1/<robot>/fault`` as JSON (:meth:`~nldamp.runtime.safety.Fault.to_dict`).
+``nldamp/v1/<robot>/fault``: its whole record as JSON (:attr:`~nldamp.runtime.safety.Fault.record_json`, with
+the last cycles of the ring buffer), encoded and sent by a thread of its own
+(:class:`~nldamp.runtime.faultlog.FaultFollower`). A queryable on the same key answers with the latched fault —
+the one the loop is stopping or stopped for — so a monitor that connects later sees it too (none while running).
 
 Layout (version 1, little-endian): u8 magic 0x54, u8 version, u8 n (joints), u8 state code,
 u8 F/T status code, 3 pad bytes, u64 cycle, f64 t [s], f64 period error [s], f64 compute [s], then
@@ -14,7 +17,6 @@ had nothing (as in the ring buffer). :func:`decode_telemetry` reads it back.
 
 from __future__ import annotations
 
-import json
 import struct
 from typing import Any
 
@@ -23,6 +25,7 @@ import zenoh
 
 from nldamp._validate import whole
 from nldamp.hal.zenoh.wire import VERSION, ZenohError, key
+from nldamp.runtime.faultlog import FaultFollower
 from nldamp.runtime.record import PUBLISHED, FtStatus, LoopState
 from nldamp.runtime.safety import Fault
 
@@ -30,6 +33,7 @@ MAGIC = 0x54  # "T"
 _HEAD = struct.Struct("<BBBBB3xQddd")
 STATES = tuple(LoopState)  #: the wire's state byte is the index in these
 FT_STATUS = tuple(FtStatus)
+_LATCHED = (LoopState.STOPPING, LoopState.STOPPED)  #: the states in which the loop's last fault holds it
 
 
 def telemetry_key(robot: str) -> str:
@@ -73,27 +77,36 @@ class TelemetryPublisher:
         self.decimation = whole("decimation", decimation, 1)
         self.published = 0
         self._n = 0
-        self._faults = faults
-        self._sent_faults = 0 if faults is None else len(faults)
+        self._latched: Fault | None = None  #: read by the queryable's thread: one reference, swapped whole
         self._pub = session.declare_publisher(telemetry_key(robot), congestion_control=zenoh.CongestionControl.DROP,
                                               express=True)
-        self._fault_pub = session.declare_publisher(fault_key(robot))
+        self._fault_key = fault_key(robot)
+        self._fault_pub = session.declare_publisher(self._fault_key)
+        self._follower = None if faults is None else FaultFollower(faults, self._put_fault, "nldamp-fault-pub")
+        self._queryable = None if faults is None else session.declare_queryable(self._fault_key, self._on_query)
 
-    def _send_faults(self) -> None:
-        if self._faults is not None and len(self._faults) > self._sent_faults:
-            for fault in self._faults[self._sent_faults:]:
-                self._fault_pub.put(json.dumps(fault.to_dict(), default=str).encode())
-            self._sent_faults = len(self._faults)
+    def _put_fault(self, fault: Fault) -> None:  # the follower's thread
+        self._fault_pub.put(fault.record_json)
+
+    def _on_query(self, query: zenoh.Query) -> None:  # a Zenoh thread: a monitor asking what holds the arm
+        latched = self._latched
+        if latched is not None:  # on its own key, not the query's (a monitor of every robot asks for …/*/fault)
+            query.reply(self._fault_key, latched.record_json)
 
     def __call__(self, row: np.void) -> None:
         self._n += 1
-        self._send_faults()
+        if self._follower is not None:
+            self._follower()
+            self._latched = self._follower.latest if str(row["state"]) in _LATCHED else None
         if self._n % self.decimation:
             return
         self._pub.put(encode_telemetry(row))
         self.published += 1
 
     def close(self) -> None:
-        self._send_faults()  # one raised after the last cycle (the loop aborting) too
+        if self._follower is not None:
+            self._follower.close()  # one raised after the last cycle (the loop aborting) too
+        if self._queryable is not None:
+            self._queryable.undeclare()  # type: ignore[no-untyped-call]
         self._fault_pub.undeclare()  # type: ignore[no-untyped-call]
         self._pub.undeclare()  # type: ignore[no-untyped-call]

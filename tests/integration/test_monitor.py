@@ -22,8 +22,8 @@ from nldamp.errors import ConfigError
 from nldamp.hal.zenoh.session import open_session
 from nldamp.remote.monitor import Monitor
 from nldamp.remote.recording import read_recording
-from nldamp.remote.telemetry import TelemetryPublisher, decode_telemetry, encode_telemetry
-from nldamp.runtime.safety import Fault, FaultCode
+from nldamp.remote.telemetry import TelemetryPublisher, decode_telemetry, encode_telemetry, fault_key
+from nldamp.runtime.safety import Fault, FaultCode, SafetyLimits
 from nldamp.sim.scenario import Scenario
 from tests.integration._zenoh import REPO, endpoint
 
@@ -188,18 +188,20 @@ def test_a_fault_before_any_telemetry_does_not_blind_the_monitor(rows: list[np.v
     ep, z = publisher
     watcher = open_session(connect=ep)
     monitor = Monitor(watcher)
-    faults: list[Fault] = [Fault(FaultCode.JOINT_STALE, "joint state is 4.0 ms old", 0.01, 10)]
+    faults: list[Fault] = []
     pub = TelemetryPublisher(z, "arm", decimation=10, faults=faults)
     try:
-        faults.append(Fault(FaultCode.COMMAND, "disable [commanded]", 0.02, 20))  # markup-like text too
+        faults += [Fault(FaultCode.JOINT_STALE, "joint state is 4.0 ms old", 0.01, 10),
+                   Fault(FaultCode.COMMAND, "disable [commanded]", 0.02, 20)]  # markup-like text too
+        pub(rows[0])  # the next cycle publishes them
         deadline = time.monotonic() + 20
-        while "arm" not in monitor.summary():  # the faults alone first (again, until the route exists)
-            assert time.monotonic() < deadline
-            pub._send_faults()
-            pub._sent_faults = 0
+        while len(monitor.summary().get("arm", {}).get("faults", [])) < 2:  # the faults alone first: put again
+            assert time.monotonic() < deadline  # (as the publisher did) until the route exists
+            for f in faults:
+                z.put(fault_key("arm"), f.record_json)
             time.sleep(0.05)
         assert monitor.summary()["arm"]["samples"] == 0
-        pub._sent_faults = len(faults)
+        assert monitor.summary()["arm"]["faults"] == ["joint_stale", "command"]  # each once, however often it came
         while monitor.summary()["arm"]["samples"] < 5:  # then the telemetry: counted, not lost
             assert time.monotonic() < deadline, monitor.summary()
             for row in rows[:50]:
@@ -214,3 +216,45 @@ def test_a_fault_before_any_telemetry_does_not_blind_the_monitor(rows: list[np.v
         monitor.close()
         pub.close()
         watcher.close()  # type: ignore[no-untyped-call]
+
+
+def test_a_monitor_that_connects_after_a_fault_is_told_the_latched_one(publisher: tuple[str, zenoh.Session]) -> None:
+    ep, z = publisher
+    session = sim_session(Scenario(duration=0.3), PRESETS["nonlinear_damping"], 1000.0, ideal=True,
+                          limits=SafetyLimits.make(3, max_force=30.0))  # the impact peaks at 58 N
+    rows: list[np.void] = []
+    session.loop.observer = lambda row: rows.append(row.copy())
+    session.run()
+    (fault,) = session.loop.report.faults
+    stopped = rows[-1]
+    assert stopped["state"] == "stopping"  # (the safe stop takes up to 1 s; latched from its first cycle)
+    faults: list[Fault] = []
+    pub = TelemetryPublisher(z, "arm", decimation=1_000_000, faults=faults)  # (no telemetry: the fault alone)
+    watcher = open_session(connect=ep)
+    try:
+        faults.append(fault)
+        pub(stopped)  # published to nobody; latched
+        monitor = Monitor(watcher)  # comes later, and asks
+        deadline = time.monotonic() + 20
+        while monitor.summary().get("arm", {}).get("faults") != ["force_limit"]:
+            assert time.monotonic() < deadline, monitor.summary()
+            time.sleep(0.02)
+        monitor.close()
+        assert fault.history is not None  # the whole record came, the cycles before the fault too
+        assert monitor.robots["arm"].faults[0]["history"]["cycle"] == fault.history["cycle"].tolist()
+        replies = list(watcher.get(fault_key("arm"), timeout=5.0))
+        assert len(replies) == 1 and json.loads(replies[0].ok.payload.to_bytes())["cycle"] == fault.cycle
+        pub(rows[0])  # as after a reset: running again, nothing latched
+        assert list(watcher.get(fault_key("arm"), timeout=5.0)) == []
+    finally:
+        pub.close()
+        watcher.close()  # type: ignore[no-untyped-call]
+
+
+def test_a_monitor_pointed_at_a_dead_endpoint_exits_2_and_says_so(tmp_path: Path) -> None:
+    ep = endpoint()  # free: nothing listens there
+    got = subprocess.run([sys.executable, "-m", "nldamp.cli", "monitor", "--connect", ep, "--plain", "--wait", "0.5",
+                          "--duration", "2", "--record", str(tmp_path / "none.mcap")],
+                         capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert got.returncode == 2 and f"nothing answers at {ep} after 0.5 s" in got.stderr, got.stderr
+    assert not (tmp_path / "none.mcap").exists()  # no file made for a view that never was

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import ipaddress
 import json
+import time
 from pathlib import Path
 from typing import Any
 
@@ -87,3 +88,14 @@ def open_session(listen: str | None = None, connect: str | None = None,
         return zenoh.open(cfg)
     except zenoh.ZError as exc:
         raise ConfigError(f"cannot open a Zenoh session (listen {listen}, connect {connect}): {exc}") from exc
+
+
+def wait_for_peer(session: zenoh.Session, timeout: float) -> bool:
+    """Whether ``session`` is connected to another peer or a router, waiting up to ``timeout`` [s] for it (a
+    session opens whether or not anything answers at its endpoint, and keeps trying)."""
+    end = time.monotonic() + timeout
+    while not (session.info.peers_zid() or session.info.routers_zid()):
+        if time.monotonic() >= end:
+            return False
+        time.sleep(0.02)
+    return True
