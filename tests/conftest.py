@@ -11,6 +11,7 @@ import contextlib
 import io
 import os
 import platform
+import tempfile
 from importlib import metadata
 
 import numpy as np
@@ -74,3 +75,10 @@ def pytest_sessionstart(session: pytest.Session) -> None:
     reporter.write_line("numpy runtime:")
     for line in numpy_runtime().splitlines():
         reporter.write_line(f"  {line}")
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Fault records of the runs under test (`nldamp run` keeps one per fault in its state directory, by default
+    ~/.local/state/nldamp) go to a directory of this session, not the home of whoever runs the suite."""
+    if not hasattr(config, "workerinput"):
+        os.environ["XDG_STATE_HOME"] = tempfile.mkdtemp(prefix="nldamp-test-state-")

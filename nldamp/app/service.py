@@ -3,7 +3,9 @@
 :func:`serve` opens the spec's session (:func:`nldamp.app.build.open_session`), serves telemetry and
 commands over Zenoh if the spec says so, and runs the loop for the task's duration or until SIGTERM;
 under systemd (Type=notify) it says READY=1 at the first running cycle, WATCHDOG=1 from the cycles
-and STOPPING=1 on SIGTERM, and logs to the journal with the structure. A run from a config file
+and STOPPING=1 on SIGTERM, and logs to the journal with the structure. Every fault's record (its last cycles
+too) goes to a file in the state directory (:class:`~nldamp.runtime.faultlog.FaultArchive`: ``$STATE_DIRECTORY``
+under systemd), checked writable before anything starts. A run from a config file
 reloads it on SIGHUP (:class:`Reloader`). Whatever happens, the arm ends in the safe state (drives
 disabled) and the backends closed; :class:`RunOutcome` is what the run leaves to report.
 """
@@ -18,6 +20,7 @@ import sys
 import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -30,6 +33,7 @@ from nldamp.control.metrics import ForceMetrics
 from nldamp.hal.zenoh.session import open_session as open_zenoh
 from nldamp.remote.commands import CommandServer
 from nldamp.remote.telemetry import TelemetryPublisher
+from nldamp.runtime.faultlog import FaultArchive, FaultFollower, state_directory
 from nldamp.runtime.journal import JournalHandler
 from nldamp.runtime.loop import ControlLoop, LoopReport
 from nldamp.runtime.notify import LoopNotifier, Notifier
@@ -46,12 +50,16 @@ class RunOutcome:
     report: LoopReport
     metrics: ForceMetrics
     bus: dict[str, Any] | None = None
+    fault_files: tuple[Path, ...] = ()  #: where each fault's record was kept
 
     def to_dict(self) -> dict[str, Any]:
-        """``{"cycles", "overruns", "period_error_us", "compute_us", "metrics", "faults"}`` (and "bus")."""
+        """``{"cycles", "overruns", "period_error_us", "compute_us", "metrics", "faults"}`` (and "bus", and
+        "fault_files" after a fault)."""
         payload = {**self.report.summary(), "metrics": self.metrics.to_dict()}
         if self.bus is not None:
             payload["bus"] = self.bus
+        if self.fault_files:
+            payload["fault_files"] = [str(p) for p in self.fault_files]
         return payload
 
 
@@ -133,6 +141,17 @@ def _observing(loop: ControlLoop, observer: Callable[[np.void], None]) -> Iterat
         loop.observer = inner
 
 
+@contextlib.contextmanager
+def _keeping_faults(archive: FaultArchive, loop: ControlLoop) -> Iterator[None]:
+    """Each fault of ``loop`` into ``archive``, written by a thread of its own; the last ones before leaving."""
+    follower = FaultFollower(loop.report.faults, archive.keep, "nldamp-fault-files")
+    try:
+        with _observing(loop, follower):
+            yield
+    finally:
+        follower.close()  # a fault of the loop aborting comes after its last cycle
+
+
 def _log_handler() -> None:
     """To the journal with the structure when our output goes there, else to stderr (unless set up)."""
     if os.environ.get("JOURNAL_STREAM"):
@@ -142,10 +161,12 @@ def _log_handler() -> None:
                             level=logging.getLogger().level)
 
 
-def serve(spec: RunSpec, config: RunConfig | None = None) -> RunOutcome:
-    """Run ``spec`` as ``nldamp run`` does; ``config``: the file it came from, reloaded on SIGHUP."""
+def serve(spec: RunSpec, config: RunConfig | None = None, state_dir: str | Path | None = None) -> RunOutcome:
+    """Run ``spec`` as ``nldamp run`` does; ``config``: the file it came from, reloaded on SIGHUP; ``state_dir``:
+    where fault records go (in ``faults/``; None: :func:`~nldamp.runtime.faultlog.state_directory`)."""
     if spec.logging.level is not None:
         logging.getLogger().setLevel(spec.logging.level.upper())
+    archive = FaultArchive(Path(state_dir or state_directory()) / "faults", spec.robot.id)  # before anything moves
     # mlockall before the devices (it takes time a CAN master's heartbeat cannot wait); SCHED_FIFO and
     # the CPU after every session is open, for this thread alone: threads inherit the policy of the
     # thread that starts them, and Zenoh's and python-can's must not run at real-time priority
@@ -160,7 +181,8 @@ def serve(spec: RunSpec, config: RunConfig | None = None) -> RunOutcome:
     try:
         session = open_session(spec)
         try:
-            with _zenoh_services(spec, session) as telemetry, _observing(session.loop, LoopNotifier(notifier)):
+            with _keeping_faults(archive, session.loop), _zenoh_services(spec, session) as telemetry, \
+                    _observing(session.loop, LoopNotifier(notifier)):
                 if spec.loop.rt:
                     configure_realtime(cpu=spec.loop.cpu, lock_memory=False)
 
@@ -180,4 +202,5 @@ def serve(spec: RunSpec, config: RunConfig | None = None) -> RunOutcome:
             signal.signal(signal.SIGHUP, previous_hup)
         notifier.close()
     master = getattr(session.loop.robot, "master", None)  # the CAN backend's
-    return RunOutcome(session.loop.report, metrics, None if master is None else master.stats.to_dict())
+    return RunOutcome(session.loop.report, metrics, None if master is None else master.stats.to_dict(),
+                      tuple(archive.written))

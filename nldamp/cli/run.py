@@ -55,6 +55,10 @@ def add_parser(subparsers: Subparsers[argparse.ArgumentParser], summary: str) ->
     p.add_argument("--rt", action="store_true",
                    help="ask for SCHED_FIFO, mlockall (and --cpu affinity); refusals are reported")
     p.add_argument("--cpu", type=int, default=None, help="with --rt: pin the control thread to this CPU")
+    p.add_argument("--state-dir", default=None, metavar="DIR",
+                   help="where each fault's record (its last cycles too) is kept, in DIR/faults/ (`nldamp plot` "
+                        "draws one); default $STATE_DIRECTORY (systemd's StateDirectory=), else "
+                        "$XDG_STATE_HOME/nldamp or ~/.local/state/nldamp; checked writable before anything starts")
     p.add_argument("--json", action="store_true",
                    help='print {"cycles", "overruns", "period_error_us", "compute_us", "metrics", "faults"} '
                         '(and "bus", the frame counters, with --backend can)')
@@ -118,13 +122,16 @@ def _print(spec: RunSpec, outcome: RunOutcome) -> None:
     print(table({spec.controller.preset: outcome.metrics}))
     for f in report.faults:
         print(f"FAULT {f.code} at t = {f.t:.4f} s: {f.message}")
+    for path in outcome.fault_files:
+        print(f"fault record: {path}")
 
 
 def main(args: argparse.Namespace) -> int:
     config = None
-    if args.config:  # the file's options, and no other beside it but --json
+    if args.config:  # the file's options, and no other beside it but --json and --state-dir (where outputs go)
         given = defaults(add_parser)
-        extra = sorted(k for k, v in vars(args).items() if k not in ("command", "config", "json") and v != given[k])
+        extra = sorted(k for k, v in vars(args).items()
+                       if k not in ("command", "config", "json", "state_dir") and v != given[k])
         if extra:
             flags = ", ".join("--" + x.replace("_", "-") for x in extra)
             raise NldampError(f"with --config the file says it all; drop {flags}")
@@ -132,7 +139,7 @@ def main(args: argparse.Namespace) -> int:
         spec = config.spec
     else:
         spec = run_spec(args)
-    outcome = serve(spec, config)
+    outcome = serve(spec, config, args.state_dir)
     if args.json:
         print(json.dumps(outcome.to_dict(), indent=2))
     else:
