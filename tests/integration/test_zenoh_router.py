@@ -22,7 +22,8 @@ from nldamp.app.session import Session
 from nldamp.control import PRESETS
 from nldamp.hal.zenoh.wire import step_key
 from nldamp.remote.commands import CommandServer, command_key
-from nldamp.remote.telemetry import TelemetryPublisher, decode_telemetry, telemetry_key
+from nldamp.remote.telemetry import TelemetryPublisher, decode_telemetry, fault_key, telemetry_key
+from nldamp.runtime.safety import Fault, SafetyLimits
 from nldamp.sim.scenario import Scenario
 from tests.integration._zenoh import REPO, endpoint
 
@@ -138,6 +139,30 @@ def test_an_operator_may_command_the_robot_and_a_monitor_may_not(cell: Cell, rob
 def test_a_certificate_the_policies_do_not_name_gets_nothing(cell: Cell, robot: tuple) -> None:
     assert _received(cell, "intruder.nldamp", robot, wait=3.0) == 0
     assert _command(cell, "intruder.nldamp", tries=10) == []
+
+
+def test_a_monitor_and_an_operator_that_come_after_a_fault_are_told_the_latched_one(cell: Cell) -> None:
+    session = sim_session(Scenario(duration=0.15), PRESETS["nonlinear_damping"], 1000.0, ideal=True,
+                          limits=SafetyLimits.make(3, max_force=30.0))  # the impact peaks at 58 N: a real fault
+    rows: list[np.void] = []
+    session.loop.observer = lambda row: rows.append(row.copy())
+    session.run()
+    faults: list[Fault] = []
+    pub = TelemetryPublisher(cell.node("robot.nldamp"), "faulted", faults=faults)
+    faults += session.loop.report.faults
+    pub(rows[-1])  # stopping: latched
+    try:
+        for name, answered in (("monitor.nldamp", True), ("operator.nldamp", True), ("intruder.nldamp", False)):
+            asker = cell.node(name)
+            replies: list[bytes] = []
+            for _ in range(100 if answered else 10):  # until the route exists, if it may
+                replies = [r.ok.payload.to_bytes() for r in asker.get(fault_key("faulted"), timeout=1.0) if r.ok]
+                if replies:
+                    break
+                time.sleep(0.1)
+            assert [json.loads(r)["code"] for r in replies] == (["force_limit"] if answered else []), name
+    finally:
+        pub.close()
 
 
 def test_a_monitor_cannot_publish_telemetry(cell: Cell) -> None:
