@@ -10,6 +10,7 @@ from __future__ import annotations
 import enum
 import json
 import math
+import time
 from typing import Any
 
 import numpy as np
@@ -62,26 +63,34 @@ def jsonable(v: Any) -> Any:
     return v
 
 
+def _values(a: np.ndarray) -> list[Any]:
+    """One field of the rows as plain values, NaN and ±inf as null (per column, not per value: fast)."""
+    if a.dtype.kind != "f":
+        return list(a.tolist())
+    o = a.astype(object)
+    o[~np.isfinite(a)] = None
+    return list(o.tolist())
+
+
 def to_columns(rows: np.ndarray) -> dict[str, list[Any]]:
     """Rows of :func:`cycle_dtype` as plain JSON columns, field → one value per row (a list per row for the
     arrays), NaN and ±inf as null; :func:`from_columns` reads them back."""
-    out: dict[str, list[Any]] = {}
+    return {name: _values(rows[name]) for name in rows.dtype.names or ()}
+
+
+def columns_json(rows: np.ndarray, block: int = 32) -> str:
+    """:func:`to_columns` as a JSON object, for a thread beside the control loop: ~7 ms for 256 cycles. A thread
+    holds the interpreter lock until it blocks or another has waited a switch interval (5 ms) for it, so the
+    encoding gives the lock away (``time.sleep(0)``) every ``block`` rows of a column: a waking control thread
+    waits for one block (~0.1 ms), not for up to 5 ms on every cycle while the record is encoded."""
+    parts = []
     for name in rows.dtype.names or ():
-        a = rows[name]
-        if a.dtype.kind == "f":  # per column, not per value: a fault record's 256 rows in ~1 ms, not ~10
-            o = a.astype(object)
-            o[~np.isfinite(a)] = None
-            out[name] = o.tolist()
-        else:
-            out[name] = a.tolist()
-    return out
-
-
-def columns_json(rows: np.ndarray) -> str:
-    """:func:`to_columns` as a JSON object, encoded one column at a time: no single call holds the interpreter for
-    the whole record (~7 ms for 256 cycles), so a control thread waiting for it is not held that long."""
-    return "{" + ", ".join(f"{json.dumps(name)}: {json.dumps(values, allow_nan=False)}"
-                           for name, values in to_columns(rows).items()) + "}"
+        values, chunks = _values(rows[name]), []
+        for i in range(0, len(values), block):
+            chunks.append(json.dumps(values[i:i + block], allow_nan=False)[1:-1])
+            time.sleep(0)
+        parts.append(f"{json.dumps(name)}: [{', '.join(chunks)}]")
+    return "{" + ", ".join(parts) + "}"
 
 
 def _column(name: str, values: Any, rows: int, width: int | None, kind: str) -> np.ndarray:
