@@ -221,7 +221,7 @@ def test_a_fault_before_any_telemetry_does_not_blind_the_monitor(rows: list[np.v
 def test_a_monitor_that_connects_after_a_fault_is_told_the_latched_one(publisher: tuple[str, zenoh.Session]) -> None:
     ep, z = publisher
     session = sim_session(Scenario(duration=0.3), PRESETS["nonlinear_damping"], 1000.0, ideal=True,
-                          limits=SafetyLimits.make(3, max_force=30.0))  # the impact peaks at 58 N
+                          limits=SafetyLimits.make(3, max_force=30.0, overshoot_margin=0.0))  # trips at the 58 N impact
     rows: list[np.void] = []
     session.loop.observer = lambda row: rows.append(row.copy())
     session.run()

@@ -143,7 +143,7 @@ def test_a_certificate_the_policies_do_not_name_gets_nothing(cell: Cell, robot: 
 
 def test_a_monitor_and_an_operator_that_come_after_a_fault_are_told_the_latched_one(cell: Cell) -> None:
     session = sim_session(Scenario(duration=0.15), PRESETS["nonlinear_damping"], 1000.0, ideal=True,
-                          limits=SafetyLimits.make(3, max_force=30.0))  # the impact peaks at 58 N: a real fault
+                          limits=SafetyLimits.make(3, max_force=30.0, overshoot_margin=0.0))  # trips at the 58 N impact
     rows: list[np.void] = []
     session.loop.observer = lambda row: rows.append(row.copy())
     session.run()
