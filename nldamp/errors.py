@@ -51,5 +51,10 @@ class DeviceFault(BackendError):
         self.values = values
 
 
+class DeviceLost(DeviceFault):
+    """A device has gone (its heartbeat stopped) or has lost its set-up (it rebooted): no reset can bring it back,
+    only a new run that sets the devices up again — the loop ends the run (docs/architecture.md, the fault table)."""
+
+
 class PeerLost(BackendError):
-    """The process on the other side (a simulator, a device server) has gone."""
+    """The process on the other side (a simulator, a device server) has gone: as :class:`DeviceLost`, the run ends."""

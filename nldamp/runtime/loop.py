@@ -7,7 +7,9 @@ write the torques. The clock is injected: :class:`~nldamp.clock.RealTimeClock` o
 
 Faults (docs/architecture.md, the fault table) are latched: the loop switches to a safe stop,
 records the fault with the last cycles from its ring buffer, and stays stopped until
-:meth:`ControlLoop.reset`.
+:meth:`ControlLoop.reset`. A device or peer lost (:class:`~nldamp.errors.DeviceLost`,
+:class:`~nldamp.errors.PeerLost`) no reset can clear: :meth:`ControlLoop.run` returns once the
+arm is in its safe state (:attr:`ControlLoop.fatal`).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ import numpy as np
 from nldamp._validate import positive, whole
 from nldamp.clock import Clock
 from nldamp.control.controller import ControlOutput, ForceController
-from nldamp.errors import BackendError, ConfigError, DeviceFault, PeerLost, SensorFault, StaleData
+from nldamp.errors import BackendError, ConfigError, DeviceFault, DeviceLost, PeerLost, SensorFault, StaleData
 from nldamp.ft.chain import TaskWrench, WrenchChain
 from nldamp.ft.frames import planar_tool_pose
 from nldamp.hal.base import ForceSensor, Robot
@@ -110,7 +112,7 @@ class TimingWindow:
     bounded memory however long the service runs (2¹⁷ cycles ≈ 131 s at 1 kHz, 1 MiB)."""
 
     def __init__(self, size: int = 1 << 17) -> None:
-        self._buf = np.zeros(size)
+        self._buf = np.full(size, 0.0)  # written now: no page is first touched inside a cycle
         self._n = 0
         self.max = 0.0
 
@@ -190,6 +192,8 @@ class ControlLoop:
         self._no_alpha = np.zeros(n)
         self._alpha = self._no_alpha  #: α commanded last cycle, for the state prediction over an actuation delay
         self._stop: SafeStop | None = None
+        #: the fault of a device or peer lost: no reset clears it, and run() returns once the drives are disabled
+        self.fatal: Fault | None = None
         self._ramp: RateLimiter | None = None
         self._cycle = 0
         self.t_active = 0.0  #: clock time of the first cycle of the last run()
@@ -275,9 +279,12 @@ class ControlLoop:
         return self.report.faults[-1] if self.state in (LoopState.STOPPING, LoopState.STOPPED) else None
 
     def reset(self) -> None:
-        """Clear a latched fault and resume force control from where the arm is (bumpless)."""
+        """Clear a latched fault and resume force control from where the arm is (bumpless); refused
+        (BackendError) after a device or peer was lost."""
         if self.state not in (LoopState.STOPPING, LoopState.STOPPED):
             return
+        if self.fatal is not None:
+            raise BackendError(f"no reset: {self.fatal.message} (a device or peer lost; the run ends)")
         self._stop = None
         self._missing = self._streak = self._saturated = 0
         self._rejects.clear()
@@ -331,8 +338,9 @@ class ControlLoop:
     # -- the cycle -----------------------------------------------------------------------------
     def run(self, f_ref: Vec, duration: float | None = None, cycles: int | None = None,
             should_stop: Callable[[], bool] | None = None) -> LoopReport:
-        """Run cycles until ``duration`` [s] or ``cycles`` elapse or ``should_stop()`` is true; a
-        force reference above the limits is refused (ConfigError) before anything moves."""
+        """Run cycles until ``duration`` [s] or ``cycles`` elapse or ``should_stop()`` is true — or a
+        device or peer is lost (:attr:`fatal`) and the drives are disabled; a force reference above
+        the limits is refused (ConfigError) before anything moves."""
         f_target = self._checked_reference(f_ref)
         if self.state is LoopState.IDLE:
             self.start()
@@ -348,7 +356,7 @@ class ControlLoop:
             start = self.t_active = start if grid is None else float(grid(start))
             slot = 0  # deadlines are start + slot·T, never accumulated: no drift
             k = 0
-            while (n_cycles is None or k < n_cycles) and not (should_stop and should_stop()):
+            while (n_cycles is None or k < n_cycles) and not self._ended() and not (should_stop and should_stop()):
                 deadline = start + slot * T
                 self.clock.sleep_until(deadline)
                 self._run_commands()
@@ -383,6 +391,10 @@ class ControlLoop:
             if gc_was_enabled:
                 gc.enable()
         return self.report
+
+    def _ended(self) -> bool:
+        """A device or peer is lost and the arm is in its safe state: nothing is left to run."""
+        return self.fatal is not None and self.state is LoopState.STOPPED
 
     def _one_cycle(self, deadline: float, f_target: Vec) -> None:
         t0 = self.clock.now()
@@ -544,13 +556,16 @@ class ControlLoop:
 
     def _backend_fault(self, what: str, exc: BackendError) -> None:
         """A device failed; a DeviceFault (EMCY, lost heartbeat, bus-off …, latched by the backend
-        too) brings its kind, joint and values into the record."""
-        if isinstance(exc, PeerLost):
-            self._fault_once(FaultCode.PEER_LOST, f"{what}: {exc}")
-        elif isinstance(exc, DeviceFault):
-            self._fault_once(FaultCode.BACKEND, f"{what}: {exc}", exc.joint, kind=exc.kind, **exc.values)
-        else:
-            self._fault_once(FaultCode.BACKEND, f"{what}: {exc}")
+        too) brings its kind, joint and values into the record. A device or peer lost is recorded
+        even when the loop is stopped for another fault already: it is why the run ends."""
+        code = FaultCode.PEER_LOST if isinstance(exc, PeerLost) else FaultCode.BACKEND
+        joint, values = (exc.joint, {"kind": exc.kind, **exc.values}) if isinstance(exc, DeviceFault) else (None, {})
+        if not isinstance(exc, PeerLost | DeviceLost):
+            self._fault_once(code, f"{what}: {exc}", joint, **values)
+        elif self.fatal is None:
+            self.safe_stop(code, f"{what}: {exc}", joint, **values)
+            self.fatal = self.report.faults[-1]
+            log.error("a device or peer is lost, which no reset clears: the run ends once the drives are disabled")
 
     def _fault_once(self, code: FaultCode, message: str, joint: int | None = None, **values: Any) -> None:
         """Raise a fault unless the loop is already stopping for one."""

@@ -19,7 +19,8 @@ drives apply at it. Malformed frames (unknown ID, wrong DLC, bad value) are coun
 never decoded into a value. Any drive fault — an EMCY with a non-zero code, a lost heartbeat or a
 heartbeat from a drive that has left NMT operational, a drive that leaves operation enabled while
 the arm is enabled, bus-off, a failed send — is latched: every drive gets quick stop at once and
-the fault is raised (:class:`~nldamp.errors.DeviceFault`) by every exchange until :meth:`CanMaster.reset`.
+the fault is raised (:class:`~nldamp.errors.DeviceFault`) by every exchange until :meth:`CanMaster.reset`;
+a drive lost (:data:`LOST`) as :class:`~nldamp.errors.DeviceLost`, which ends the run.
 
 Limitation (CANopen's, not ours): a PDO carries no cycle number, so a TPDO delayed past the next
 SYNC is indistinguishable from that SYNC's own and is taken as it.
@@ -37,7 +38,7 @@ import can
 import numpy as np
 
 from nldamp.clock import Clock
-from nldamp.errors import ConfigError, DeviceFault, FrameError
+from nldamp.errors import ConfigError, DeviceFault, DeviceLost, FrameError
 from nldamp.hal.can.ati import AtiOp, ati_id, decode_ati_sg_even, decode_ati_sg_odd, encode_ati_request, join_ati_gauges
 from nldamp.hal.can.canopen301 import (
     TPDO1_BASE,
@@ -58,6 +59,10 @@ from nldamp.hal.can.frame import FrameKind, from_message, is_bus_off, to_message
 from nldamp.hal.can.scaling import counts_per_s_to_rad_per_s, counts_to_rad, permille_to_torque, torque_to_permille
 
 log = logging.getLogger(__name__)
+
+#: the latched faults that are a drive lost — no heartbeat; a boot-up or a leave from NMT operational (its PDO
+#: mapping and limits gone) — raised as DeviceLost: no reset brings such a drive back, a new run sets it up
+LOST = frozenset({"heartbeat_lost", "nmt_state"})
 
 
 @dataclass
@@ -358,7 +363,8 @@ class CanMaster:
     def _latch(self, message: str, kind: str, joint: int | None, **values: object) -> None:
         if self.fault is not None:
             return
-        self.fault = DeviceFault(message, kind, joint, **values)
+        # a drive gone silent or rebooted (its set-up lost) cannot be reset from here: the run must end
+        self.fault = (DeviceLost if kind in LOST else DeviceFault)(message, kind, joint, **values)
         log.error("CAN fault latched: %s", message, extra={"fault_kind": kind, "joint": joint, "values": values})
         self.watch_state = False
         self.send_controlwords(Command.QUICK_STOP)  # every axis, at the next SYNC
