@@ -1,17 +1,21 @@
 """A control session: the paper scenario through a :class:`~nldamp.runtime.loop.ControlLoop` on a
 backend (built by :mod:`nldamp.app.build`), run for its duration or until stopped, and its force
 metrics — the plant's where the simulator runs in-process, else those the sensor measured.
+
+A run until stopped (a service, for months) keeps no trace that grows with it: the plant's is not
+recorded and the measured force goes into running metrics (:class:`MeasuredTrace`, streaming).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import contextlib
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
 
 from nldamp.clock import Clock
-from nldamp.control.metrics import ForceMetrics
+from nldamp.control.metrics import ForceMetrics, StreamingMetrics
 from nldamp.errors import BackendError
 from nldamp.runtime.loop import ControlLoop
 from nldamp.sim.scenario import Scenario, trace_metrics
@@ -20,19 +24,36 @@ from nldamp.sim.world import SimWorld
 
 class MeasuredTrace:
     """A loop observer keeping each cycle's time and measured task wrench (f_raw; a cycle without
-    a new sample holds the last one) — the force response where no plant trace exists."""
+    a new sample holds the last one) — the force response where no plant trace exists.
+
+    :meth:`stream` turns the lists off: each sample then goes into :class:`StreamingMetrics`
+    (constant memory, the same metrics)."""
 
     def __init__(self) -> None:
         self.t: list[float] = []
         self.w: list[np.ndarray] = []
+        self._stream: StreamingMetrics | None = None
+        self._normal = np.zeros(2)
+
+    def stream(self, scenario: Scenario) -> None:
+        """From now on keep no samples, only the running metrics of ``scenario``'s force."""
+        self.t, self.w = [], []
+        self._stream = StreamingMetrics(scenario.force)
+        self._normal = np.asarray(scenario.normal, dtype=float)
 
     def __call__(self, row: np.void) -> None:
         w = row["f_raw"]
         if np.all(np.isfinite(w)):
-            self.t.append(float(row["t"]))
-            self.w.append(np.array(w))
+            if self._stream is not None:
+                n = self._normal
+                self._stream.add(float(row["t"]), float(w[0] * n[0] + w[1] * n[1]), float(w[2]))
+            else:
+                self.t.append(float(row["t"]))
+                self.w.append(np.array(w))
 
     def metrics(self, scenario: Scenario, t0: float) -> ForceMetrics:
+        if self._stream is not None and self._stream.n:
+            return self._stream.result(t0)  # (the loop's rows: every one at or after t0)
         if not self.t:
             raise BackendError("no F/T sample was recorded: nothing to measure")
         t = np.array(self.t)
@@ -40,12 +61,30 @@ class MeasuredTrace:
         return trace_metrics(scenario, t[keep] - t0, np.array(self.w)[keep])
 
 
+@contextlib.contextmanager
+def observing(loop: ControlLoop, observer: Callable[[np.void], None]) -> Iterator[None]:
+    """``observer`` sees every cycle too, after the loop's own observer, while inside."""
+    inner = loop.observer
+
+    def both(row: np.void) -> None:
+        if inner is not None:
+            inner(row)
+        observer(row)
+
+    loop.observer = both
+    try:
+        yield
+    finally:
+        loop.observer = inner
+
+
 @dataclass
 class Session:
     """The paper scenario on a backend: run it, get the force metrics.
 
     With a world (the in-process simulator) the metrics are the plant's, at the plant rate; else
-    those of the force the sensor measured, at the control rate (:class:`MeasuredTrace`).
+    those of the force the sensor measured, at the control rate (:class:`MeasuredTrace`) — also
+    with a world when run until stopped (the plant's trace would grow without bound).
     """
 
     scenario: Scenario
@@ -57,15 +96,30 @@ class Session:
     def run(self, should_stop: Callable[[], bool] | None = None, until_stopped: bool = False) -> ForceMetrics:
         """Run the scenario's duration — or, ``until_stopped``, as long as ``should_stop()`` is
         false (a service) — through the loop; metrics from the loop's first cycle on (a tare before
-        it takes time with the drives off)."""
-        self.loop.run(self.scenario.f_ref, duration=None if until_stopped else self.scenario.duration,
-                      should_stop=should_stop)
-        t0 = self.loop.t_active
+        it takes time with the drives off). The loop may end earlier: ``should_stop()`` (SIGTERM),
+        a device or peer lost."""
+        if not until_stopped:
+            return self._run_for(should_stop)
+        if self.world is not None:
+            self.world.record = False
+        trace = self.trace or MeasuredTrace()
+        trace.stream(self.scenario)
+        with contextlib.nullcontext() if trace is self.trace else observing(self.loop, trace):
+            self.loop.run(self.scenario.f_ref, should_stop=should_stop)
+        return trace.metrics(self.scenario, self.loop.t_active)
+
+    def _run_for(self, should_stop: Callable[[], bool] | None) -> ForceMetrics:
+        loop, duration = self.loop, self.scenario.duration
+        before = loop.report.cycles
+        loop.run(self.scenario.f_ref, duration=duration, should_stop=should_stop)
+        t0 = loop.t_active
         if self.world is None:
             assert self.trace is not None
             return self.trace.metrics(self.scenario, t0)
-        ran = self.loop.report.cycles * self.loop.config.period if until_stopped else self.scenario.duration
-        self.world.advance_to(t0 + ran)  # the last period's plant steps
+        # the plant's last period; up to where the loop ran when it ended early (SIGTERM, a fault), not on
+        # through the rest of the duration with nobody at the controls
+        cycles, T = loop.report.cycles - before, loop.config.period
+        self.world.advance_to(t0 + (duration if cycles >= round(duration / T) else cycles * T))
         t, _, w = self.world.trace()
         keep = t >= t0 - 1e-12
         return trace_metrics(self.scenario, t[keep] - t0, w[keep])

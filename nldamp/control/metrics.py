@@ -12,6 +12,7 @@ Definitions (sampled at every plant step, t[0] = 0):
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -76,3 +77,64 @@ def force_metrics(t: Vec, f_n: Vec, f_ref: float, tau_z: Vec, band: float = SETT
         final_force_n=float(f_n[-1]),
         final_torque_nm=float(tau_z[-1]),
     )
+
+
+class StreamingMetrics:
+    """:func:`force_metrics` of samples that come one at a time, in constant memory (a service runs for
+    months: no trace is kept). :meth:`result` gives what ``force_metrics`` gives on every sample added,
+    with the times shifted by ``t0``."""
+
+    def __init__(self, f_ref: float, band: float = SETTLING_BAND) -> None:
+        self.ref = positive("|F_r|", abs(f_ref))
+        self.band = band
+        self.n = 0
+        self._t_contact = self._t10 = self._t90 = math.nan
+        self._settled = math.nan  #: the time of the sample after the last one outside the band (or of the first)
+        self._outside = False  #: the latest sample is outside the band
+        self._touching = False
+        self._losses = 0
+        self._peak = -math.inf
+        self._f = self._tau = math.nan
+
+    def add(self, t: float, f_n: float, tau_z: float) -> None:
+        """One sample, in time order: the normal force [N] and τ_z [N m] at time t [s]."""
+        ref = self.ref
+        if self.n == 0:
+            self._settled = t
+        self.n += 1
+        touching = f_n > 0.0
+        if touching and math.isnan(self._t_contact):
+            self._t_contact = t
+        elif self._touching and not touching:
+            self._losses += 1
+        self._touching = touching
+        if f_n >= 0.1 * ref and math.isnan(self._t10):
+            self._t10 = t
+        if f_n >= 0.9 * ref and math.isnan(self._t90):
+            self._t90 = t
+        outside = abs(f_n - ref) > self.band * ref
+        if self._outside and not outside:
+            self._settled = t
+        self._outside = outside
+        self._peak = max(self._peak, f_n)
+        self._f, self._tau = f_n, tau_z
+
+    def result(self, t0: float = 0.0) -> ForceMetrics:
+        """The metrics so far, times from ``t0`` [s]; ConfigError before the first sample."""
+        if self.n == 0:
+            raise ConfigError("no sample yet: no metrics")
+
+        def at(t: float) -> float | None:
+            return None if math.isnan(t) else t - t0
+
+        t10, t90 = at(self._t10), at(self._t90)
+        return ForceMetrics(
+            contact_time_s=at(self._t_contact),
+            rise_time_s=None if t10 is None or t90 is None else t90 - t10,
+            overshoot_pct=max(0.0, 100.0 * (self._peak - self.ref) / self.ref),
+            peak_force_n=self._peak,
+            settling_time_s=None if self._outside else self._settled - t0,
+            contact_losses=self._losses,
+            final_force_n=self._f,
+            final_torque_nm=self._tau,
+        )

@@ -2,8 +2,9 @@
 and a force/torque sensor mounted on the tool.
 
 It advances the plant to whatever time the loop's clock says (whole plant steps), records every
-plant sample, and produces sensor samples as a real sensor would read them: in the sensor frame,
-with the tool's weight, and corrupted by a :class:`~nldamp.sim.sensor.SensorModel`.
+plant sample (unless ``record`` is off: a run until stopped keeps no trace), and produces sensor
+samples as a real sensor would read them: in the sensor frame, with the tool's weight, and
+corrupted by a :class:`~nldamp.sim.sensor.SensorModel`.
 """
 
 from __future__ import annotations
@@ -39,7 +40,8 @@ class SimWorld:
         self._noise = SensorNoise(sensor or SensorModel())
         self._tau = np.zeros(self.n_joints)
         self._braked = True
-        self._record = record
+        #: keep every plant sample for :meth:`trace` (a finite run); off, memory stays flat (a service)
+        self.record = record
         self._t: list[Vec] = [np.zeros(1)]
         self._q: list[Mat] = [plant.q[None, :]]
         self._w: list[Mat] = [plant.wrench[None, :]]
@@ -66,7 +68,7 @@ class SimWorld:
         if steps <= 0:
             return
         seg = self.plant.hold(steps) if self._braked else self.plant.advance(self._tau, steps)
-        if self._record:
+        if self.record:
             self._t.append(seg.t)
             self._q.append(seg.q)
             self._w.append(seg.wrench)
