@@ -6,6 +6,11 @@ under systemd (Type=notify) it says READY=1 at the first running cycle, WATCHDOG
 and STOPPING=1 on SIGTERM, and logs to the journal with the structure. A run from a config file
 reloads it on SIGHUP (:class:`Reloader`). Whatever happens, the arm ends in the safe state (drives
 disabled) and the backends closed; :class:`RunOutcome` is what the run leaves to report.
+
+What ends a run (docs/service.md, the lifecycle): its duration; SIGTERM, at the next cycle; a device
+or peer lost (no reset can clear it: the run ends once the drives are disabled, exit 1, and systemd
+restarts the service, which sets the devices up again). Any other fault is latched and the service
+stays up, the arm in its safe state, until a reset over Zenoh (``nldamp/remote/commands.py``).
 """
 
 from __future__ import annotations
@@ -16,36 +21,38 @@ import os
 import signal
 import sys
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
 from nldamp.app.build import open_session
 from nldamp.app.config import RELOADABLE, RunConfig, load
-from nldamp.app.session import Session
+from nldamp.app.session import Session, observing
 from nldamp.app.spec import RunSpec
 from nldamp.control.metrics import ForceMetrics
 from nldamp.hal.zenoh.session import open_session as open_zenoh
 from nldamp.remote.commands import CommandServer
 from nldamp.remote.telemetry import TelemetryPublisher
 from nldamp.runtime.journal import JournalHandler
-from nldamp.runtime.loop import ControlLoop, LoopReport
+from nldamp.runtime.loop import LoopReport
 from nldamp.runtime.notify import LoopNotifier, Notifier
 from nldamp.runtime.realtime import configure_realtime
+from nldamp.runtime.safety import Fault
 
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class RunOutcome:
-    """A finished run: the loop's report (cycles, timing, faults), the force metrics, and the CAN
-    master's frame counters (backend can; else None)."""
+    """A finished run: the loop's report (cycles, timing, faults), the force metrics, the CAN
+    master's frame counters (backend can; else None), and the fault the run ended with — latched
+    at its end, or the device or peer lost that ended it — or None (no fault, or cleared by a
+    reset): ``nldamp run`` exits 1 with one, else 0."""
 
     report: LoopReport
     metrics: ForceMetrics
     bus: dict[str, Any] | None = None
+    fault: Fault | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """``{"cycles", "overruns", "period_error_us", "compute_us", "metrics", "faults"}`` (and "bus")."""
@@ -112,25 +119,8 @@ def _zenoh_services(spec: RunSpec, session: Session) -> Iterator[TelemetryPublis
         telemetry = TelemetryPublisher(z, spec.robot.id, spec.telemetry.every, faults=loop.report.faults)
         undo.callback(telemetry.close)
         undo.callback(CommandServer(z, loop, spec.robot.id).close)
-        undo.enter_context(_observing(loop, telemetry))
+        undo.enter_context(observing(loop, telemetry))
         yield telemetry
-
-
-@contextlib.contextmanager
-def _observing(loop: ControlLoop, observer: Callable[[np.void], None]) -> Iterator[None]:
-    """``observer`` sees every cycle too, after the loop's own observer, while inside."""
-    inner = loop.observer
-
-    def both(row: np.void) -> None:
-        if inner is not None:
-            inner(row)
-        observer(row)
-
-    loop.observer = both
-    try:
-        yield
-    finally:
-        loop.observer = inner
 
 
 def _log_handler() -> None:
@@ -160,7 +150,7 @@ def serve(spec: RunSpec, config: RunConfig | None = None) -> RunOutcome:
     try:
         session = open_session(spec)
         try:
-            with _zenoh_services(spec, session) as telemetry, _observing(session.loop, LoopNotifier(notifier)):
+            with _zenoh_services(spec, session) as telemetry, observing(session.loop, LoopNotifier(notifier)):
                 if spec.loop.rt:
                     configure_realtime(cpu=spec.loop.cpu, lock_memory=False)
 
@@ -179,5 +169,7 @@ def serve(spec: RunSpec, config: RunConfig | None = None) -> RunOutcome:
         if previous_hup is not None:
             signal.signal(signal.SIGHUP, previous_hup)
         notifier.close()
-    master = getattr(session.loop.robot, "master", None)  # the CAN backend's
-    return RunOutcome(session.loop.report, metrics, None if master is None else master.stats.to_dict())
+    loop = session.loop
+    master = getattr(loop.robot, "master", None)  # the CAN backend's
+    bus = None if master is None else master.stats.to_dict()
+    return RunOutcome(loop.report, metrics, bus, loop.fatal or loop.fault)

@@ -30,7 +30,8 @@ def add_parser(subparsers: Subparsers[argparse.ArgumentParser], summary: str) ->
         "run", help=summary,
         description="Run the paper's scenario through the ControlLoop — the loop that drives a robot — "
                     "on a backend, in real time (default) or lockstep, and print loop statistics, the "
-                    "force metrics and any fault. Exit status 1 if a fault stopped the arm.")
+                    "force metrics and any fault. Exit status 1 if the run ended with a fault latched, or a lost "
+                    "device or peer ended it (0 if a reset had cleared the fault).")
     p.add_argument("--config", default=None, metavar="FILE.toml",
                    help="everything below from a TOML file (`nldamp config example`), checked before anything "
                         "starts; SIGHUP reloads what can change live (telemetry rate, log level)")
@@ -48,7 +49,9 @@ def add_parser(subparsers: Subparsers[argparse.ArgumentParser], summary: str) ->
                         "at start, one sample late — the Kalman filter, F_r ramped)")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated sensor noise")
     p.add_argument("--until-stopped", action="store_true",
-                   help="run until SIGTERM (a service), not the scenario's --duration; with NOTIFY_SOCKET "
+                   help="run until SIGTERM or a lost device or peer (a service), not the scenario's --duration; "
+                        "other faults stay latched until a reset over Zenoh; memory stays flat (no trace); "
+                        "with NOTIFY_SOCKET "
                         "set (systemd, Type=notify) READY=1 at the first running cycle, WATCHDOG=1 from "
                         "the cycles (WatchdogSec=), STOPPING=1 on SIGTERM")
     p.add_argument("--rt", action="store_true",
@@ -115,6 +118,8 @@ def _print(spec: RunSpec, outcome: RunOutcome) -> None:
     print(table({spec.controller.preset: outcome.metrics}))
     for f in report.faults:
         print(f"FAULT {f.code} at t = {f.t:.4f} s: {f.message}")
+    if report.faults and outcome.fault is None:
+        print("(cleared by a reset: the run ended with none latched)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -134,4 +139,4 @@ def main(args: argparse.Namespace) -> int:
         print(json.dumps(outcome.to_dict(), indent=2))
     else:
         _print(spec, outcome)
-    return 0 if not outcome.report.faults else 1
+    return 0 if outcome.fault is None else 1
