@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -73,25 +76,34 @@ def test_third_party_backends_come_from_entry_points(tmp_path: Path, monkeypatch
     sys.modules.pop("thirdparty_backend", None)
 
 
-def test_sigterm_leaves_the_loop_stops_the_arm_and_exits_0() -> None:
-    """docs/architecture.md, the fault table: SIGTERM — leave the loop, command the safe state, close the backends."""
-    # a short run first fills numba's cache, so that the signal finds the loop running, not compiling
-    subprocess.run([sys.executable, "-m", "nldamp.cli", "run", "--duration", "0.01", "--json"], check=True,
-                   capture_output=True, timeout=300)
-    proc = subprocess.Popen([sys.executable, "-m", "nldamp.cli", "run", "--duration", "60", "--ideal", "--json"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        time.sleep(4.0)  # imports, warm-up, a few seconds of control
-        assert proc.poll() is None, proc.communicate()
-        proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=30)
-    finally:
-        proc.kill()
-    # 0, or 1 if this shared machine stalled the real-time loop into a fault before the signal came
-    assert proc.returncode in (0, 1), err
+def test_sigterm_leaves_the_loop_stops_the_arm_and_exits_0(tmp_path: Path) -> None:
+    """docs/architecture.md, the fault table: SIGTERM — leave the loop, command the safe state, close the backends,
+    exit 0. The signal goes once the loop runs (READY=1 on the notify socket, sent at its first running cycle);
+    lockstep, so that no deadline can be missed before it and exit 0 is the one right outcome."""
+    path = str(tmp_path / "notify")
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as sock:
+        sock.bind(path)
+        sock.settimeout(0.1)
+        proc = subprocess.Popen([sys.executable, "-m", "nldamp.cli", "run", "--lockstep", "--duration", "600",
+                                 "--ideal", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                env={**os.environ, "NOTIFY_SOCKET": path})
+        try:
+            got: list[str] = []
+            end = time.monotonic() + 120  # a bound on a hang (a cold numba cache compiles first)
+            while not any("READY=1" in m for m in got):
+                assert time.monotonic() < end and proc.poll() is None, got
+                with contextlib.suppress(TimeoutError):
+                    got.append(sock.recv(4096).decode())
+            proc.send_signal(signal.SIGTERM)
+            out, err = proc.communicate(timeout=60)
+            with contextlib.suppress(TimeoutError):
+                got.append(sock.recv(4096).decode())
+        finally:
+            proc.kill()
+    assert proc.returncode == 0, err
     report = json.loads(out)
-    assert 0 < report["cycles"] < 60_000
-    assert proc.returncode == (1 if report["faults"] else 0)
+    assert report["faults"] == [] and 0 < report["cycles"] < 600_000
+    assert any(m.startswith("STOPPING=1") for m in got), got
 
 
 def test_can_backend_needs_a_channel(capsys: pytest.CaptureFixture[str]) -> None:

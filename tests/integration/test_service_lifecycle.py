@@ -98,8 +98,8 @@ def test_a_service_run_keeps_its_resident_size_flat(notify: tuple[str, socket.so
     turns into cycles at one rate whatever the machine's load (wall time would not) — one after the other, after
     READY. Memory that grows with the cycles grows as much in the second window as in the first; bounded memory
     may settle in the first, not in the second: the second may grow by at most a quarter of the first, or SLACK.
-    The traces this replaced grew ≈ 3.7 MB per CPU second (the plant's, lockstep) and ≈ 0.2 MB (the measured
-    force's): 11 MB and 0.6 MB per window, well above both bounds."""
+    The traces this replaced grew 10 MB per window (the plant's) and 1.5 MB (the measured force's, alone), well
+    above both bounds; now the first window moves by 64 kB at most and the second by nothing."""
     path, sock = notify
     proc = _nldamp("run", "--until-stopped", "--lockstep", "--json", notify_path=path)
     try:

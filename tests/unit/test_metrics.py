@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nldamp.control.metrics import METRIC_NAMES, force_metrics
+from nldamp.control.metrics import METRIC_NAMES, StreamingMetrics, force_metrics
 from nldamp.errors import ConfigError
 
 DT = 1e-3
@@ -148,3 +148,28 @@ def test_shape_mismatch_raises(tt: np.ndarray, f: np.ndarray, tau: np.ndarray) -
 def test_bad_reference_raises(ref: float) -> None:
     with pytest.raises(ConfigError, match="F_r"):
         force_metrics(t, _ramp_hold(), ref, np.zeros(N))
+
+
+def _signals() -> list[np.ndarray]:
+    rng = np.random.default_rng(7)
+    bounce = np.where((i > 100) & (i % 97 < 30), 25.0, 0.0)
+    return [_ramp_hold(), _ramp_hold() * 1.3, bounce, np.zeros(N), np.full(N, REF), REF * (1 + 0.05 * np.sin(i)),
+            REF + rng.normal(0.0, 2.0, N), np.r_[_ramp_hold()[:-1], 0.0], np.array([25.0])]
+
+
+@pytest.mark.parametrize("k", range(9))
+def test_streaming_metrics_are_the_batch_metrics_in_constant_memory(k: int) -> None:
+    """What a service keeps instead of a trace (nldamp/app/session.py): sample by sample, shifted by t0, the values
+    force_metrics gives on the whole trace — every case above and noise."""
+    f = _signals()[k]
+    t0 = 2.5
+    tt, tau = t[:f.size] + t0, np.cos(i[:f.size] * 0.01)
+    stream = StreamingMetrics(REF)
+    for a, b, c in zip(tt, f, tau, strict=True):
+        stream.add(float(a), float(b), float(c))
+    assert stream.result(t0) == force_metrics(tt - t0, f, REF, tau)
+
+
+def test_streaming_metrics_need_a_sample() -> None:
+    with pytest.raises(ConfigError, match="no sample"):
+        StreamingMetrics(REF).result()
