@@ -222,8 +222,11 @@ def _ask(client: zenoh.Session, msg: dict[str, object]) -> None:
     raise AssertionError("no reply")
 
 
-def test_sigterm_after_a_disable_and_enable_exits_0(notify: tuple[str, socket.socket]) -> None:
-    """The fault the disable latched, a reset (enable) cleared: the run ends with none latched (it exited 1)."""
+@pytest.mark.parametrize(("enable", "code"), [(True, 0), (False, 1)])
+def test_sigterm_after_a_disable_and_enable_exits_0(notify: tuple[str, socket.socket], enable: bool,
+                                                    code: int) -> None:
+    """The fault a disable latched, an enable (a reset) cleared: the run ends with none latched, exit 0 (it exited
+    1); without the enable the fault is latched still: exit 1."""
     path, sock = notify
     ep = endpoint()
     proc = _nldamp("run", "--until-stopped", "--lockstep", "--ideal", "--zenoh-listen", ep, "--json",
@@ -234,14 +237,16 @@ def test_sigterm_after_a_disable_and_enable_exits_0(notify: tuple[str, socket.so
             wait_for(lambda: "running" in states, timeout=30)
             _ask(client, {"command": "disable"})
             wait_for(lambda: states[-1] == "stopped", timeout=30)
-            _ask(client, {"command": "enable"})
-            wait_for(lambda: states[-1] == "running", timeout=30)
+            if enable:
+                _ask(client, {"command": "enable"})
+                wait_for(lambda: states[-1] == "running", timeout=30)
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=60)
     finally:
         proc.kill()
-    assert proc.returncode == 0, err
-    assert [f["code"] for f in json.loads(out)["faults"]] == ["command"]  # recorded all the same
+    assert proc.returncode == code, err
+    # recorded all the same (a request sent while the route forms may be served twice: two disables)
+    assert {f["code"] for f in json.loads(out)["faults"]} == {"command"}
 
 
 # ============================================================================================
