@@ -113,7 +113,8 @@ def _received(cell: Cell, name: str, robot: tuple[Session, TelemetryPublisher, C
 
 def _command(cell: Cell, name: str, tries: int) -> list[dict[str, object]]:
     z = cell.node(name)
-    msg = json.dumps({"command": "set_force", "force": [0.0, -10.0, 0.0]}).encode()
+    # 10 N along the paper task's direction, into the workpiece (a command must point there)
+    msg = json.dumps({"command": "set_force", "force": [-1.29, 9.92, 0.0]}).encode()
     for _ in range(tries):  # until the route exists (an empty reply list at once while it does not)
         replies = [json.loads(r.ok.payload.to_bytes()) for r in z.get(command_key("arm"), payload=msg, timeout=1.0)
                    if r.ok is not None]
