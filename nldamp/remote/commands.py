@@ -28,11 +28,13 @@ import zenoh
 from nldamp.errors import ConfigError
 from nldamp.hal.zenoh.wire import key
 from nldamp.runtime.loop import ControlLoop
+from nldamp.runtime.record import LoopState
 from nldamp.runtime.safety import FaultCode
 
 log = logging.getLogger(__name__)
 
 COMMANDS = ("set_force", "enable", "disable", "reset")
+MAX_COMMAND = 1024  #: bytes: a command is a line a person types
 
 
 def command_key(robot: str) -> str:
@@ -63,13 +65,17 @@ class CommandServer:
 
     def handle(self, data: bytes) -> None:
         """Check one command and queue it for the loop; ConfigError with the reason if refused."""
+        if len(data) > MAX_COMMAND:
+            raise ConfigError(f"a command is a small JSON object (at most {MAX_COMMAND} bytes), got {len(data)}")
         try:
             msg = json.loads(data)
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise ConfigError(f"a command is a JSON object, got {data[:40]!r} ({exc})") from None
+        except (ValueError, RecursionError) as exc:  # an integer of thousands of digits, nesting beyond Python's
+            raise ConfigError(f"a command is a small JSON object, got {data[:40]!r} ({type(exc).__name__})") from None
         if not isinstance(msg, dict) or msg.get("command") not in COMMANDS:
-            raise ConfigError(f"unknown command {msg.get('command') if isinstance(msg, dict) else msg!r}: "
-                              f"one of {list(COMMANDS)}")
+            shown = repr(msg.get("command") if isinstance(msg, dict) else msg)
+            raise ConfigError(f"unknown command {shown[:40]}: one of {list(COMMANDS)}")
         name = msg["command"]
         extra = set(msg) - {"command", "force"} if name == "set_force" else set(msg) - {"command"}
         if extra:
@@ -78,12 +84,15 @@ class CommandServer:
         if name == "set_force":
             force = msg.get("force")
             if not isinstance(force, list) or len(force) != 3 or not all(
-                    isinstance(v, int | float) and not isinstance(v, bool) for v in force):
-                raise ConfigError(f"set_force needs force: [F_x, F_y, τ_z] in N and N m, got {force!r}")
+                    isinstance(v, int | float) and not isinstance(v, bool) and not abs(v) >= 1e6 for v in force):
+                raise ConfigError(f"set_force needs force: [F_x, F_y, τ_z] in N and N m, each below 1e6, got "
+                                  f"{repr(force)[:80]}")
             loop.set_force_reference(np.array(force, dtype=float))
         elif name == "disable":
             loop.submit(lambda: loop.safe_stop(FaultCode.COMMAND, "disable commanded over Zenoh"))
         else:  # enable, reset: clear the latch; the drives' own refusal is logged by the loop
+            if loop.state is LoopState.STOPPING:  # (the loop checks again when it runs it)
+                raise ConfigError(f"{name} refused: the safe stop is still braking the arm; {name} once it is stopped")
             loop.submit(loop.reset)
 
     def close(self) -> None:

@@ -281,11 +281,13 @@ class ControlLoop:
 
     def reset(self) -> None:
         """Clear a latched fault and resume force control from where the arm is (bumpless); refused
-        (BackendError) after a device or peer was lost."""
+        (BackendError) after a device or peer was lost, and before the safe stop has finished."""
         if self.state not in (LoopState.STOPPING, LoopState.STOPPED):
             return
         if self.fatal is not None:
             raise BackendError(f"no reset: {self.fatal.message} (a device or peer lost; the run ends)")
+        if self.state is LoopState.STOPPING:  # resuming mid-stop would hand a moving arm back to the law
+            raise BackendError("no reset while the safe stop is still braking the arm: reset once it is stopped")
         self._stop = None
         self._missing = self._streak = self._saturated = 0
         self._rejects.clear()

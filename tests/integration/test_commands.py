@@ -88,6 +88,11 @@ def test_set_force_is_checked_then_ramped_to(running: Running) -> None:
     ({"command": "fly"}, "unknown command 'fly'"),
     ({"command": "disable", "now": True}, "takes no"),
     (b"\xff\xfe", "a command is a JSON object"),
+    (b'{"command": "set_force", "force": [0, 1e400, 0]}', "each below 1e6, got [0, inf, 0]"),  # json: inf
+    (b'{"command": "set_force", "force": [0, ' + b"9" * 5000 + b', 0]}', "at most 1024 bytes"),
+    (b'{"command": "set_force", "force": [0, ' + b"9" * 900 + b', 0]}', "each below 1e6"),
+    (b'{"command": "set_force", "force": [0, ' + b"9" * 800 + b'e-790, 0]}', "each below 1e6"),
+    (b"[" * 600 + b"]" * 600, "at most 1024 bytes"),  # nesting, like digits, is bounded by the size first
     ([1, 2], "unknown command"),
 ])
 def test_bad_commands_are_refused_with_a_reason_and_change_nothing(running: Running, msg: object,

@@ -13,7 +13,7 @@ from nldamp.app.build import paper_limits, sim_session
 from nldamp.app.session import Session
 from nldamp.clock import LockstepClock
 from nldamp.control import PRESETS
-from nldamp.errors import ConfigError, StaleData
+from nldamp.errors import BackendError, ConfigError, StaleData
 from nldamp.runtime.loop import LoopConfig
 from nldamp.runtime.record import LoopState
 from nldamp.runtime.safety import FaultCode, SafetyLimits
@@ -300,3 +300,21 @@ def test_the_fault_record_shows_what_each_cycle_had() -> None:
     good = history[:-3]
     assert {str(s) for s in good["ft"]} <= {"fresh", "rejected"} and np.all(np.isfinite(good["f_raw"]))
     assert np.all(np.isfinite(good["f_rate"]))  # the filter's Ḟ, as the controller got it
+
+
+def test_no_reset_while_the_safe_stop_is_still_braking_the_arm() -> None:
+    """A reset 10 ms into a stop handed a moving arm back to the law (an `enable` right after a `disable`):
+    refused until the stop has finished, then accepted."""
+    session = _session()
+    loop = session.loop
+    _run(session, 0.05)  # free approach: the arm moving toward the workpiece
+    loop.safe_stop(FaultCode.COMMAND, "disable")
+    _run(session, 0.01)
+    assert loop.state is LoopState.STOPPING
+    with pytest.raises(BackendError, match="still braking the arm"):
+        loop.reset()
+    assert loop.state is LoopState.STOPPING
+    _run(session, 1.0)
+    assert loop.state is LoopState.STOPPED
+    loop.reset()
+    assert loop.state is LoopState.RUNNING
