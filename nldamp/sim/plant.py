@@ -16,7 +16,7 @@ from numpy.typing import ArrayLike
 
 from nldamp._jit import jit
 from nldamp._validate import positive
-from nldamp.errors import ConfigError
+from nldamp.errors import ConfigError, ModelError
 from nldamp.model.base import Mat, Vec
 from nldamp.model.planar import PlanarArm, terms_into, workspace
 from nldamp.sim.contact import FlatWorkpiece, contact_wrench
@@ -140,6 +140,11 @@ class Plant:
             raise ConfigError(f"torque must be {self.q.shape[0]} finite values, got {tau!r}")
         q, qd, w = _rk4(self.q, self.qd, tau, self.dt, steps, self._m, self._l,
                         self.arm.gravity_accel, self._cp)
+        if not (np.all(np.isfinite(q[-1])) and np.all(np.isfinite(qd[-1])) and np.all(np.isfinite(w[-1]))):
+            # the state stays as it was: a plant that has left the finite numbers cannot come back
+            # (NaN propagates), and would answer every later read with NaN
+            raise ModelError(f"the plant diverged under τ = {tau.tolist()} N m within {steps} steps from "
+                             f"q = {self.q.tolist()}, q̇ = {self.qd.tolist()}: the step was not taken")
         t = (self.steps + 1 + np.arange(steps, dtype=float)) * self.dt
         self.steps += steps
         self.q, self.qd, self.wrench = q[-1].copy(), qd[-1].copy(), w[-1].copy()

@@ -47,7 +47,8 @@ class SimWorld:
         #: injected faults, for tests and demos: "freeze" (the world stops: every sample goes
         #: stale), "hang" (the world blocks whoever advances it until the fault is removed: a
         #: driver call that never returns), "drop" (F/T samples lost), "nan" (F/T samples NaN),
-        #: "spike" (±SPIKE on every F/T sample, alternating in sign: a sensor that has gone bad)
+        #: "spike" (±SPIKE on every F/T sample, alternating in sign: a sensor that has gone bad),
+        #: "fail" (advancing raises RuntimeError: a bug in the simulator)
         self.inject: set[str] = set()
         self._spike_sign = 1.0
 
@@ -61,6 +62,8 @@ class SimWorld:
             time.sleep(1e-3)
         if "freeze" in self.inject:
             return
+        if "fail" in self.inject:
+            raise RuntimeError("injected fault: the world fails to advance")
         target = math.floor(t / self.plant.dt + 1e-6)
         steps = target - self.plant.steps
         if steps <= 0:
@@ -76,6 +79,15 @@ class SimWorld:
         if tau.shape != (self.n_joints,) or not np.all(np.isfinite(tau)):
             raise ConfigError(f"torque must be {self.n_joints} finite values, got {tau!r}")
         self._tau = tau.copy()
+
+    @property
+    def torque(self) -> Vec:
+        """The held torque [N m] (zero while braked)."""
+        return self._tau.copy()
+
+    @property
+    def braked(self) -> bool:
+        return self._braked
 
     def brake(self, on: bool) -> None:
         self._braked = on
