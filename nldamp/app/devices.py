@@ -21,7 +21,7 @@ from nldamp.sim.can.devices import SimCanDevices, scenario_devices, serve
 from nldamp.sim.plant import Plant
 from nldamp.sim.sensor import REAL_SENSOR, SensorModel
 from nldamp.sim.world import SimWorld
-from nldamp.sim.zenoh_sim import ZenohSim
+from nldamp.sim.zenoh_sim import TAU_MAX, ZenohSim
 
 
 def sensor_model(ideal: bool, seed: int) -> SensorModel:
@@ -48,7 +48,9 @@ class ZenohDevices:
         endpoint = listen or (None if spec.zenoh.config else DEFAULT_ENDPOINT)
         session = open_session(listen=endpoint, config_file=spec.zenoh.config)
         try:
-            sim = ZenohSim(world, session, spec.robot.id, rate=rate, hold_after=hold_after)
+            # the torques it takes are bounded by the run's torque limit, if the spec has one (else the paper's)
+            sim = ZenohSim(world, session, spec.robot.id, rate=rate, hold_after=hold_after,
+                           tau_max=TAU_MAX if spec.limits is None else spec.limits.tau_max)
         except BaseException:
             session.close()  # type: ignore[no-untyped-call]
             raise

@@ -20,7 +20,7 @@ from nldamp.hal import registry
 from nldamp.hal.base import ForceSensor, Robot
 from nldamp.sim.sensor import REAL_SENSOR
 from nldamp.testing import ForceSensorContract, RobotContract
-from tests.integration._zenoh import Server, endpoint, serve, sim_process
+from tests.integration._zenoh import Server, serve, sim_process
 
 
 class _Zenoh:
@@ -60,8 +60,7 @@ class TestZenohForceSensor(_Zenoh, ForceSensorContract):
         return sensor, clock
 
     def make_biased_sensor(self) -> tuple[ForceSensor, LockstepClock, ArrayLike]:
-        ep = endpoint()
-        proc = sim_process(ep, ideal=False)
+        proc, ep = sim_process(ideal=False)
 
         def stop() -> None:
             proc.send_signal(signal.SIGTERM)

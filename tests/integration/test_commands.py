@@ -20,7 +20,7 @@ from nldamp.remote.commands import CommandServer, command_key
 from nldamp.runtime.record import LoopState
 from nldamp.runtime.safety import FaultCode
 from nldamp.sim.scenario import Scenario
-from tests.integration._zenoh import endpoint, wait_for
+from tests.integration._zenoh import ANY_PORT, listen_session, process_endpoint, wait_for
 
 
 @dataclass
@@ -33,8 +33,8 @@ class Running:
 
 @pytest.fixture
 def running() -> Iterator[Running]:
-    ep = endpoint()
-    a, b = open_session(listen=ep), open_session(connect=ep)
+    a, ep = listen_session()
+    b = open_session(connect=ep)
     session = sim_session(Scenario(duration=30.0), PRESETS["nonlinear_damping"], 1000.0, ideal=True)
     server = CommandServer(a, session.loop)
     stop = threading.Event()
@@ -114,13 +114,11 @@ def test_nldamp_run_serves_telemetry_and_commands() -> None:
 
     from nldamp.remote.telemetry import decode_telemetry, telemetry_key
 
-    ep = endpoint()
     proc = subprocess.Popen([sys.executable, "-m", "nldamp.cli", "run", "--ideal", "--duration", "4",
-                             "--zenoh-listen", ep, "--telemetry-every", "10", "--json"],
+                             "--zenoh-listen", ANY_PORT, "--telemetry-every", "10", "--json"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     got: list[dict[str, object]] = []
-    time.sleep(1.0)
-    client = open_session(connect=ep)
+    client = open_session(connect=process_endpoint(proc))
     try:
         sub = client.declare_subscriber(telemetry_key("arm"),
                                         lambda s: got.append(decode_telemetry(s.payload.to_bytes())))

@@ -17,7 +17,7 @@ import pytest
 from nldamp.app.config import example, load, parse
 from nldamp.errors import ConfigError
 from nldamp.model.planar import PAPER_ARM, PlanarArm
-from tests.integration._zenoh import REPO, endpoint
+from tests.integration._zenoh import ANY_PORT, REPO, process_endpoint
 
 
 def _nldamp(*args: str, **kw: object) -> subprocess.CompletedProcess[str]:
@@ -119,8 +119,7 @@ def test_sighup_reloads_the_telemetry_rate_and_log_level_and_says_what_needs_a_r
     from nldamp.hal.zenoh.session import open_session
     from nldamp.remote.telemetry import decode_telemetry, telemetry_key
 
-    ep = endpoint()
-    base = f"[backend]\nideal = true\n[telemetry]\nenabled = true\nlisten = \"{ep}\"\n"
+    base = f"[backend]\nideal = true\n[telemetry]\nenabled = true\nlisten = \"{ANY_PORT}\"\n"
     path = _config(tmp_path, base + "every = 10\n")
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     notify.bind(str(tmp_path / "notify"))
@@ -132,7 +131,7 @@ def test_sighup_reloads_the_telemetry_rate_and_log_level_and_says_what_needs_a_r
     reader = threading.Thread(target=lambda: err.extend(proc.stderr or []), daemon=True)
     reader.start()
     cycles: list[int] = []
-    z = open_session(connect=ep)
+    z = open_session(connect=process_endpoint(proc))
     sub = z.declare_subscriber(telemetry_key("arm"), lambda s: cycles.append(decode_telemetry(
         s.payload.to_bytes())["cycle"]))
 

@@ -25,7 +25,7 @@ from nldamp.remote.recording import read_recording
 from nldamp.remote.telemetry import TelemetryPublisher, decode_telemetry, encode_telemetry
 from nldamp.runtime.safety import Fault, FaultCode
 from nldamp.sim.scenario import Scenario
-from tests.integration._zenoh import REPO, endpoint
+from tests.integration._zenoh import REPO, bound, listen_session
 
 
 @pytest.fixture(scope="module")
@@ -64,8 +64,7 @@ def _publish_until_seen(proc: subprocess.Popen[str], pub: TelemetryPublisher, ro
 
 @pytest.fixture
 def publisher() -> Iterator[tuple[str, zenoh.Session]]:
-    ep = endpoint()
-    z = open_session(listen=ep)
+    z, ep = listen_session()
     yield ep, z
     z.close()  # type: ignore[no-untyped-call]
 
@@ -152,8 +151,7 @@ def _config(mode: str, **endpoints: str) -> zenoh.Config:
 
 
 def test_one_monitor_sees_many_robots_through_a_router(rows: list[np.void]) -> None:
-    ep = endpoint()
-    router = zenoh.open(_config("router", listen=ep))
+    router, ep = bound(lambda listen: zenoh.open(_config("router", listen=listen)))
     robots = {name: zenoh.open(_config("client", connect=ep)) for name in ("left", "right")}
     watcher = zenoh.open(_config("client", connect=ep))
     monitor = Monitor(watcher)

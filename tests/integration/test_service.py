@@ -27,7 +27,7 @@ from nldamp.runtime.journal import JournalHandler
 from nldamp.runtime.notify import LoopNotifier, Notifier
 from nldamp.runtime.safety import Fault, FaultCode
 from nldamp.sim.scenario import Scenario
-from tests.integration._zenoh import REPO, endpoint, wait_for
+from tests.integration._zenoh import ANY_PORT, REPO, wait_for
 
 UNIT = REPO / "deploy" / "nldamp.service"
 analyze = pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="needs systemd-analyze (systemd)")
@@ -199,7 +199,7 @@ def _policies(pid: int) -> dict[str, list[int]]:
 @pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_FIFO needs root or LimitRTPRIO (the unit's)")
 def test_only_the_control_thread_runs_at_real_time_priority(tmp_path: Path) -> None:
     proc = subprocess.Popen([sys.executable, "-m", "nldamp.cli", "run", "--backend", "sim", "--until-stopped",
-                             "--ideal", "--rt", "--zenoh-listen", endpoint()], cwd=REPO,
+                             "--ideal", "--rt", "--zenoh-listen", ANY_PORT], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         policies: dict[str, list[int]] = {}

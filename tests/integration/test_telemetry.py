@@ -14,7 +14,7 @@ from nldamp.hal.zenoh.session import open_session
 from nldamp.hal.zenoh.wire import ZenohError
 from nldamp.remote.telemetry import TelemetryPublisher, decode_telemetry, encode_telemetry, telemetry_key
 from nldamp.sim.scenario import Scenario
-from tests.integration._zenoh import endpoint
+from tests.integration._zenoh import listen_session
 
 
 def test_a_cycle_row_round_trips_and_bad_samples_are_refused() -> None:
@@ -47,8 +47,7 @@ class _Collect:
 
 
 def _pair() -> tuple[object, object]:
-    ep = endpoint()
-    pub = open_session(listen=ep)
+    pub, ep = listen_session()
     sub = open_session(connect=ep)
     return pub, sub
 

@@ -18,15 +18,25 @@ from nldamp.app.build import backend_session, paper_loop
 from nldamp.app.session import MeasuredTrace, Session
 from nldamp.clock import LockstepClock
 from nldamp.control import PRESETS
-from nldamp.errors import ConfigError
+from nldamp.errors import BackendError, ConfigError, StaleData
 from nldamp.hal import registry
 from nldamp.hal.zenoh.backend import ZenohForceSensor, ZenohRobot
 from nldamp.hal.zenoh.session import loopback_config, open_session
-from nldamp.hal.zenoh.wire import MAGIC_STEP, Op, State, Step, ZenohError, decode_state, decode_step, step_key
+from nldamp.hal.zenoh.wire import (
+    MAGIC_STEP,
+    Op,
+    State,
+    Step,
+    ZenohError,
+    alive_key,
+    decode_state,
+    decode_step,
+    step_key,
+)
 from nldamp.runtime.record import LoopState
 from nldamp.runtime.safety import FaultCode
 from nldamp.sim.scenario import Scenario
-from tests.integration._zenoh import Server, endpoint, make_world, serve, sim_process
+from tests.integration._zenoh import Server, listen_session, make_world, serve, sim_process
 
 LAW = PRESETS["nonlinear_damping"]
 
@@ -130,8 +140,7 @@ def test_lockstep_through_zenoh_is_the_in_process_run(server: Server) -> None:
 
 
 def test_the_scenario_through_a_separate_simulator_process_matches_in_process() -> None:
-    ep = endpoint()
-    proc = sim_process(ep)
+    proc, ep = sim_process()
     try:
         sc = Scenario(duration=0.4)
         clock = LockstepClock()
@@ -159,8 +168,7 @@ def test_the_scenario_through_a_separate_simulator_process_matches_in_process() 
 
 
 def test_the_simulator_dying_stops_the_arm_within_a_few_periods() -> None:
-    ep = endpoint()
-    proc = sim_process(ep)
+    proc, ep = sim_process()
     try:
         sc = Scenario(duration=1.0)
         clock = LockstepClock()
@@ -170,16 +178,16 @@ def test_the_simulator_dying_stops_the_arm_within_a_few_periods() -> None:
 
         def kill_at_contact() -> bool:
             if session.loop.report.cycles == 150 and not killed:
-                proc.kill()
-                proc.wait(timeout=10)
+                proc.kill()  # and the next request goes out while the process dies (a wait here would hide it)
                 killed.append(session.loop.report.cycles)
             return False
 
         session.loop.run(sc.f_ref, duration=0.3, should_stop=kill_at_contact)
         fault = session.loop.report.faults[0]
-        # PEER_LOST once the token's withdrawal is seen (milliseconds); on a loaded machine the
-        # missing replies may make the joint state stale first — a safe stop all the same
-        assert fault.code in (FaultCode.PEER_LOST, FaultCode.JOINT_STALE), fault
+        # a request without a reply waits for the token's verdict (it goes with the dead process's connection):
+        # lockstep time stands still meanwhile, so liveliness is the first to know, always
+        assert fault.code is FaultCode.PEER_LOST, fault
+        assert "liveliness token was withdrawn" in fault.message
         assert fault.cycle - killed[0] <= 5  # within a few periods
         assert session.loop.state is LoopState.STOPPED
         t0 = time.perf_counter()
@@ -188,3 +196,37 @@ def test_the_simulator_dying_stops_the_arm_within_a_few_periods() -> None:
     finally:
         proc.kill()
         proc.wait(timeout=10)
+
+
+def test_a_hung_simulator_is_told_from_one_that_answers_with_an_error() -> None:
+    proc, ep = sim_process()
+    try:
+        clock = LockstepClock()
+        robot, sensor = _open(ep, clock, max_age=3.5e-3, timeout=0.3)
+        try:
+            robot.read()
+            proc.send_signal(signal.SIGSTOP)  # hung: its sockets stay open, and so does its liveliness token
+            clock.sleep_until(clock.now() + 0.01)
+            # Zenoh answers the request itself, with an error reply "Timeout": a silence, said as one
+            with pytest.raises(StaleData, match=r"old .*no reply within 0.3 s \(Zenoh's Timeout\).*token is still"):
+                robot.read()
+        finally:
+            proc.send_signal(signal.SIGCONT)
+            robot.close()
+            sensor.close()
+    finally:
+        proc.kill()
+        proc.wait(timeout=10)
+    # a queryable that answers with an error reply of its own: its words, before anything moves
+    z, ep = listen_session()
+    try:
+        queryable = z.declare_queryable(step_key("arm"), lambda q: q.reply_err(b"overloaded, try later"))
+        token = z.liveliness().declare_token(alive_key("arm"))
+        with pytest.raises(BackendError, match="the simulator of robot 'arm' replied with an error: overloaded"):
+            robot, sensor = _open(ep, LockstepClock())
+            robot.close()  # (only if it did not refuse)
+            sensor.close()
+        token.undeclare()  # type: ignore[no-untyped-call]
+        queryable.undeclare()  # type: ignore[no-untyped-call]
+    finally:
+        z.close()  # type: ignore[no-untyped-call]

@@ -18,7 +18,7 @@ import pytest
 from nldamp.app.build import backend_session
 from nldamp.clock import DeviceClock, LockstepClock
 from nldamp.control import PRESETS
-from nldamp.errors import BackendError
+from nldamp.errors import BackendError, StaleData
 from nldamp.hal import registry
 from nldamp.hal.zenoh.backend import ZenohForceSensor, ZenohRobot
 from nldamp.hal.zenoh.session import open_session
@@ -28,17 +28,17 @@ from nldamp.runtime.safety import FaultCode
 from nldamp.sim.scenario import Scenario
 from nldamp.sim.world import SimWorld
 from nldamp.sim.zenoh_sim import ZenohSim
-from tests.integration._zenoh import REPO, endpoint, make_world, sim_process, wait_for
+from tests.integration._zenoh import REPO, listen_session, make_world, sim_process, wait_for
 
 SC = Scenario()
 
 
 @pytest.fixture
 def realtime() -> Iterator[tuple[str, SimWorld, ZenohSim]]:
-    ep = endpoint()
-    session = open_session(listen=ep)
+    session, ep = listen_session()
     world = make_world()
-    sim = ZenohSim(world, session, rate=1000.0, hold_after=0.2)  # clear of the test thread's stalls
+    # hold_after clear of the test thread's stalls; the lease long enough for the hold, not its end, to be seen
+    sim = ZenohSim(world, session, rate=1000.0, hold_after=0.2, lease=10.0)
     yield ep, world, sim
     sim.close()
     session.close()  # type: ignore[no-untyped-call]
@@ -105,8 +105,8 @@ def test_mixed_up_modes_are_refused_with_a_reason(realtime: tuple[str, SimWorld,
             decode_state(replies[0])
     assert sim.stats.refused == 1
     # a real-time controller against a lockstep simulator: nothing is published
-    ep2 = endpoint()
-    with open_session(listen=ep2) as z2:
+    z2, ep2 = listen_session()
+    with z2:
         lockstep = ZenohSim(make_world(), z2)
         try:
             with pytest.raises(BackendError, match="real time"):
@@ -118,8 +118,7 @@ def test_mixed_up_modes_are_refused_with_a_reason(realtime: tuple[str, SimWorld,
 
 
 def test_a_real_time_run_at_1_khz_through_the_simulator_process_completes_with_its_statistics() -> None:
-    ep = endpoint()
-    proc = sim_process(ep, "--realtime", "--rate", "1000")
+    proc, ep = sim_process("--realtime", "--rate", "1000")
     try:
         run = subprocess.run([sys.executable, "-m", "nldamp.cli", "run", "--backend", "zenoh", "--connect", ep,
                               "--ideal", "--duration", "0.3", "--json"], capture_output=True, text=True,
@@ -146,9 +145,8 @@ def test_a_real_time_run_at_1_khz_through_the_simulator_process_completes_with_i
 
 
 def test_the_real_time_simulator_dying_stops_the_arm_within_a_few_periods() -> None:
-    ep = endpoint()
     # 500 Hz: a period's margin for this machine's Zenoh round trip (at 1 kHz commands can miss ticks)
-    proc = sim_process(ep, "--realtime", "--rate", "500")
+    proc, ep = sim_process("--realtime", "--rate", "500")
     try:
         robot, sensor = _open(ep, max_age=3.5 / 500)
         sc = Scenario(duration=1.0)
@@ -157,8 +155,7 @@ def test_the_real_time_simulator_dying_stops_the_arm_within_a_few_periods() -> N
 
         def kill() -> bool:  # in the free approach (contact at ≈ 0.094 s, cycle 47): no impact to trip a limit first
             if session.loop.report.cycles == 25 and not killed:
-                proc.kill()
-                proc.wait(timeout=10)
+                proc.kill()  # and the loop runs on while the process dies (waiting here would hide the race)
                 killed.append(session.loop.report.cycles)
             return False
 
@@ -168,10 +165,36 @@ def test_the_real_time_simulator_dying_stops_the_arm_within_a_few_periods() -> N
             session.close()
         assert killed, "the run ended before the simulator was killed"
         fault = next(f for f in session.loop.report.faults if f.cycle >= killed[0])
-        assert fault.code in (FaultCode.PEER_LOST, FaultCode.JOINT_STALE), fault
+        # the states stop at the kill, the token goes when the dead process's sockets close (milliseconds later):
+        # the stale read waits for that verdict (GRACE), so a dead simulator is PEER_LOST, never JOINT_STALE
+        assert fault.code is FaultCode.PEER_LOST, fault
         assert fault.cycle - killed[0] <= 5  # within a few periods
         assert session.loop.state is LoopState.STOPPED
     finally:
         proc.kill()
         proc.wait(timeout=10)
 
+
+
+def test_a_silent_real_time_simulator_is_a_stale_state_not_a_lost_peer() -> None:
+    proc, ep = sim_process("--realtime", "--rate", "500")
+    try:
+        robot, sensor = _open(ep, max_age=3.5 / 500)
+        clock = robot.clock
+        try:
+            robot.read()
+            proc.send_signal(signal.SIGSTOP)  # hung, not dead: its sockets stay open, and so does its liveliness token
+            # the stale read gives the token its grace, the token stays: StaleData (the loop's JOINT_STALE), never
+            # PeerLost, saying why
+            with pytest.raises(StaleData, match=r"old .*no state on nldamp/v1/arm/sim/state since .*liveliness token "
+                                                r"is still there"):
+                for _ in range(100):
+                    clock.sleep_until(clock.now() + 2e-3)
+                    robot.read()
+        finally:
+            proc.send_signal(signal.SIGCONT)
+            robot.close()
+            sensor.close()
+    finally:
+        proc.kill()
+        proc.wait(timeout=10)

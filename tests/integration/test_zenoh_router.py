@@ -24,7 +24,7 @@ from nldamp.hal.zenoh.wire import step_key
 from nldamp.remote.commands import CommandServer, command_key
 from nldamp.remote.telemetry import TelemetryPublisher, decode_telemetry, telemetry_key
 from nldamp.sim.scenario import Scenario
-from tests.integration._zenoh import REPO, endpoint
+from tests.integration._zenoh import REPO, bound
 
 DEPLOY = REPO / "deploy" / "zenoh"
 ROLES = ("robot.nldamp", "sim.nldamp", "monitor.nldamp", "operator.nldamp", "intruder.nldamp")
@@ -69,10 +69,10 @@ def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cell]:
     certs = tmp_path_factory.mktemp("certs")
     subprocess.run([str(DEPLOY / "make-certs.sh"), str(certs), "localhost", *ROLES], check=True,
                    capture_output=True)
-    port = int(endpoint().rsplit(":", 1)[1])
-    router = zenoh.open(_config(DEPLOY / "router.json5", **{
-        "listen/endpoints": [f"tls/127.0.0.1:{port}"],
-        **_tls(certs / "ca.pem", certs / "router.pem", certs / "router.key", "listen")}))
+    router, ep = bound(lambda listen: zenoh.open(_config(DEPLOY / "router.json5", **{
+        "listen/endpoints": [listen],
+        **_tls(certs / "ca.pem", certs / "router.pem", certs / "router.key", "listen")})), scheme="tls")
+    port = int(ep.rsplit(":", 1)[1])
     c = Cell(port, certs, [])
     yield c
     for z in c.sessions:
