@@ -121,7 +121,7 @@ def breakdown(n: int) -> list[tuple[str, float]]:
     session = open_session()
     sim = ZenohSim(world, session)
     tau = sc.arm.gravity(np.array(sc.q0))
-    sim.apply(Step(Op.ENABLE, 0, 0.0, tau))
+    sim.apply(Step(Op.ENABLE, 0, 0.0, tau, lease=1))  # this process holds the arm's lease
 
     def timed(fn: object) -> float:
         ts = []
@@ -135,7 +135,7 @@ def breakdown(n: int) -> list[tuple[str, float]]:
 
     def step() -> bytes:
         k[0] += 1
-        return Step(Op.STEP, k[0], k[0] * 1e-3, tau).encode()
+        return Step(Op.STEP, k[0], k[0] * 1e-3, tau, lease=1).encode()
 
     request = step()
     reply = sim.apply(decode_step(step())).encode()
