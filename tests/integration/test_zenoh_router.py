@@ -203,6 +203,22 @@ def test_a_run_through_the_router_with_the_robot_and_simulator_certificates(
     assert got and decode_telemetry(got[-1])["cycle"] > 0
 
 
+def test_a_second_simulator_for_the_same_robot_is_refused_through_the_router(cell: Cell, tmp_path: Path) -> None:
+    cfg = tmp_path / "sim.json5"
+    cfg.write_text(str(cell.config("sim.nldamp")))
+    command = [sys.executable, "-m", "nldamp.cli", "sim", "--ideal", "--zenoh-config", str(cfg)]
+    first = subprocess.Popen(command, stdout=subprocess.PIPE, text=True, cwd=REPO)
+    try:
+        assert first.stdout is not None and "ready" in first.stdout.readline()
+        # the hostile user's two `nldamp sim` behind a router: the second sees the first's token, and says so
+        second = subprocess.run(command, capture_output=True, text=True, cwd=REPO, timeout=60)
+        assert second.returncode == 2 and "robot 'arm' is already served by a simulator" in second.stderr, second
+    finally:
+        first.terminate()
+        first.communicate(timeout=30)
+    assert first.returncode == 0
+
+
 def test_a_node_without_a_certificate_of_the_cell_cannot_connect(cell: Cell, tmp_path: Path) -> None:
     other = tmp_path / "other"
     subprocess.run([str(DEPLOY / "make-certs.sh"), str(other), "localhost", "robot.nldamp"], check=True,
