@@ -23,6 +23,7 @@ from nldamp.cli.common import (
 )
 from nldamp.control.controller import PRESETS
 from nldamp.errors import NldampError
+from nldamp.hal.zenoh.session import check_loopback
 
 
 def add_parser(subparsers: Subparsers[argparse.ArgumentParser], summary: str) -> argparse.ArgumentParser:
@@ -30,7 +31,8 @@ def add_parser(subparsers: Subparsers[argparse.ArgumentParser], summary: str) ->
         "run", help=summary,
         description="Run the paper's scenario through the ControlLoop — the loop that drives a robot — "
                     "on a backend, in real time (default) or lockstep, and print loop statistics, the "
-                    "force metrics and any fault. Exit status 1 if a fault stopped the arm.")
+                    "force metrics and any fault. Exit status 1 if the run ended with a fault latched, or a lost "
+                    "device or peer ended it (0 if a reset had cleared the fault).")
     p.add_argument("--config", default=None, metavar="FILE.toml",
                    help="everything below from a TOML file (`nldamp config example`), checked before anything "
                         "starts; SIGHUP reloads what can change live (telemetry rate, log level)")
@@ -48,12 +50,18 @@ def add_parser(subparsers: Subparsers[argparse.ArgumentParser], summary: str) ->
                         "at start, one sample late — the Kalman filter, F_r ramped)")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated sensor noise")
     p.add_argument("--until-stopped", action="store_true",
-                   help="run until SIGTERM (a service), not the scenario's --duration; with NOTIFY_SOCKET "
+                   help="run until SIGTERM or a lost device or peer (a service), not the scenario's --duration; "
+                        "other faults stay latched until a reset over Zenoh; memory stays flat (no trace); "
+                        "with NOTIFY_SOCKET "
                         "set (systemd, Type=notify) READY=1 at the first running cycle, WATCHDOG=1 from "
                         "the cycles (WatchdogSec=), STOPPING=1 on SIGTERM")
     p.add_argument("--rt", action="store_true",
                    help="ask for SCHED_FIFO, mlockall (and --cpu affinity); refusals are reported")
     p.add_argument("--cpu", type=int, default=None, help="with --rt: pin the control thread to this CPU")
+    p.add_argument("--state-dir", default=None, metavar="DIR",
+                   help="where each fault's record (its last cycles too) is kept, in DIR/faults/ (`nldamp plot` "
+                        "draws one); default $STATE_DIRECTORY (systemd's StateDirectory=), else "
+                        "$XDG_STATE_HOME/nldamp or ~/.local/state/nldamp; checked writable before anything starts")
     p.add_argument("--json", action="store_true",
                    help='print {"cycles", "overruns", "period_error_us", "compute_us", "metrics", "faults"} '
                         '(and "bus", the frame counters, with --backend can)')
@@ -88,6 +96,8 @@ def run_spec(args: argparse.Namespace) -> RunSpec:
         raise NldampError("--backend can needs --channel (the arm's bus, e.g. can0 or vcan0)")
     if args.telemetry and not args.zenoh_config:
         raise NldampError("--telemetry publishes through --zenoh-config (a router); on loopback use --zenoh-listen")
+    if args.zenoh_listen and not args.zenoh_config:  # refused here, before any device is opened
+        check_loopback("--zenoh-listen", args.zenoh_listen)
     can = CanSpec(args.interface, tuple(args.channel.split(",")) if args.channel else CanSpec.channels,
                   args.bitrate, args.nodes, args.joint_buses, args.sensor_bus, args.ati_base, args.response_timeout,
                   args.allow_overload)
@@ -115,13 +125,18 @@ def _print(spec: RunSpec, outcome: RunOutcome) -> None:
     print(table({spec.controller.preset: outcome.metrics}))
     for f in report.faults:
         print(f"FAULT {f.code} at t = {f.t:.4f} s: {f.message}")
+    if report.faults and outcome.fault is None:
+        print("(cleared by a reset: the run ended with none latched)")
+    for path in outcome.fault_files:
+        print(f"fault record: {path}")
 
 
 def main(args: argparse.Namespace) -> int:
     config = None
-    if args.config:  # the file's options, and no other beside it but --json
+    if args.config:  # the file's options, and no other beside it but --json and --state-dir (where outputs go)
         given = defaults(add_parser)
-        extra = sorted(k for k, v in vars(args).items() if k not in ("command", "config", "json") and v != given[k])
+        extra = sorted(k for k, v in vars(args).items()
+                       if k not in ("command", "config", "json", "state_dir") and v != given[k])
         if extra:
             flags = ", ".join("--" + x.replace("_", "-") for x in extra)
             raise NldampError(f"with --config the file says it all; drop {flags}")
@@ -129,9 +144,9 @@ def main(args: argparse.Namespace) -> int:
         spec = config.spec
     else:
         spec = run_spec(args)
-    outcome = serve(spec, config)
+    outcome = serve(spec, config, args.state_dir)
     if args.json:
         print(json.dumps(outcome.to_dict(), indent=2))
     else:
         _print(spec, outcome)
-    return 0 if not outcome.report.faults else 1
+    return 0 if outcome.fault is None else 1

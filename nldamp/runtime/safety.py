@@ -9,6 +9,8 @@ limit; once the arm has come to rest the drives are disabled (a stop category 1)
 from __future__ import annotations
 
 import enum
+import functools
+import json
 import logging
 import math
 from dataclasses import dataclass, field
@@ -18,9 +20,10 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from nldamp._jit import jit
-from nldamp._validate import axis_vector, positive
+from nldamp._validate import axis_vector, nonnegative, positive
 from nldamp.errors import ConfigError
 from nldamp.model.base import Vec
+from nldamp.runtime.record import columns_json, jsonable
 
 log = logging.getLogger(__name__)
 
@@ -54,13 +57,40 @@ class Fault:
     history: np.ndarray | None = field(default=None, repr=False)  #: last cycles, oldest first
 
     def to_dict(self) -> dict[str, Any]:
-        return {"code": str(self.code), "message": self.message, "t": self.t, "cycle": self.cycle,
-                "joint": self.joint, "values": self.values,
-                "history_cycles": 0 if self.history is None else int(self.history.shape[0])}
+        """The fault without its history (a run's summary): plain JSON values."""
+        out: dict[str, Any] = jsonable({"code": str(self.code), "message": self.message, "t": self.t,
+                                        "cycle": self.cycle, "joint": self.joint, "values": self.values,
+                                        "history_cycles": 0 if self.history is None else int(self.history.shape[0])})
+        return out
+
+    @functools.cached_property
+    def history_json(self) -> str:
+        """The history as JSON columns (:func:`~nldamp.runtime.record.to_columns`; ``null`` if none), encoded once
+        for every place that keeps the record — by their threads, never the control thread: it takes ms."""
+        return "null" if self.history is None else columns_json(self.history)
+
+    @functools.cached_property
+    def record_json(self) -> bytes:
+        """The whole record as JSON: :meth:`to_dict` and ``"history"``, the columns of the last cycles — what the
+        journal, the fault file and ``…/fault`` keep (:mod:`nldamp.runtime.faultlog`)."""
+        head = json.dumps(self.to_dict(), allow_nan=False, default=str)
+        return f'{head[:-1]}, "history": {self.history_json}}}'.encode()
 
     def log(self) -> None:
+        """Log it (cheap: the journal handler encodes the history in its own thread)."""
         log.error("fault %s at t=%.4f s (cycle %d): %s", self.code, self.t, self.cycle, self.message,
-                  extra={"fault_code": str(self.code), "joint": self.joint, "values": self.values})
+                  extra={"fault_code": str(self.code), "joint": self.joint, "values": self.values,
+                         "fault_t": self.t, "fault_cycle": self.cycle, "fault": self})
+
+
+#: how far a force law may overshoot F_r at impact, as a fraction of |F_r|, before it settles: a
+#: reference is refused unless |F_r| (1 + margin) stays within the force limit. The paper's
+#: nonlinear controller overshoots by 1.2 (ideal sensor) to 1.9 (a real one) in its study, 58 N
+#: for 20 N (docs/study.md): 2 keeps that reference inside the default 150 N with room to spare.
+OVERSHOOT_MARGIN = 2.0
+#: how far [rad] a new force reference may turn from the task's direction (the workpiece's normal):
+#: about the friction cone of a dry steel contact (μ ≈ 0.36), outside which the tool would slide
+DIRECTION_CONE = 0.35
 
 
 @dataclass(frozen=True)
@@ -73,6 +103,9 @@ class SafetyLimits:
     stop_timeout [s] after the fault (a stop of bounded duration). A torque command above tau_max
     is clipped to it, as a drive saturates; saturation lasting longer than saturation_time [s] is
     a fault (the paper's law asks for kN m for a millisecond or two at impact, which is clipped).
+    A force reference must leave overshoot_margin × |F_r| below the force and moment limits
+    (:data:`OVERSHOOT_MARGIN`) and point within direction_cone [rad] of the task's direction
+    (:data:`DIRECTION_CONE`, :meth:`reference_problem`).
     """
 
     q_min: Vec
@@ -86,12 +119,33 @@ class SafetyLimits:
     rest_speed: float = 0.01
     stop_timeout: float = 1.0
     saturation_time: float = 0.02
+    overshoot_margin: float = OVERSHOOT_MARGIN
+    direction_cone: float = DIRECTION_CONE
+
+    def reference_problem(self, f_ref: Vec, direction: Vec | None = None) -> str | None:
+        """Why the force reference (F_x, F_y, τ_z) would trip these limits by the law's overshoot, or
+        point outside the cone about the task's ``direction`` (a unit (x, y); None: any), or None."""
+        m = 1.0 + self.overshoot_margin
+        force, moment = math.hypot(f_ref[0], f_ref[1]), abs(f_ref[2])
+        if direction is not None and force > 0.0:
+            turn = math.acos(max(-1.0, min(1.0, (f_ref[0] * direction[0] + f_ref[1] * direction[1]) / force)))
+            if turn > self.direction_cone:
+                return (f"F_r points {turn:.3f} rad from the task's direction ({direction[0]:.4f}, "
+                        f"{direction[1]:.4f}), into the workpiece: at most {self.direction_cone:g} rad "
+                        f"(limits.direction_cone)")
+        if force * m > self.max_force or moment * m > self.max_moment:
+            return (f"|F_r| = {force:g} N, |τ_zr| = {moment:g} N m with the law's overshoot (× {m:g}) would reach "
+                    f"the limits |F_xy| ≤ {self.max_force:g} N, |τ_z| ≤ {self.max_moment:g} N m: at most "
+                    f"{self.max_force / m:g} N and {self.max_moment / m:g} N m (limits.overshoot_margin "
+                    f"{self.overshoot_margin:g})")
+        return None
 
     @classmethod
     def make(cls, n: int, q_min: ArrayLike = -math.pi, q_max: ArrayLike = math.pi, qd_max: ArrayLike = 3.0,
              tau_max: ArrayLike = 1000.0, max_force: float = 150.0, max_moment: float = 20.0,
              stop_damping: ArrayLike = 50.0, stop_ramp: float = 0.05, rest_speed: float = 0.01,
-             stop_timeout: float = 1.0, saturation_time: float = 0.02) -> SafetyLimits:
+             stop_timeout: float = 1.0, saturation_time: float = 0.02,
+             overshoot_margin: float = OVERSHOOT_MARGIN, direction_cone: float = DIRECTION_CONE) -> SafetyLimits:
         lo = axis_vector("q_min", q_min, n)
         hi = axis_vector("q_max", q_max, n)
         if np.any(lo >= hi):
@@ -101,7 +155,15 @@ class SafetyLimits:
                    positive("max_force", max_force), positive("max_moment", max_moment),
                    axis_vector("stop_damping", stop_damping, n, low=0.0), positive("stop_ramp", stop_ramp),
                    positive("rest_speed", rest_speed), positive("stop_timeout", stop_timeout),
-                   positive("saturation_time", saturation_time))
+                   positive("saturation_time", saturation_time), nonnegative("overshoot_margin", overshoot_margin),
+                   _cone(direction_cone))
+
+
+def _cone(angle: float) -> float:
+    a = nonnegative("direction_cone [rad]", angle)
+    if a > math.pi / 2:
+        raise ConfigError(f"direction_cone must be ≤ π/2 rad (a force into the workpiece), got {angle!r}")
+    return a
 
 
 @jit

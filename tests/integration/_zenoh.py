@@ -69,6 +69,12 @@ def bound(open_at: Callable[[str], T], scheme: str = "tcp") -> tuple[T, str]:
     return opened, f"{scheme}/127.0.0.1:{new_port(os.getpid(), before)}"
 
 
+def own_endpoint(before: set[int], scheme: str = "tcp") -> str:
+    """The endpoint this process started listening on (port 0, :data:`ANY_PORT`) since ``before``
+    (:func:`listening_ports` then): a service served in-process, found from another thread."""
+    return f"{scheme}/127.0.0.1:{new_port(os.getpid(), before)}"
+
+
 def listen_session() -> tuple[zenoh.Session, str]:
     """A loopback peer session listening on a port of its own, and the endpoint to connect to."""
     return bound(lambda ep: open_session(listen=ep))
