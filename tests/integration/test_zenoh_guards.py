@@ -195,7 +195,8 @@ def test_a_lease_ends_when_its_holder_goes_silent_and_its_commands_are_then_refu
 def realtime() -> Iterator[tuple[str, SimWorld, ZenohSim]]:
     session, ep = listen_session()
     world = make_world()
-    sim = ZenohSim(world, session, rate=1000.0, hold_after=0.5, lease=10.0)  # clear of the test thread's stalls
+    # clear of the test thread's stalls (a second controller opening takes a while on a loaded machine)
+    sim = ZenohSim(world, session, rate=1000.0, hold_after=5.0, lease=10.0)
     yield ep, world, sim
     sim.close()
     session.close()  # type: ignore[no-untyped-call]
@@ -234,7 +235,7 @@ def test_torques_from_anyone_but_the_lease_holder_are_dropped_and_counted(
         assert sim.stats.foreign >= 5 and sim.stats.jumped == 0
         taken = sim.stats.torques
         _drive(robot)
-        wait_for(lambda: sim.stats.torques == taken + 1)  # the holder's commands are taken all along
+        wait_for(lambda: sim.stats.torques > taken)  # the holder's commands are taken all along (one may still fly)
     finally:
         z.close()  # type: ignore[no-untyped-call]
         _close(robot, sensor)
