@@ -34,7 +34,7 @@ from nldamp.runtime.record import from_columns
 from nldamp.runtime.safety import Fault, FaultCode
 from nldamp.sim.scenario import Scenario
 from tests.integration._journal import Journal
-from tests.integration._zenoh import REPO, endpoint, wait_for
+from tests.integration._zenoh import ANY_PORT, REPO, listening_ports, own_endpoint, wait_for
 
 
 def _same_rows(got: np.ndarray, want: np.ndarray) -> None:
@@ -80,11 +80,13 @@ def _disable(ep: str) -> None:
         z.close()  # type: ignore[no-untyped-call]
 
 
-def _watch(ep: str, tmp_path: Path, journal: Journal, seen: dict[str, Any], done: threading.Event) -> None:
-    """The operator's side, while the service runs in the main thread: a monitor recording from the start, the
+def _watch(before: set[int], tmp_path: Path, journal: Journal, seen: dict[str, Any], done: threading.Event) -> None:
+    """The operator's side, while the service runs in the main thread (listening on a port it was given by the
+    kernel, found as the one this process listens on since ``before``): a monitor recording from the start, the
     fault commanded, the journal and the state directory read, a monitor that connects after the fault; then
     SIGTERM, until the service has stopped (it may not have installed its handler yet)."""
     try:
+        ep = own_endpoint(before)
         early = _monitor(ep, "--record", str(tmp_path / "early.mcap"), "--wait", "60")
         try:
             _summary_until(early, lambda s: s.get("arm", {}).get("samples", 0) > 0)
@@ -113,13 +115,13 @@ def test_a_fault_of_a_running_service_reaches_the_journal_its_state_file_and_eve
     journal = Journal(tmp_path / "journal")
     handler = JournalHandler(address=journal.path)
     logging.getLogger().addHandler(handler)
-    ep = endpoint()
+    before = listening_ports(os.getpid())
     spec = RunSpec(backend=BackendSpec(ideal=True), task=TaskSpec(until_stopped=True), loop=LoopSpec(lockstep=True),
-                   telemetry=TelemetrySpec(enabled=True, listen=ep, every=10))
+                   telemetry=TelemetrySpec(enabled=True, listen=ANY_PORT, every=10))
     seen: dict[str, Any] = {}
     done = threading.Event()
     previous = signal.signal(signal.SIGTERM, lambda *_: None)  # one that comes after the service: harmless
-    watcher = threading.Thread(target=_watch, args=(ep, tmp_path, journal, seen, done))
+    watcher = threading.Thread(target=_watch, args=(before, tmp_path, journal, seen, done))
     watcher.start()
     try:
         outcome = serve(spec)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -25,7 +26,7 @@ from nldamp.remote.recording import read_recording
 from nldamp.remote.telemetry import TelemetryPublisher, decode_telemetry, encode_telemetry, fault_key
 from nldamp.runtime.safety import Fault, FaultCode, SafetyLimits
 from nldamp.sim.scenario import Scenario
-from tests.integration._zenoh import REPO, endpoint
+from tests.integration._zenoh import REPO, bound, listen_session
 
 
 @pytest.fixture(scope="module")
@@ -64,8 +65,7 @@ def _publish_until_seen(proc: subprocess.Popen[str], pub: TelemetryPublisher, ro
 
 @pytest.fixture
 def publisher() -> Iterator[tuple[str, zenoh.Session]]:
-    ep = endpoint()
-    z = open_session(listen=ep)
+    z, ep = listen_session()
     yield ep, z
     z.close()  # type: ignore[no-untyped-call]
 
@@ -152,8 +152,7 @@ def _config(mode: str, **endpoints: str) -> zenoh.Config:
 
 
 def test_one_monitor_sees_many_robots_through_a_router(rows: list[np.void]) -> None:
-    ep = endpoint()
-    router = zenoh.open(_config("router", listen=ep))
+    router, ep = bound(lambda listen: zenoh.open(_config("router", listen=listen)))
     robots = {name: zenoh.open(_config("client", connect=ep)) for name in ("left", "right")}
     watcher = zenoh.open(_config("client", connect=ep))
     monitor = Monitor(watcher)
@@ -252,9 +251,12 @@ def test_a_monitor_that_connects_after_a_fault_is_told_the_latched_one(publisher
 
 
 def test_a_monitor_pointed_at_a_dead_endpoint_exits_2_and_says_so(tmp_path: Path) -> None:
-    ep = endpoint()  # free: nothing listens there
-    got = subprocess.run([sys.executable, "-m", "nldamp.cli", "monitor", "--connect", ep, "--plain", "--wait", "0.5",
-                          "--duration", "2", "--record", str(tmp_path / "none.mcap")],
-                         capture_output=True, text=True, cwd=REPO, timeout=60)
+    held = socket.socket()  # bound, never listening: nothing answers there, and nobody else can take the port
+    held.bind(("127.0.0.1", 0))
+    ep = f"tcp/127.0.0.1:{held.getsockname()[1]}"
+    with held:
+        got = subprocess.run([sys.executable, "-m", "nldamp.cli", "monitor", "--connect", ep, "--plain", "--wait",
+                              "0.5", "--duration", "2", "--record", str(tmp_path / "none.mcap")],
+                             capture_output=True, text=True, cwd=REPO, timeout=60)
     assert got.returncode == 2 and f"nothing answers at {ep} after 0.5 s" in got.stderr, got.stderr
     assert not (tmp_path / "none.mcap").exists()  # no file made for a view that never was

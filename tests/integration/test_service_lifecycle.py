@@ -41,7 +41,17 @@ from nldamp.remote.telemetry import decode_telemetry, telemetry_key
 from nldamp.sim.scenario import Scenario
 from nldamp.sim.world import SimWorld
 from nldamp.sim.zenoh_sim import ZenohSim
-from tests.integration._zenoh import REPO, endpoint, make_world, sim_process, wait_for
+from tests.integration._zenoh import (
+    ANY_PORT,
+    REPO,
+    listen_session,
+    listening_ports,
+    make_world,
+    own_endpoint,
+    process_endpoint,
+    sim_process,
+    wait_for,
+)
 
 NODES = (1, 2, 3)
 
@@ -152,8 +162,7 @@ class _Recording(ZenohSim):
 
 def test_sigterm_leaves_at_once_and_the_simulator_sees_disable(notify: tuple[str, socket.socket]) -> None:
     path, sock = notify
-    ep = endpoint()
-    z = open_session(listen=ep)
+    z, ep = listen_session()
     sim = _Recording(make_world(), z)
     proc = _nldamp("run", "--backend", "zenoh", "--connect", ep, "--lockstep", "--ideal", "--until-stopped",
                    "--json", notify_path=path)
@@ -178,8 +187,7 @@ def test_a_killed_simulator_ends_the_run_within_a_few_periods_with_exit_1(notify
     """The simulator's `kill -9` in a real-time run of 30 s: PEER_LOST, and the run ends at once (it went on,
     with no device, for the rest of its duration: 42.6 s)."""
     path, sock = notify
-    ep = endpoint()
-    simulator = sim_process(ep, "--realtime", "--rate", "500")
+    simulator, ep = sim_process("--realtime", "--rate", "500")
     proc = _nldamp("run", "--backend", "zenoh", "--connect", ep, "--rate", "500", "--ideal", "--duration", "30",
                    "--json", notify_path=path)
     try:
@@ -228,11 +236,11 @@ def test_sigterm_after_a_disable_and_enable_exits_0(notify: tuple[str, socket.so
     """The fault a disable latched, an enable (a reset) cleared: the run ends with none latched, exit 0 (it exited
     1); without the enable the fault is latched still: exit 1."""
     path, sock = notify
-    ep = endpoint()
-    proc = _nldamp("run", "--until-stopped", "--lockstep", "--ideal", "--zenoh-listen", ep, "--json",
+    proc = _nldamp("run", "--until-stopped", "--lockstep", "--ideal", "--zenoh-listen", ANY_PORT, "--json",
                    notify_path=path)
     try:
         _wait_ready(sock, lambda: proc.poll() is None)
+        ep = process_endpoint(proc)
         with _telemetry(ep) as (client, states):
             wait_for(lambda: "running" in states, timeout=30)
             _ask(client, {"command": "disable"})
@@ -347,10 +355,10 @@ def test_a_drive_fault_latches_the_service_until_a_reset_then_sigterm_disables(
         notify: tuple[str, socket.socket], monkeypatch: pytest.MonkeyPatch) -> None:
     """An EMCY: the service stays up with the arm stopped until a reset over Zenoh, then runs on; SIGTERM: disable
     voltage, SYNC, NMT reset communication, and no fault latched (exit 0)."""
-    ep = endpoint()
-    with _can_service(notify, monkeypatch, "--zenoh-listen", ep) as (devices, monitor, run):
+    before = listening_ports(os.getpid())
+    with _can_service(notify, monkeypatch, "--zenoh-listen", ANY_PORT) as (devices, monitor, run):
         def fault_then_reset() -> None:
-            with _telemetry(ep) as (client, states):
+            with _telemetry(own_endpoint(before)) as (client, states):
                 wait_for(lambda: "running" in states, timeout=30)
                 devices.peers[0].inject("emcy", node=2)
                 wait_for(lambda: "stopped" in states, timeout=30)

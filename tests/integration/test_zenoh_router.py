@@ -25,7 +25,7 @@ from nldamp.remote.commands import CommandServer, command_key
 from nldamp.remote.telemetry import TelemetryPublisher, decode_telemetry, fault_key, telemetry_key
 from nldamp.runtime.safety import Fault, SafetyLimits
 from nldamp.sim.scenario import Scenario
-from tests.integration._zenoh import REPO, endpoint
+from tests.integration._zenoh import REPO, bound
 
 DEPLOY = REPO / "deploy" / "zenoh"
 ROLES = ("robot.nldamp", "sim.nldamp", "monitor.nldamp", "operator.nldamp", "intruder.nldamp")
@@ -70,10 +70,10 @@ def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cell]:
     certs = tmp_path_factory.mktemp("certs")
     subprocess.run([str(DEPLOY / "make-certs.sh"), str(certs), "localhost", *ROLES], check=True,
                    capture_output=True)
-    port = int(endpoint().rsplit(":", 1)[1])
-    router = zenoh.open(_config(DEPLOY / "router.json5", **{
-        "listen/endpoints": [f"tls/127.0.0.1:{port}"],
-        **_tls(certs / "ca.pem", certs / "router.pem", certs / "router.key", "listen")}))
+    router, ep = bound(lambda listen: zenoh.open(_config(DEPLOY / "router.json5", **{
+        "listen/endpoints": [listen],
+        **_tls(certs / "ca.pem", certs / "router.pem", certs / "router.key", "listen")})), scheme="tls")
+    port = int(ep.rsplit(":", 1)[1])
     c = Cell(port, certs, [])
     yield c
     for z in c.sessions:
@@ -227,6 +227,22 @@ def test_a_run_through_the_router_with_the_robot_and_simulator_certificates(
     time.sleep(0.5)
     sub.undeclare()  # type: ignore[no-untyped-call]
     assert got and decode_telemetry(got[-1])["cycle"] > 0
+
+
+def test_a_second_simulator_for_the_same_robot_is_refused_through_the_router(cell: Cell, tmp_path: Path) -> None:
+    cfg = tmp_path / "sim.json5"
+    cfg.write_text(str(cell.config("sim.nldamp")))
+    command = [sys.executable, "-m", "nldamp.cli", "sim", "--ideal", "--zenoh-config", str(cfg)]
+    first = subprocess.Popen(command, stdout=subprocess.PIPE, text=True, cwd=REPO)
+    try:
+        assert first.stdout is not None and "ready" in first.stdout.readline()
+        # the hostile user's two `nldamp sim` behind a router: the second sees the first's token, and says so
+        second = subprocess.run(command, capture_output=True, text=True, cwd=REPO, timeout=60)
+        assert second.returncode == 2 and "robot 'arm' is already served by a simulator" in second.stderr, second
+    finally:
+        first.terminate()
+        first.communicate(timeout=30)
+    assert first.returncode == 0
 
 
 def test_a_node_without_a_certificate_of_the_cell_cannot_connect(cell: Cell, tmp_path: Path) -> None:
