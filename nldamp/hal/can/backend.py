@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import socket
 from typing import Any
 
 import can
@@ -213,6 +214,10 @@ class CanBackend:
                 for ch in channels or []:
                     owned.append(_open_bus(options.get("interface", "socketcan"), ch, bitrate))
             buses = given_buses if given_buses is not None else owned
+            for bus in buses:
+                if receives_own_frames(bus):
+                    raise ConfigError(f"bus {bus.channel_info} hands us our own frames back (receive_own_messages): "
+                                      f"our SYNC would read as another master's; open it without")
             info = read_ati(buses[config.sensor_bus], config.sensor, config.sdo_timeout)
             log.info("%s", info.describe())
             drives = configure_drives(buses, config)
@@ -229,6 +234,18 @@ class CanBackend:
         release = _Buses(owned)
         return (CanRobot(master, clock, max_age, release, drives, plan),
                 CanForceSensor(master, info, clock, max_age, release))
+
+
+def receives_own_frames(bus: can.BusABC) -> bool:
+    """Whether ``bus`` gives us the frames we send (python-can's ``receive_own_messages``): the virtual
+    bus keeps the flag, SocketCAN has it as a socket option. Any other interface, asked for it, shows
+    it at the first exchange, where our own SYNC reads as another master's (a fault, saying why)."""
+    if getattr(bus, "receive_own_messages", False) is True:
+        return True
+    sock = getattr(bus, "socket", None)
+    if isinstance(sock, socket.socket) and sock.family == getattr(socket, "AF_CAN", None):
+        return bool(sock.getsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_RECV_OWN_MSGS))
+    return False
 
 
 def _open_bus(interface: object, channel: str, bitrate: float) -> can.BusABC:

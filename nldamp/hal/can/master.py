@@ -18,9 +18,11 @@ The torques go out as RPDOs (:meth:`CanMaster.send_torques`) before the next SYN
 drives apply at it. Malformed frames (unknown ID, wrong DLC, bad value) are counted and dropped,
 never decoded into a value. Any drive fault — an EMCY with a non-zero code, a lost heartbeat or a
 heartbeat from a drive that has left NMT operational, a drive that leaves operation enabled while
-the arm is enabled, bus-off, a failed send — is latched: every drive gets quick stop at once and
-the fault is raised (:class:`~nldamp.errors.DeviceFault`) by every exchange until :meth:`CanMaster.reset`;
-a drive lost (:data:`LOST`) as :class:`~nldamp.errors.DeviceLost`, which ends the run.
+the arm is enabled, bus-off, a failed send, another master on a bus (a SYNC, NMT, RPDO or SDO
+request to our drives, or a heartbeat with our node id, that we did not send: we never receive our
+own frames) — is latched: every drive gets quick stop at once and the fault is raised
+(:class:`~nldamp.errors.DeviceFault`) by every exchange until :meth:`CanMaster.reset`; a drive lost
+(:data:`LOST`) as :class:`~nldamp.errors.DeviceLost`, which ends the run.
 
 Limitation (CANopen's, not ours): a PDO carries no cycle number, so a TPDO delayed past the next
 SYNC is indistinguishable from that SYNC's own and is taken as it.
@@ -41,6 +43,11 @@ from nldamp.clock import Clock
 from nldamp.errors import ConfigError, DeviceFault, DeviceLost, FrameError
 from nldamp.hal.can.ati import AtiOp, ati_id, decode_ati_sg_even, decode_ati_sg_odd, encode_ati_request, join_ati_gauges
 from nldamp.hal.can.canopen301 import (
+    HEARTBEAT_BASE,
+    NMT_ID,
+    RPDO1_BASE,
+    SDO_REQUEST_BASE,
+    SYNC_ID,
     TPDO1_BASE,
     TPDO2_BASE,
     Emcy,
@@ -147,6 +154,14 @@ class CanMaster:
         # ID → drive of the PDOs a cycle expects
         self._tpdo1 = {TPDO1_BASE + d.node: d for d in self.drives}
         self._tpdo2 = {TPDO2_BASE + d.node: d for d in self.drives}
+        # ID → what it is of the frames only a master sends: we never receive our own (python-can's
+        # virtual bus and SocketCAN give a frame to the other receivers only), so one that comes is
+        # another master's
+        self._masters: dict[int, str] = {NMT_ID: "NMT", SYNC_ID: "SYNC",
+                                          HEARTBEAT_BASE + config.master_node: "heartbeat with our node id"}
+        for d in self.drives:
+            self._masters[RPDO1_BASE + d.node] = f"RPDO1 to drive {d.node}"
+            self._masters[SDO_REQUEST_BASE + d.node] = f"SDO request to drive {d.node}"
 
     # ---------------------------------------------------------------- the exchange
 
@@ -256,13 +271,16 @@ class CanMaster:
                     self.ft = join_ati_gauges(self._ft_even[0], self._ft_even[1], self._ft_odd)
                     self.ft_seq = self.seq
                 return
+            if (what := self._masters.get(cid)) is not None:
+                self._foreign_master(msg, what)
+                return
             frame = from_message(msg)
             kind, node = classify(frame, self._by_node, self._ati_base, master_node=self.config.master_node)
             if kind is FrameKind.EMCY and node is not None:
                 self._emcy(decode_emcy(frame), self._by_node[node])
             elif kind is FrameKind.HEARTBEAT and node in self._by_node:
                 self._heartbeat_of(self._by_node[node], decode_heartbeat(frame).state)
-            # our own heartbeat echoed, SDO answers after set-up, other ATI answers: not cyclic data
+            # SDO answers after set-up, other ATI answers: not cyclic data
         except FrameError as exc:
             self.stats.malformed += 1
             if len(self.stats.malformed_log) < 20:
@@ -272,6 +290,14 @@ class CanMaster:
     def _complete(self, d: _Drive) -> None:
         if d.seq1 == self.seq and d.seq2 == self.seq:
             d.stamp, d.seq = self.stamp, self.seq
+
+    def _foreign_master(self, msg: can.Message, what: str) -> None:
+        """A frame only a master sends, not sent by us: another master is at the controls of our drives
+        (whatever it sends, by ID alone: a SYNC of a wrong length is still someone's SYNC)."""
+        data = bytes(msg.data)
+        self._latch(f"bus {msg.channel or '?'}: a {what} we did not send ({msg.arbitration_id:#05x}#{data.hex()}): "
+                    f"another master is on the bus (or the bus hands us our own frames back: open it without "
+                    f"receive_own_messages)", "foreign_master", None, can_id=msg.arbitration_id, data=data.hex())
 
     def _emcy(self, emcy: Emcy, d: _Drive) -> None:
         self.stats.emcy += 1
