@@ -142,6 +142,10 @@ def open_session(spec: RunSpec) -> Session:
     if rate is None:
         raise ConfigError("a run needs a control rate (loop.rate), e.g. 1000 Hz; the plant rate is for the studies")
     limits = None if spec.limits is None else spec.limits.safety_limits(scenario.arm.n_joints)
+    # the loop refuses such an F_r too, but only in run(): with the devices and Zenoh open by then
+    problem = (limits or paper_limits(scenario.arm.n_joints)).reference_problem(scenario.f_ref)
+    if problem:
+        raise ConfigError(f"the task's force: {problem}")
     model = spec.robot.arm_model()
     period, _ = periods(scenario, rate)
     chain, kalman = spec.chain(), spec.sensor.kalman(period)

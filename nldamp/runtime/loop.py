@@ -509,6 +509,12 @@ class ControlLoop:
             qd = qd + T * self._alpha
             terms = self.controller.model.terms(q, qd)
         out = self.controller.step(q, qd, task.value, f_ref, terms, f_rate=task.rate)
+        bad = np.flatnonzero(~np.isfinite(out.tau))
+        if bad.size:  # a law's bug: clipped, an inf would be written as the full torque limit
+            k = int(bad[0])
+            self.safe_stop(FaultCode.TORQUE_LIMIT, f"joint {k + 1}: the controller's torque {out.tau[k]} is not "
+                           f"finite: never written, a safe stop from the last torque", k, tau=out.tau.tolist())
+            return None
         if out.alpha is not None:
             self._alpha = out.alpha
         if out.damped:

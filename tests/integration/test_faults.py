@@ -4,7 +4,13 @@ injected through the in-process backend, and the reaction: hold, never zero; saf
 from __future__ import annotations
 
 import logging
+import re
+import socket
+import subprocess
+import sys
 from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +19,7 @@ from nldamp.app.build import paper_limits, sim_session
 from nldamp.app.session import Session
 from nldamp.clock import LockstepClock
 from nldamp.control import PRESETS
+from nldamp.control.controller import ControlOutput
 from nldamp.errors import BackendError, ConfigError, StaleData
 from nldamp.runtime.loop import LoopConfig
 from nldamp.runtime.record import LoopState
@@ -153,11 +160,122 @@ def test_stale_joint_state_brakes_the_arm_at_once(when: float) -> None:
     ({"qd_max": 0.5}, FaultCode.VELOCITY_LIMIT),
     ({"tau_max": 600.0}, FaultCode.TORQUE_LIMIT),  # below the 857 N m that holds joint 1 up
     ({"max_force": 30.0}, FaultCode.FORCE_LIMIT),
+    ({"max_moment": 3.0}, FaultCode.FORCE_LIMIT),  # the impact's τ_z peaks at 5 N m
 ])
 def test_limit_violations_stop_the_arm(limits: dict[str, object], code: FaultCode) -> None:
     session = _session(**limits)  # type: ignore[arg-type]
     rows = _run(session, 1.5)
     _assert_safe_stop(session, rows, code)
+
+
+def test_a_contact_moment_above_its_limit_stops_the_arm_with_its_code_and_value() -> None:
+    session = _session(max_moment=3.0)
+    rows = _run(session, 1.5)
+    fault = session.loop.report.faults[0]
+    assert fault.code is FaultCode.FORCE_LIMIT and "contact moment" in fault.message
+    tau_z = fault.values["wrench"][2]
+    assert abs(tau_z) > 3.0 and np.hypot(*fault.values["wrench"][:2]) < session.loop.limits.max_force
+    _assert_safe_stop(session, rows, FaultCode.FORCE_LIMIT)
+
+
+def _sensor_from(session: Session, start: float, value: float, axis: int) -> Callable[[float], None]:
+    """From loop time ``start`` on, every F/T sample carries ``value`` on sensor axis ``axis``."""
+    world = _world(session)
+    sample = world.sensor_sample
+    on = [False]
+
+    def corrupted() -> tuple[np.ndarray | None, float, int]:
+        values, t, seq = sample()
+        if on[0] and values is not None:
+            values = values.copy()
+            values[axis] = value
+        return values, t, seq
+
+    world.sensor_sample = corrupted  # type: ignore[method-assign]
+
+    def at(t: float) -> None:
+        on[0] = t >= start
+
+    return at
+
+
+@pytest.mark.parametrize(("value", "axis"), [(np.inf, 1), (-np.inf, 5), (np.nan, 3)])
+def test_an_inf_force_sample_is_held_never_read_then_stops(value: float, axis: int) -> None:
+    session = _session()
+    rows = _run(session, 1.5, _sensor_from(session, 0.4, value, axis))
+    f_n = _f_n(rows, session)
+    k = round(0.4 / T) + 1  # the first cycle with the bad sample
+    assert np.all(np.isfinite(f_n)) and f_n[k - 1] == pytest.approx(20.0, abs=1.0)
+    np.testing.assert_array_equal(f_n[k:k + 4], f_n[k - 1])  # held: the last good value, never inf
+    assert [str(r["ft"]) for r in rows[k:k + 4]] == ["invalid"] * 4
+    assert session.loop.report.faults[0].t - session.loop.t_active == pytest.approx((k + 3) * T)
+    _assert_safe_stop(session, rows, FaultCode.FT_INVALID)
+
+
+@pytest.mark.parametrize("value", [np.inf, -np.inf, np.nan])
+def test_a_non_finite_torque_is_never_written_and_stops_the_arm(value: float) -> None:
+    """A control law that returns inf or NaN (a bug): never clipped to the limit and written — a full-torque
+    command — but a safe stop from the last torque written."""
+    session = _session()
+    world = _world(session)
+    step, set_torque = session.loop.controller.step, world.set_torque
+    written: list[np.ndarray] = []
+    first_bad: list[int] = []
+
+    def bad(*args: object, **kw: object) -> ControlOutput:
+        out = step(*args, **kw)  # type: ignore[arg-type]
+        if session.loop.report.cycles >= 300:
+            first_bad.append(session.loop.report.cycles)
+            tau = out.tau.copy()
+            tau[1] = value
+            return replace(out, tau=tau)
+        return out
+
+    def record(tau: np.ndarray) -> None:
+        written.append(np.array(tau))
+        set_torque(tau)
+
+    session.loop.controller.step = bad  # type: ignore[method-assign]
+    world.set_torque = record  # type: ignore[method-assign]
+    rows = _run(session, 1.5)
+    fault = session.loop.report.faults[0]
+    assert fault.code is FaultCode.TORQUE_LIMIT and fault.joint == 1 and "not finite" in fault.message
+    assert fault.cycle == first_bad[0] == 300  # at once
+    limit = session.loop.limits.tau_max
+    assert all(np.all(np.isfinite(t)) and np.all(np.abs(t) < limit) for t in written)  # never the clipped limit
+    _assert_safe_stop(session, rows, FaultCode.TORQUE_LIMIT)
+
+
+def test_a_nan_joint_state_disables_the_drives_at_once() -> None:
+    """A backend's q or q̇ that is not finite (a decoding bug, a peer's garbage): never controlled with, a
+    BACKEND fault naming it, the drives disabled at once as for a stale state — damping a velocity that is not
+    measured would push."""
+    session = _session()
+    world = _world(session)
+    state = world.joint_state
+    on = [False]
+
+    def nan_qd() -> tuple[np.ndarray, np.ndarray, float, int]:
+        q, qd, t, seq = state()
+        if on[0]:
+            qd = qd.copy()
+            qd[2] = np.nan
+        return q, qd, t, seq
+
+    world.joint_state = nan_qd  # type: ignore[method-assign]
+
+    def at(t: float) -> None:
+        on[0] = t >= 0.4
+
+    rows = _run(session, 0.6, at)
+    fault = session.loop.report.faults[0]
+    assert [f.code for f in session.loop.report.faults] == [FaultCode.BACKEND]
+    assert "joint qd must be 3 finite values" in fault.message
+    k = round(0.4 / T) + 1
+    assert fault.cycle == rows[k]["cycle"]
+    assert [str(r["state"]) for r in rows[k - 1:k + 1]] == ["running", "stopped"]
+    assert "stopping" not in {str(r["state"]) for r in rows} and not session.loop.robot.enabled
+    assert np.all(np.isfinite(np.array([r["tau"] for r in rows])))
 
 
 def test_a_brief_torque_demand_above_the_limit_is_clipped_not_a_fault() -> None:
@@ -227,6 +345,67 @@ def test_a_fault_is_logged_with_its_code_and_values(caplog: pytest.LogCaptureFix
 def test_bad_loop_settings_fail_before_anything_moves(make: Callable[[], object], message: str) -> None:
     with pytest.raises(ConfigError, match=message):
         make()
+
+
+#: a run on the Zenoh backend with telemetry, every Zenoh session it would open pointed at one TCP port (``PORT``)
+GOOD_RUN = {
+    "backend": ['kind = "zenoh"'], "zenoh": ['connect = "tcp/127.0.0.1:PORT"', 'config = "ZENOH"'],
+    "task": ["duration = 0.5"], "loop": ["lockstep = true"], "telemetry": ["enabled = true"],
+}
+BAD_CONFIGS: dict[str, tuple[dict[str, list[str]], str, str]] = {  # (lines added to tables, text appended, error)
+    "not-toml": ({}, "[task\nforce = ", "not TOML"),
+    "unknown-key": ({"task": ["speed = 3.0"]}, "", r"task\.speed"),
+    "negative-force": ({"task": ["force = -20.0"]}, "", r"task\.force"),
+    # well-formed each, but the loop would refuse F_r (SafetyLimits.reference_problem) — once the devices were open
+    "force-above-the-limit": ({"task": ["force = 200.0"]}, "", r"task\.force: \|F_r\| = 200 N.*\|F_xy\| ≤ 150 N"),
+    "limit-below-the-force": ({"limits": ["max_force = 10.0"]}, "", r"task\.force: \|F_r\| = 20 N.*\|F_xy\| ≤ 10 N"),
+}
+
+
+def _nothing_started(tmp_path: Path, argv: Callable[[int, Path], list[str]]) -> subprocess.CompletedProcess[str]:
+    """Run ``nldamp argv(port, zenoh_config)`` with every Zenoh session it could open — the backend's, telemetry's —
+    pointed at a TCP port this test listens on; fail if anything connected to it."""
+    with socket.socket() as listener:
+        listener.bind(("127.0.0.1", 0))
+        listener.listen(8)
+        port = listener.getsockname()[1]
+        zenoh = tmp_path / "zenoh.json5"
+        zenoh.write_text(f'{{mode: "peer", connect: {{endpoints: ["tcp/127.0.0.1:{port}"]}}, listen: {{endpoints: []}},'
+                         f' scouting: {{multicast: {{enabled: false}}, gossip: {{enabled: false}}}}}}')
+        run = subprocess.run([sys.executable, "-m", "nldamp.cli", *argv(port, zenoh)], cwd=tmp_path,
+                             capture_output=True, text=True, timeout=120, check=False)
+        listener.setblocking(False)
+        with pytest.raises(BlockingIOError):  # no connection was ever made to the port
+            listener.accept()[0].close()
+    return run
+
+
+@pytest.mark.parametrize("bad", BAD_CONFIGS.values(), ids=BAD_CONFIGS)
+def test_nldamp_run_with_a_bad_config_exits_2_with_nothing_started(
+        tmp_path: Path, bad: tuple[dict[str, list[str]], str, str]) -> None:
+    """`nldamp run --config BAD`: the error on stderr naming the key, exit 2 — and nothing started: no Zenoh
+    session, nothing on stdout."""
+    extra, appended, says = bad
+
+    def argv(port: int, zenoh: Path) -> list[str]:
+        tables = {k: GOOD_RUN.get(k, []) + extra.get(k, []) for k in {**GOOD_RUN, **extra}}
+        text = "".join(f"[{k}]\n" + "\n".join(v) + "\n" for k, v in tables.items()) + appended
+        config = tmp_path / "run.toml"
+        config.write_text(text.replace("PORT", str(port)).replace("ZENOH", str(zenoh)))
+        return ["run", "--config", str(config)]
+
+    run = _nothing_started(tmp_path, argv)
+    assert run.returncode == 2, run.stderr
+    assert run.stdout == ""
+    assert run.stderr.startswith("nldamp: error:") and re.search(says, run.stderr), run.stderr
+
+
+def test_nldamp_run_with_a_force_above_the_limits_exits_2_before_the_backend_opens(tmp_path: Path) -> None:
+    """The same from the flags: the loop refused F_r in run(), once the Zenoh backend had connected."""
+    run = _nothing_started(tmp_path, lambda port, _: ["run", "--backend", "zenoh", "--connect",
+                                                      f"tcp/127.0.0.1:{port}", "--lockstep", "--force", "200"])
+    assert run.returncode == 2 and run.stdout == ""
+    assert "the task's force: |F_r| = 200 N" in run.stderr, run.stderr
 
 
 def test_a_stall_during_the_start_up_tare_skips_the_stale_sample() -> None:
