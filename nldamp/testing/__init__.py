@@ -4,7 +4,8 @@ A backend — built in, or a third party's registered in the entry-point group `
 (:mod:`nldamp.hal.registry`) — subclasses :class:`RobotContract` and :class:`ForceSensorContract` in one of its
 test modules and implements their hooks: ``make_robot`` / ``make_sensor`` (a fresh device and the lockstep clock it
 runs on), ``make_biased_sensor`` (one whose samples carry a known bias, for the tare cases), ``freeze`` (a dead
-link); it may set ``period`` (one sample period [s]) and the tare attributes (``tare_tolerance``, …). pytest
+link); it says whether its sensor tares itself (``device_tare``: True or False, the case requires what it says) and
+may set ``period`` (one sample period [s]) and the other tare attributes (``tare_tolerance``, …). pytest
 collects the inherited ``test_*`` methods (the rules: :mod:`nldamp.testing.contract`). For a package ``mybus``
 whose test rig ``mybus.testing.Rig`` simulates its devices::
 
@@ -38,6 +39,8 @@ whose test rig ``mybus.testing.Rig`` simulates its devices::
 
 
     class TestMyBusSensor(MyBus, ForceSensorContract):
+        device_tare = True  # the sensor zeroes itself (else False: tare() must refuse, naming the chain's)
+
         def make_sensor(self, max_age=math.inf):
             _, sensor, clock = self.open(max_age)
             return sensor, clock

@@ -197,6 +197,9 @@ class ForceSensorContract(_Contract):
     """The ForceSensor rules; a subclass implements :meth:`make_sensor`, :meth:`make_biased_sensor` and
     :meth:`~_Contract.freeze`, and sets the tare attributes below that its sensor needs."""
 
+    #: whether the sensor zeroes itself (:meth:`~nldamp.hal.base.ForceSensor.tare`): True, its tare must cancel the
+    #: known bias; False, it must refuse, naming the chain's tare. Every backend says which: None fails the case
+    device_tare: bool | None = None
     #: samples averaged by each tare (the loop's ``tare_samples``)
     tare_samples: int = 100
     #: how close [N, N m] each tare comes to the known bias: a scalar, or one per sensor-frame axis (an exact
@@ -301,17 +304,26 @@ class ForceSensorContract(_Contract):
             _within(found, bias, self.tare_tolerance, "the F/T chain's tare at rest finds the sensor's known bias "
                                                       "(the samples arrive in the sensor frame, in N and N m)")
 
-    def test_the_device_tare_removes_the_bias_or_names_the_chains(self) -> None:
+    def test_the_device_tare_does_what_the_backend_declares(self) -> None:
+        _check(isinstance(self.device_tare, bool), f"{type(self).__name__}.device_tare says whether the sensor tares "
+                                                   f"itself (True or False), got {self.device_tare!r}")
         sensor, clock, bias = self._biased()
         with sensor:
             before = self._chain_bias(self._samples(sensor, clock, self.tare_samples))
             _within(before, bias, self.tare_tolerance, "before the device's tare the sensor carries its known bias")
+            if not self.device_tare:
+                with _raises(BackendError, "tare", "a sensor without a device tare (device_tare = False) refuses "
+                                                   "tare() with BackendError naming the chain's tare"):
+                    sensor.tare()
+                after = self._chain_bias(self._samples(sensor, clock, self.tare_samples))
+                _within(after, bias, self.tare_tolerance, "a refused device tare changes nothing: the chain's tare "
+                                                          "still finds the known bias")
+                return
             try:
                 sensor.tare()
-            except BackendError as exc:  # no device tare: the chain's is the one (test_the_chain_tare_…)
-                _check("tare" in str(exc), f"a sensor that cannot tare itself says which tare to use, said {exc}")
-                self._samples(sensor, clock, 1)  # a refused tare leaves the sensor reading
-                return
+            except BackendError as exc:
+                raise AssertionError(f"a sensor with a device tare (device_tare = True) zeroes itself: tare() "
+                                     f"raised {exc!r}") from exc
             self._samples(sensor, clock, self.tare_settle)
             after = self._chain_bias(self._samples(sensor, clock, self.tare_samples))
             _within(after, np.zeros(6), self.tare_tolerance, "after the device's tare the sensor reads without its "

@@ -23,6 +23,7 @@ from numpy.typing import ArrayLike
 
 import nldamp.testing
 from nldamp.clock import LockstepClock
+from nldamp.errors import BackendError
 from nldamp.hal.base import ForceSensor, Robot
 from nldamp.hal.sim import SimForceSensor, SimRobot
 from nldamp.testing import ForceSensorContract, RobotContract
@@ -64,6 +65,11 @@ class _TareIgnored(SimForceSensor):
         pass  # says it tared, zeroes nothing
 
 
+class _TareRefused(SimForceSensor):
+    def _tare(self) -> None:
+        raise BackendError("SimForceSensor cannot tare itself: use the F/T chain's tare()")  # declared it could
+
+
 class _SignFlipped(SimForceSensor):
     def _read(self) -> Wrench | None:
         w = super()._read()
@@ -102,7 +108,8 @@ def _case(device: type[SimRobot] | type[SimForceSensor]) -> RobotContract | Forc
     (_CloseLeavesEnabled, "test_context_manager_disables_and_closes", "disables and closes it.*enabled=True"),
     (_ZerosWhenNothingNew, "test_no_new_sample_reads_none_not_zero", "gives None"),
     (_ZerosWhenNothingNew, "test_a_dead_sensor_reads_none_never_its_last_sample", "never its last sample or zeros"),
-    (_TareIgnored, "test_the_device_tare_removes_the_bias_or_names_the_chains", "after the device's tare"),
+    (_TareIgnored, "test_the_device_tare_does_what_the_backend_declares", "after the device's tare"),
+    (_TareRefused, "test_the_device_tare_does_what_the_backend_declares", r"device_tare = True\) zeroes itself"),
     (_SignFlipped, "test_the_chain_tare_removes_a_known_bias", r"known bias.*axes \[0, 1, 2, 3, 4, 5\]"),
 ])
 def test_the_contract_fails_a_backend_that_breaks_it(device: type[SimRobot] | type[SimForceSensor], test: str,
@@ -111,6 +118,22 @@ def test_the_contract_fails_a_backend_that_breaks_it(device: type[SimRobot] | ty
     try:
         with pytest.raises(AssertionError, match=says):
             getattr(case, test)()
+    finally:
+        case.teardown_method()
+
+
+@pytest.mark.parametrize(("declared", "says"), [
+    (None, r"device_tare says whether the sensor tares itself \(True or False\), got None"),
+    (False, r"device_tare = False\) refuses tare\(\).*nothing was raised"),
+])
+def test_the_device_tare_case_requires_what_the_backend_declares(declared: bool | None, says: str) -> None:
+    """The in-process sensor tares itself: declared without one, or not declared, the case fails — it never takes
+    either outcome."""
+    case = _case(SimForceSensor)
+    case.device_tare = declared  # type: ignore[union-attr]
+    try:
+        with pytest.raises(AssertionError, match=says):
+            case.test_the_device_tare_does_what_the_backend_declares()  # type: ignore[union-attr]
     finally:
         case.teardown_method()
 

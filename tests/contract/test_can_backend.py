@@ -45,6 +45,7 @@ class TestCanRobot(_Can, RobotContract):
 
 
 class TestCanForceSensor(_Can, ForceSensorContract):
+    device_tare = False  #: the ATI Net CAN OEM has none: the chain's tare removes the bias
     #: half a count of every INT16 gauge through the simulated sensor's calibration (≈ 0.01 N, 0.001 N m; the
     #: bias is constant, so its rounding does not average out)
     tare_tolerance = 0.5 * np.abs(realistic_calibration()).sum(axis=1) / 1e6  # its counts per N, per N m

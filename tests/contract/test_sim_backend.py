@@ -50,6 +50,7 @@ class TestSimRobot(_Sim, RobotContract):
 
 
 class TestSimForceSensor(_Sim, ForceSensorContract):
+    device_tare = True  #: SimWorld.tare_sensor
     chain_params = ChainParams(tool=TOOL)
     rest_orientation = planar_tool_pose(SCENARIO.arm.pose(SCENARIO.q0))[0]  # the brakes hold the arm at q0
 

@@ -52,6 +52,7 @@ class TestZenohRobot(_Zenoh, RobotContract):
 
 
 class TestZenohForceSensor(_Zenoh, ForceSensorContract):
+    device_tare = True  #: a TARE request: the simulator's SimWorld.tare_sensor
     #: five standard deviations of the mean of tare_samples noisy samples
     tare_tolerance = 5.0 * np.asarray(REAL_SENSOR.noise_std) / math.sqrt(ForceSensorContract.tare_samples)
 
