@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import threading
 
@@ -11,7 +12,8 @@ from nldamp.app.config import load
 from nldamp.app.devices import CanDevices
 from nldamp.app.spec import CanSpec, LoopSpec, RunSpec
 from nldamp.cli.common import Subparsers, add_can_args, add_device_args, defaults, device_spec, number
-from nldamp.errors import NldampError
+from nldamp.errors import ConfigError, NldampError
+from nldamp.sim.can.faults import Fault, parse_fault
 
 
 def add_parser(subparsers: Subparsers[argparse.ArgumentParser], summary: str) -> argparse.ArgumentParser:
@@ -35,8 +37,39 @@ def add_parser(subparsers: Subparsers[argparse.ArgumentParser], summary: str) ->
     add_device_args(p)
     p.add_argument("--duration", type=number("duration [s]", 0.0), default=None, metavar="S",
                    help="stop after this much device time [s]")
+    p.add_argument("--inject", type=_injection, action="append", default=[], metavar="AT:KIND[:K=V,...]",
+                   help="for tests: a fault of nldamp.sim.can.faults at device time AT [s] — the first SYNC at or "
+                        "after it, before it is answered: in lockstep the same cycle every run — e.g. 0.3:emcy:node=2,"
+                        "code=0x2310; or AT:kill, the process SIGKILLs itself (the devices fall silent); repeatable")
     p.set_defaults(func=main)
     return p
+
+
+def _injection(text: str) -> tuple[float, Fault | None]:
+    """``AT:KIND[:K=V,...]`` → (device time, the fault; None: kill)."""
+    at, _, fault = text.partition(":")
+    try:
+        return number("--inject time [s]", 0.0, strict=False)(at), None if fault == "kill" else parse_fault(fault)
+    except (ConfigError, argparse.ArgumentTypeError) as exc:
+        raise argparse.ArgumentTypeError(f"--inject {text!r}: {exc} (AT:KIND[:K=V,...], e.g. 0.3:emcy:node=2 or "
+                                         f"0.5:kill)") from None
+
+
+def _schedule(devices: CanDevices, at: float, fault: Fault | None) -> None:
+    """On the bus of the fault's node (the kill: the first with drives, which has SYNC)."""
+    if fault is None:
+        peer = next(p for p in devices.peers if p.drives)
+        peer.faults.schedule(at, "kill", lambda: os.kill(os.getpid(), signal.SIGKILL))
+        return
+    refusals = []
+    for peer in devices.peers:
+        try:
+            peer.faults.inject(fault, at)
+        except ConfigError as exc:
+            refusals.append(str(exc))
+        else:
+            return
+    raise ConfigError(f"--inject {fault.kind}: {'; '.join(refusals)}")
 
 
 def _spec(args: argparse.Namespace) -> RunSpec:
@@ -46,7 +79,8 @@ def _spec(args: argparse.Namespace) -> RunSpec:
                       joint_buses=args.joint_buses, sensor_bus=args.sensor_bus, ati_base=args.ati_base)
         return device_spec(args, can=can, loop=LoopSpec(rate=args.rate, lockstep=args.lockstep))
     given = defaults(add_parser)
-    extra = sorted(k for k, v in vars(args).items() if k not in ("command", "config", "duration") and v != given[k])
+    extra = sorted(k for k, v in vars(args).items() if k not in ("command", "config", "duration", "inject")
+                   and v != given[k])
     if extra:
         raise NldampError(f"with --config the file describes the devices; drop "
                           f"{', '.join('--' + x.replace('_', '-') for x in extra)}")
@@ -62,6 +96,13 @@ def main(args: argparse.Namespace) -> int:
     rate = spec.loop.rate or 500.0
     period = 1.0 / rate
     devices = CanDevices.open(spec, period)
+    try:
+        for at, fault in args.inject:
+            _schedule(devices, at, fault)
+    except ConfigError:
+        for b in devices.buses:
+            b.shutdown()
+        raise
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())

@@ -7,6 +7,16 @@ configuration gives in-process on python-can's virtual bus, and the recorded bus
 exactly the frame set of the bus plan, cycle after cycle. The VM's wall time per cycle is
 printed (`-s`) as the cycle time the VM sustains.
 
+Two runs end on a fault (:data:`FAULTS`), each at one device time — the first SYNC at or after it, so the
+same cycle in every run (``can-sim --inject``): a drive's EMCY, which the run must report with its node and
+error code, latched to the end of the run; ``can-sim`` SIGKILLed, after which — as the fault table says for
+CAN devices that fall silent (docs/architecture.md) — the joint state goes stale three cycles after the
+EMCY's cycle (the SYNC the killed devices never answered is the one the EMCY came with), then the drives'
+heartbeats are lost (a drive lost: the run ends, exit 1). And SocketCAN's own frames: a socket gets the
+frames it sent only when it asks (tests/hil/own_frames.py), which the CAN master's check for another
+master rests on. Every run keeps its fault records in the rwdir (``--state-dir``: the guest's home is
+read-only).
+
 Numba kernels are compiled for a generic x86-64 into a cache the host fills first
 (NUMBA_CPU_NAME=generic, NUMBA_CACHE_DIR in the rwdir): compiling them under QEMU's emulation
 would take minutes.
@@ -17,6 +27,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 from collections import Counter
@@ -109,10 +120,45 @@ echo "run=$rc_run sim=$rc_sim start=$start end=$end" > "$rw/{name}.status"
 """
 
 
+#: device time [s] of the injected faults: mid-run (the run's 250 cycles take ~0.5 s of it, set-up a few SYNCs)
+FAULT_AT = 0.2
+_FAULT_FLAGS = "--channel vcan0 --rate 500 --lockstep --ideal"
+#: runs that end on a fault: the devices' injection, the fault the run must report
+FAULTS = {"emcy": f"{FAULT_AT:g}:emcy:node=2,code=0x2310", "killed": f"{FAULT_AT:g}:kill"}
+
+# the run ends by itself: at its duration, or once a drive is lost (with the devices dead, each lockstep cycle
+# waits out its 1 s response timeout: the 150 ms of heartbeat timeout take 75 of them)
+_FAULT_RUN = """
+nldamp can-sim {flags} --inject {inject} > "$rw/{name}.sim.out" 2> "$rw/{name}.sim.err" &
+sim=$!
+i=0
+while ! grep -q ready "$rw/{name}.sim.out" 2>/dev/null; do
+    sleep 0.1; i=$((i + 1))
+    if [ $i -gt 1800 ] || gone $sim; then echo "can-sim did not start" >> "$rw/{name}.sim.err"; break; fi
+done
+nldamp run --backend can {flags} --duration {duration} --json --state-dir "$rw/state" > "$rw/{name}.run.json" \
+    2> "$rw/{name}.run.err" &
+run=$!
+i=0
+while ! gone $run; do
+    sleep 0.1; i=$((i + 1))
+    [ $i -gt 3000 ] && {{ echo "the run did not end" >> "$rw/{name}.run.err"; kill -KILL $run; break; }}
+done
+wait $run; rc_run=$?
+kill -TERM $sim 2>/dev/null; wait $sim; rc_sim=$?
+echo "run=$rc_run sim=$rc_sim" > "$rw/{name}.status"
+"""
+
+
 def _script() -> str:
     runs = "".join(_RUN.format(name=name, channels=" ".join(c.channels), devices=c.commands()[0],
-                               controller=c.commands()[1]) for name, c in CASES.items())
-    return 'rw="$NLDAMP_HIL_RWDIR"\nrc=0\n' + runs + "exit $rc\n"
+                               controller=c.commands()[1] + ' --state-dir "$rw/state"') for name, c in CASES.items())
+    faults = "".join(_FAULT_RUN.format(name=name, flags=_FAULT_FLAGS, inject=inject, duration=DURATION)
+                     for name, inject in FAULTS.items())
+    own = 'python -m tests.hil.own_frames "$rw/own_frames.json" 2> "$rw/own_frames.err" || rc=1\n'
+    # a process has ended: reaped, or a zombie not yet waited for (kill -0 still finds one)
+    gone = "gone() { [ ! -e /proc/$1 ] || grep -q '^State:.*Z' /proc/$1/status 2>/dev/null; }\n"
+    return 'rw="$NLDAMP_HIL_RWDIR"\nrc=0\n' + gone + own + runs + faults + "exit $rc\n"
 
 
 @dataclass
@@ -141,7 +187,7 @@ def hil(tmp_path_factory: pytest.TempPathFactory) -> HilRun:
     # fill the generic numba cache on the host: the plant, controller and supervisor kernels
     subprocess.run([sys.executable, "-m", "nldamp.cli", "run", "--lockstep", "--ideal", "--duration", "0.02",
                     "--json"], check=True, cwd=REPO, env={**os.environ, **env}, capture_output=True, timeout=300)
-    result = run_with_vcan(_script(), timeout=900.0, rwdir=rwdir, cwd=REPO, mode=mode, env=env)
+    result = run_with_vcan(_script(), timeout=1200.0, rwdir=rwdir, cwd=REPO, mode=mode, env=env)
     files = "\n".join(f"--- {p.name}\n{p.read_text()[-2000:]}" for p in sorted(rwdir.glob("*.err"))
                       if p.stat().st_size) + "".join(f"\n--- {p.name}: {p.read_text()}" for p in rwdir.glob("*.status"))
     output = f"--- stdout\n{result.stdout[-3000:]}\n--- stderr\n{result.stderr[-3000:]}\n{files}"
@@ -231,6 +277,45 @@ def test_candump_shows_the_bus_plans_frame_set_every_cycle(hil: HilRun, name: st
             per = round(cfg.heartbeat_period * case.rate)
             gaps = [sum(1 for s in starts if a < s < b) for a, b in pairwise(ours)]
             assert gaps and all(abs(g - per) <= 1 for g in gaps), (channel, gaps)
+
+
+def test_socketcan_gives_a_socket_its_own_frames_only_when_it_asks(hil: HilRun) -> None:
+    got = json.loads(hil.read("own_frames.json"))
+    assert got == {"other_got_it": True, "sender_got_it": False, "asking_socket_got_the_senders": True,
+                   "asking_socket_got_its_own": True,
+                   "receives_own_frames": {"sender": False, "other": False, "asks": True}}, got
+
+
+def _fault_run(hil: HilRun, name: str) -> tuple[dict[str, Any], dict[str, str]]:
+    status = dict(s.split("=") for s in hil.read(f"{name}.status").split())
+    return json.loads(hil.read(f"{name}.run.json")), status
+
+
+def test_a_drive_emcy_stops_the_run_with_the_drives_node_and_code(hil: HilRun) -> None:
+    run, status = _fault_run(hil, "emcy")
+    assert status == {"run": "1", "sim": "0"}, hil.output  # 1: a fault stopped the arm
+    assert len(run["faults"]) == 1, run["faults"]
+    fault = run["faults"][0]
+    assert fault["code"] == "backend" and fault["joint"] == 1, fault
+    assert {k: fault["values"][k] for k in ("kind", "node", "error_code")} == \
+        {"kind": "emcy", "node": 2, "error_code": 0x2310}, fault
+    assert "EMCY 0x2310" in fault["message"] and run["cycles"] == round(DURATION * 500)
+    sim = json.loads(hil.read("emcy.sim.out").splitlines()[-1])
+    assert sim["bus0"]["faults"].count("emcy node 2") == 1
+
+
+def test_can_sim_killed_mid_run_stops_the_arm_then_its_lost_drives_end_the_run(hil: HilRun) -> None:
+    run, status = _fault_run(hil, "killed")
+    assert status == {"run": "1", "sim": str(128 + signal.SIGKILL)}, hil.output
+    assert [f["code"] for f in run["faults"]] == ["joint_stale", "backend"], run["faults"]
+    stale, lost = run["faults"]
+    assert "old" in stale["message"], stale
+    # the SYNC that the EMCY came with is the one the killed devices never answered: 3.5 periods later
+    emcy, _ = _fault_run(hil, "emcy")
+    assert stale["cycle"] == emcy["faults"][0]["cycle"] + 3
+    # then no heartbeat for 150 ms: a drive lost, which ends the run (no reset brings it back)
+    assert lost["values"]["kind"] == "heartbeat_lost" and lost["cycle"] > stale["cycle"], lost
+    assert run["cycles"] == lost["cycle"] < round(DURATION * 500)  # ended there, not at its duration
 
 
 def test_figures(hil: HilRun) -> None:

@@ -3,7 +3,9 @@
 
 A fault is queued from any thread and takes effect at the devices' next processing step, in the
 thread that serves the bus, as every other event of the devices does (docs/architecture.md,
-fault table: what the master does about each).
+fault table: what the master does about each) — or, scheduled at a device time, when the first
+SYNC at or after that time arrives, before the devices answer it: in lockstep (device time moved
+by SYNC) the same cycle of every run.
 """
 
 from __future__ import annotations
@@ -100,6 +102,34 @@ class Fault:
         return self.kind + (f" node {self.node}" if self.node is not None else "")
 
 
+def parse_fault(text: str) -> Fault:
+    """``KIND[:KEY=VALUE,...]`` → a :class:`Fault` (``emcy:node=2,code=0x2310``; values: true/false, integers,
+    0x.., numbers, else text); ConfigError naming what is wrong."""
+    kind, _, params = text.partition(":")
+    values: dict[str, object] = {}
+    for item in filter(None, params.split(",")):
+        key, eq, value = item.partition("=")
+        if not eq:
+            raise ConfigError(f"fault parameters are KEY=VALUE, got {item!r}")
+        values[key] = _value(value)
+    try:
+        return Fault(kind, **values)  # type: ignore[arg-type]
+    except TypeError:
+        raise ConfigError(f"fault {kind!r}: unknown parameter in {sorted(values)} (a Fault's fields: "
+                          f"{sorted(Fault.__dataclass_fields__)})") from None
+
+
+def _value(text: str) -> object:
+    if text in ("true", "false"):
+        return text == "true"
+    for parse in (lambda s: int(s, 0), float):
+        try:
+            return parse(text)
+        except ValueError:
+            pass
+    return text
+
+
 @dataclass
 class _Active:
     """A TPDO or heartbeat fault in effect."""
@@ -146,14 +176,15 @@ class FaultInjector:
         self.sensor = sensor
         self._send, self._send_error, self._now, self._applied = send, send_error, now, applied
         self._commands: queue.SimpleQueue[tuple[str, Callable[[], None]]] = queue.SimpleQueue()
+        self._scheduled: list[tuple[float, str, Callable[[], None]]] = []  #: (device time, name, action)
         self.active: list[_Active] = []
         self.late: list[tuple[float | None, Frame]] = []  #: (when due, or None: before the next TPDOs; frame)
 
     # ---------------------------------------------------------------- queued from any thread
 
-    def inject(self, fault: Fault) -> None:
-        """Queue ``fault``; ConfigError if its node is not a drive on this bus, or it needs a
-        sensor this bus does not have."""
+    def inject(self, fault: Fault, at: float | None = None) -> None:
+        """Queue ``fault`` (``at``: scheduled at that device time [s], :meth:`schedule`); ConfigError if its
+        node is not a drive on this bus, or it needs a sensor this bus does not have."""
         nodes = [d.node for d in self.drives]
         if fault.kind in DRIVE_FAULTS:
             if fault.node is None or fault.node not in nodes:
@@ -162,7 +193,18 @@ class FaultInjector:
             raise ConfigError(f"fault {fault.kind!r} takes no node")
         elif fault.kind.startswith("ati_") and self.sensor is None:
             raise ConfigError(f"fault {fault.kind!r} needs a sensor on this bus")
-        self._commands.put((fault.name, lambda: self._apply(fault)))
+        if at is None:
+            self._commands.put((fault.name, lambda: self._apply(fault)))
+        else:
+            self.schedule(at, fault.name, lambda: self._apply(fault))
+
+    def schedule(self, at: float, name: str, action: Callable[[], None]) -> None:
+        """Run ``action`` in the devices' thread when the first SYNC at or after device time ``at`` [s]
+        arrives, before the devices answer it (a fault at a given cycle; can-sim's ``--inject``); on a bus
+        without drives, at the first processing step at or after it."""
+        if not math.isfinite(at) or at < 0:
+            raise ConfigError(f"a fault is scheduled at a device time ≥ 0 s, got {at!r}")
+        self._commands.put((f"schedule {name} at {at:g} s", lambda: self._scheduled.append((at, name, action))))
 
     def clear(self, kind: str | None = None, node: int | None = None) -> None:
         """Queue the end of injected faults (all, or of one kind and/or node): TPDO and heartbeat
@@ -173,7 +215,7 @@ class FaultInjector:
     # ---------------------------------------------------------------- in the devices' thread
 
     def apply_queued(self) -> None:
-        """Apply what was queued."""
+        """Apply what was queued (on a bus without drives, which has no SYNC, the scheduled faults due too)."""
         while True:
             try:
                 name, command = self._commands.get_nowait()
@@ -181,6 +223,8 @@ class FaultInjector:
                 break
             command()
             self._applied.append(name)
+        if not self.drives:
+            self._run_due()
 
     def release_due(self, now: float) -> None:
         """Send the late frames due at ``now``."""
@@ -191,12 +235,23 @@ class FaultInjector:
                 self._send(frame)
 
     def at_sync(self) -> None:
-        """A SYNC arrived: forget the spent faults, send the TPDOs held for it."""
+        """A SYNC arrived: the scheduled faults due take effect, the spent ones are forgotten, the TPDOs
+        held for it are sent."""
+        self._run_due()
         self.active = [f for f in self.active if not f.spent]
         held = [f for t, f in self.late if t is None]
         self.late = [(t, f) for t, f in self.late if t is not None]
         for frame in held:
             self._send(frame)
+
+    def _run_due(self) -> None:
+        if self._scheduled:
+            now = self._now()
+            due = sorted((s for s in self._scheduled if s[0] <= now), key=lambda s: s[0])
+            self._scheduled = [s for s in self._scheduled if s[0] > now]
+            for _, name, action in due:
+                action()
+                self._applied.append(name)
 
     def next_due(self) -> float | None:
         """When the next late frame is due (clock time), or None."""
