@@ -341,7 +341,7 @@ def _joints(given: Any, errors: list[str]) -> list[dict[str, Any]]:
     if given is None:
         given = _PAPER_JOINTS
     if not isinstance(given, list) or not given or not all(isinstance(j, dict) for j in given):
-        errors.append(f"robot.joints: expected one [[robot.joints]] table per joint, got {given!r}"[:300])
+        errors.append(f"robot.joints: expected one [[robot.joints]] table per joint, got {_show(given)}")
         given = _PAPER_JOINTS
     if len(given) > MAX_JOINTS:
         errors.append(f"robot.joints: expected at most {MAX_JOINTS} joints, got {len(given)}")
@@ -368,7 +368,7 @@ def parse(data: dict[str, Any], source: str = "<config>") -> RunConfig:
         if section not in SCHEMA:
             errors.append(f"[{section}]: unknown table (allowed: {', '.join(SCHEMA)})")
         elif not isinstance(data[section], dict):
-            errors.append(f"{section}: expected a table [{section}], got {data[section]!r}")
+            errors.append(f"{section}: expected a table [{section}], got {_show(data[section])}")
     robot = data.get("robot", {})
     robot = dict(robot) if isinstance(robot, dict) else {}
     joints = _joints(robot.pop("joints", None), errors)
