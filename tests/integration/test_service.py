@@ -15,7 +15,6 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -54,16 +53,6 @@ def test_the_units_exposure_is_3_or_lower(tmp_path: Path) -> None:
     level = re.search(r"Overall exposure level for nldamp\.service: ([0-9.]+)", out.stdout)
     assert level, out.stdout + out.stderr
     assert float(level.group(1)) <= 3.0, out.stdout
-
-
-@pytest.fixture
-def notify_socket(tmp_path: Path) -> Iterator[tuple[str, socket.socket]]:
-    path = str(tmp_path / "notify")
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    sock.bind(path)
-    sock.settimeout(0.05)
-    yield path, sock
-    sock.close()
 
 
 def _drain(sock: socket.socket, seconds: float) -> list[str]:

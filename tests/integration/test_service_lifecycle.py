@@ -56,17 +56,6 @@ from tests.integration._zenoh import (
 NODES = (1, 2, 3)
 
 
-@pytest.fixture
-def notify(tmp_path: Path) -> Iterator[tuple[str, socket.socket]]:
-    """An AF_UNIX datagram socket standing in for systemd's $NOTIFY_SOCKET."""
-    path = str(tmp_path / "notify")
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    sock.bind(path)
-    sock.settimeout(0.1)
-    yield path, sock
-    sock.close()
-
-
 def _wait_ready(sock: socket.socket, alive: Callable[[], bool], timeout: float = 120.0) -> None:
     """Until READY=1 (the loop's first running cycle: backends open, drives enabled)."""
     end = time.monotonic() + timeout
@@ -103,14 +92,14 @@ WORK = 3.0  #: CPU seconds of the lockstep loop per window (≈ 7000 cycles here
 SLACK = 256 * 1024  #: what a bounded process may still move by in a window (allocator arenas, pages)
 
 
-def test_a_service_run_keeps_its_resident_size_flat(notify: tuple[str, socket.socket]) -> None:
+def test_a_service_run_keeps_its_resident_size_flat(notify_socket: tuple[str, socket.socket]) -> None:
     """The measure: VmRSS growth over two windows of equal *work* — CPU time of the process, which a lockstep loop
     turns into cycles at one rate whatever the machine's load (wall time would not) — one after the other, after
     READY. Memory that grows with the cycles grows as much in the second window as in the first; bounded memory
     may settle in the first, not in the second: the second may grow by at most a quarter of the first, or SLACK.
     The traces this replaced grew 10 MB per window (the plant's) and 1.5 MB (the measured force's, alone), well
     above both bounds; now the first window moves by 64 kB at most and the second by nothing."""
-    path, sock = notify
+    path, sock = notify_socket
     proc = _nldamp("run", "--until-stopped", "--lockstep", "--json", notify_path=path)
     try:
         _wait_ready(sock, lambda: proc.poll() is None)
@@ -160,8 +149,8 @@ class _Recording(ZenohSim):
         return super().apply(step)
 
 
-def test_sigterm_leaves_at_once_and_the_simulator_sees_disable(notify: tuple[str, socket.socket]) -> None:
-    path, sock = notify
+def test_sigterm_leaves_at_once_and_the_simulator_sees_disable(notify_socket: tuple[str, socket.socket]) -> None:
+    path, sock = notify_socket
     z, ep = listen_session()
     sim = _Recording(make_world(), z)
     proc = _nldamp("run", "--backend", "zenoh", "--connect", ep, "--lockstep", "--ideal", "--until-stopped",
@@ -183,10 +172,11 @@ def test_sigterm_leaves_at_once_and_the_simulator_sees_disable(notify: tuple[str
 # a device or peer lost ends the run; every other fault waits for a reset
 
 
-def test_a_killed_simulator_ends_the_run_within_a_few_periods_with_exit_1(notify: tuple[str, socket.socket]) -> None:
+def test_a_killed_simulator_ends_the_run_within_a_few_periods_with_exit_1(
+        notify_socket: tuple[str, socket.socket]) -> None:
     """The simulator's `kill -9` in a real-time run of 30 s: PEER_LOST, and the run ends at once (it went on,
     with no device, for the rest of its duration: 42.6 s)."""
-    path, sock = notify
+    path, sock = notify_socket
     simulator, ep = sim_process("--realtime", "--rate", "500")
     proc = _nldamp("run", "--backend", "zenoh", "--connect", ep, "--rate", "500", "--ideal", "--duration", "30",
                    "--json", notify_path=path)
@@ -231,11 +221,11 @@ def _ask(client: zenoh.Session, msg: dict[str, object]) -> None:
 
 
 @pytest.mark.parametrize(("enable", "code"), [(True, 0), (False, 1)])
-def test_sigterm_after_a_disable_and_enable_exits_0(notify: tuple[str, socket.socket], enable: bool,
+def test_sigterm_after_a_disable_and_enable_exits_0(notify_socket: tuple[str, socket.socket], enable: bool,
                                                     code: int) -> None:
     """The fault a disable latched, an enable (a reset) cleared: the run ends with none latched, exit 0 (it exited
     1); without the enable the fault is latched still: exit 1."""
-    path, sock = notify
+    path, sock = notify_socket
     proc = _nldamp("run", "--until-stopped", "--lockstep", "--ideal", "--zenoh-listen", ANY_PORT, "--json",
                    notify_path=path)
     try:
@@ -287,7 +277,7 @@ def _assert_closed(frames: list[can.Message], controlword: int) -> None:
 
 
 @contextlib.contextmanager
-def _can_service(notify: tuple[str, socket.socket], monkeypatch: pytest.MonkeyPatch, *extra: str) -> Iterator[
+def _can_service(notify_socket: tuple[str, socket.socket], monkeypatch: pytest.MonkeyPatch, *extra: str) -> Iterator[
         tuple[CanDevices, can.BusABC, Callable[[Callable[[], None], float], RunOutcome]]]:
     """`nldamp run --backend can --until-stopped` against the simulated devices served from a thread (as `nldamp
     can-sim`), lockstep at 500 Hz on a virtual bus; a monitor on the bus sees every frame. The third is
@@ -301,7 +291,7 @@ def _can_service(notify: tuple[str, socket.socket], monkeypatch: pytest.MonkeyPa
     stop = threading.Event()
     thread = threading.Thread(target=devices.serve, args=(stop, None, lambda: None), daemon=True)
     thread.start()
-    notify_path, sock = notify
+    notify_path, sock = notify_socket
     monkeypatch.setenv("NOTIFY_SOCKET", notify_path)
     previous = signal.signal(signal.SIGTERM, lambda *_: None)  # a SIGTERM after serve() returns: not pytest's end
 
@@ -339,11 +329,11 @@ def _can_service(notify: tuple[str, socket.socket], monkeypatch: pytest.MonkeyPa
         monitor.shutdown()
 
 
-def test_a_lost_drive_ends_the_run_after_quick_stop_then_nmt_reset(notify: tuple[str, socket.socket],
+def test_a_lost_drive_ends_the_run_after_quick_stop_then_nmt_reset(notify_socket: tuple[str, socket.socket],
                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
     """A drive's heartbeat stops (a drive gone): no reset can bring it back, the service run ends (systemd starts a
     new one, which sets the drives up again) — it cycled on, latched, with nobody able to clear it."""
-    with _can_service(notify, monkeypatch) as (devices, monitor, run):
+    with _can_service(notify_socket, monkeypatch) as (devices, monitor, run):
         outcome = run(lambda: devices.peers[0].inject("heartbeat_stop", node=3), 30.0)
         frames = _frames(monitor)
     assert outcome.fault is not None and outcome.fault.values["kind"] == "heartbeat_lost", outcome.fault
@@ -352,11 +342,11 @@ def test_a_lost_drive_ends_the_run_after_quick_stop_then_nmt_reset(notify: tuple
 
 
 def test_a_drive_fault_latches_the_service_until_a_reset_then_sigterm_disables(
-        notify: tuple[str, socket.socket], monkeypatch: pytest.MonkeyPatch) -> None:
+        notify_socket: tuple[str, socket.socket], monkeypatch: pytest.MonkeyPatch) -> None:
     """An EMCY: the service stays up with the arm stopped until a reset over Zenoh, then runs on; SIGTERM: disable
     voltage, SYNC, NMT reset communication, and no fault latched (exit 0)."""
     before = listening_ports(os.getpid())
-    with _can_service(notify, monkeypatch, "--zenoh-listen", ANY_PORT) as (devices, monitor, run):
+    with _can_service(notify_socket, monkeypatch, "--zenoh-listen", ANY_PORT) as (devices, monitor, run):
         def fault_then_reset() -> None:
             with _telemetry(own_endpoint(before)) as (client, states):
                 wait_for(lambda: "running" in states, timeout=30)
