@@ -25,7 +25,7 @@ from nldamp.errors import BackendError, ConfigError
 from nldamp.hal import registry
 from nldamp.hal.zenoh.backend import ZenohForceSensor, ZenohRobot
 from nldamp.hal.zenoh.session import open_session
-from nldamp.hal.zenoh.wire import Op, Step, decode_state, step_key, torque_key
+from nldamp.hal.zenoh.wire import Op, Step, alive_key, decode_state, step_key, torque_key
 from nldamp.model.planar import PlanarArm
 from nldamp.sim.scenario import Scenario
 from nldamp.sim.world import SimWorld
@@ -103,6 +103,9 @@ def test_a_simulator_refuses_a_robot_id_that_is_already_alive_and_says_so(tmp_pa
     first, second = client(ep), client(ep)
     sim = ZenohSim(make_world(), first)
     try:
+        # "already alive" is what the second session can see: the first token has to cross the router before a
+        # simulator on `second` can refuse it (CI once asked in the moment between, and got no reply)
+        wait_for(lambda: any(r.ok is not None for r in second.liveliness().get(alive_key("arm"), timeout=1.0)))
         world = make_world()
         with pytest.raises(ConfigError, match="robot 'arm' is already served by a simulator"):
             ZenohSim(world, second)
