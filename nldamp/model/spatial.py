@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -79,15 +80,7 @@ class SpatialArm:
         self._fid = int(m.getFrameId(tool_frame))  # type: ignore[attr-defined]
         self._n = int(m.nq)  # type: ignore[attr-defined]
         self._zero = np.zeros(self._n)
-        self._lower = np.tril_indices(self._n, -1)
-        inf = np.full(self._n, np.inf)
-
-        def given(v: Vec, fallback: Vec) -> Vec:
-            v = np.array(v, dtype=float)
-            return np.where(np.isfinite(v) & (np.abs(v) < 1e10) & (v != 0.0), v, fallback)
-
-        self.limits = JointLimits(given(m.lowerPositionLimit, -inf), given(m.upperPositionLimit, inf),  # type: ignore[attr-defined]
-                                  given(m.velocityLimit, inf), given(m.effortLimit, inf))  # type: ignore[attr-defined]
+        self.limits = _limits(m)
 
     # -------------------------------------------------------------------- constructors
 
@@ -97,6 +90,8 @@ class SpatialArm:
         """An arm from a URDF file. ``lock``: joints held at their neutral value (e.g. a gripper's
         fingers, through ``pin.buildReducedModel``); ``gravity`` [m/s²] in the base frame (default −9.81 z)."""
         _require_pin()
+        if not Path(path).is_file():
+            raise ModelError(f"cannot load URDF {str(path)!r}: no such file")
         try:
             model = pin.buildModelFromUrdf(str(path))
         except (OSError, ValueError, RuntimeError) as exc:
@@ -124,17 +119,18 @@ class SpatialArm:
     def terms(self, q: Vec, qd: Vec) -> SpatialTerms:
         q, qd = self._q("q", q), self._q("qd", qd)
         model, data, fid = self.model, self._data, self._fid
-        pin.computeAllTerms(model, data, q, qd)  # M (upper triangle), nle, joint Jacobians, placements
-        M = data.M.copy()
-        M[self._lower] = M.T[self._lower]
-        nle = data.nle.copy()
-        pin.forwardKinematics(model, data, q, qd, self._zero)  # accelerations at q̈ = 0
+        # only what the law needs, not computeAllTerms (which adds the centroidal terms, the energies and the
+        # CoM, and whose M must be mirrored in numpy): about half the time (docs/models.md)
+        pin.forwardKinematics(model, data, q, qd, self._zero)  # placements, velocities, accelerations at q̈ = 0
+        pin.computeJointJacobians(model, data)  # from those placements
         frame = pin.updateFramePlacement(model, data, fid)
         world = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         J = pin.getFrameJacobian(model, data, fid, world)
-        acc = pin.getFrameClassicalAcceleration(model, data, fid, world)
-        return SpatialTerms(frame.rotation.copy(), frame.translation.copy(), J,
-                            np.concatenate([acc.linear, acc.angular]), M, nle)
+        acc = pin.getFrameClassicalAcceleration(model, data, fid, world).vector  # (linear; angular), a copy
+        R, p = frame.rotation.copy(), frame.translation.copy()  # read before crba and rnea overwrite data
+        M = pin.crba(model, data, q).copy()  # the binding mirrors the upper triangle: M is symmetric
+        nle = pin.nonLinearEffects(model, data, q, qd).copy()
+        return SpatialTerms(R, p, J, acc, M, nle)
 
     def tool_pose(self, q: Vec) -> tuple[Mat, Vec]:
         """(R_base_tool, p_base_tool) at q."""
@@ -148,8 +144,25 @@ class SpatialArm:
     def points(self, q: Vec) -> Mat:
         """The joint origins from the base out, then the tool point (n + 2, 3) [m]: a stick figure of the arm."""
         pin.framesForwardKinematics(self.model, self._data, self._q("q", q))
-        joints = [self._data.oMi[j].translation for j in range(1, self.model.njoints)]
+        joints = [self._data.oMi[j].translation for j in range(1, self.model.njoints)]  # type: ignore[attr-defined]
         return np.array([np.zeros(3), *joints, self._data.oMf[self._fid].translation])
+
+
+def _limits(m: object) -> JointLimits:
+    """The URDF's limits, inf where it gives none: urdfdom reads an absent lower and upper as 0 and 0 (a range of
+    zero width, which no moving joint has) and Pinocchio gives ±max or inf for a joint without limits; effort and
+    velocity 0 mean none."""
+    lo = np.array(m.lowerPositionLimit, dtype=np.float64)  # type: ignore[attr-defined]
+    hi = np.array(m.upperPositionLimit, dtype=np.float64)  # type: ignore[attr-defined]
+    some = np.isfinite(lo) & np.isfinite(hi) & (np.abs(lo) < 1e10) & (np.abs(hi) < 1e10) & ((lo != 0) | (hi != 0))
+    inf = np.full(lo.shape, np.inf)
+
+    def rate(given: object) -> Vec:
+        v = np.array(given, dtype=np.float64)
+        return np.where(np.isfinite(v) & (v > 0.0) & (v < 1e10), v, inf)
+
+    return JointLimits(np.where(some, lo, -inf), np.where(some, hi, inf), rate(m.velocityLimit),  # type: ignore[attr-defined]
+                       rate(m.effortLimit))  # type: ignore[attr-defined]
 
 
 def _reduced(model: object, lock: Sequence[str]) -> object:
@@ -157,8 +170,11 @@ def _reduced(model: object, lock: Sequence[str]) -> object:
         return model
     ids = []
     for j in lock:
-        if not model.existJointName(j):  # type: ignore[attr-defined]
-            raise ModelError(f"joint {j!r} to lock is not in the model")
+        # "universe" is joint 0, the base: Pinocchio would lock nothing and say nothing
+        if not model.existJointName(j) or model.getJointId(j) == 0:  # type: ignore[attr-defined]
+            raise ModelError(f"joint {j!r} to lock is not a joint of the model")
+        if model.getJointId(j) in ids:  # type: ignore[attr-defined]
+            raise ModelError(f"joint {j!r} to lock is named twice")
         ids.append(model.getJointId(j))  # type: ignore[attr-defined]
     return pin.buildReducedModel(model, ids, pin.neutral(model))
 

@@ -20,7 +20,8 @@ PACKAGE = ROOT / "nldamp"
 LINT = Path(sys.executable).with_name("lint-imports")
 
 #: the optional extras a function may import when it needs them (pyproject.toml's extras), and what for
-OPTIONAL = {"matplotlib": "plot", "pinocchio": "pinocchio", "mcap": "monitor", "rich": "monitor"}
+OPTIONAL = {"matplotlib": "plot", "pinocchio": "pinocchio", "mcap": "monitor", "rich": "monitor",
+            "example_robot_data": "robots"}
 
 
 def lint(root: Path, contract: str | None = None) -> subprocess.CompletedProcess[str]:
