@@ -1,6 +1,6 @@
 """Arms in space: any URDF arm through Pinocchio, its tool frame in SE(3).
 
-What the SE(3) controller (:mod:`nldamp.control.spatial`) and plant (:mod:`nldamp.sim.spatial_plant`)
+What the SE(3) controller (``nldamp.control.spatial``) and plant (``nldamp.sim.spatial_plant``)
 need of an arm, from one Pinocchio evaluation: the tool pose (R, p) in the base frame, the tool frame's
 6 × n Jacobian and J̇q̇ (the frame's classical acceleration at q̈ = 0), M(q) and the nonlinear effects
 C(q, q̇) + G(q).
