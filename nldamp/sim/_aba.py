@@ -137,7 +137,8 @@ def _cross_into(a0: float, a1: float, a2: float, b0: float, b1: float, b2: float
 def _kinematics(q: Vec, qd: Vec, parent: np.ndarray, rot: Mat, pos: Mat, axis: Mat, prismatic: np.ndarray,
                 mass: Vec, com: Mat, inertia: Mat, work: Work) -> None:
     """ABA's first pass: placements, motion subspaces, velocities, bias accelerations, body inertias
-    and bias forces, all in the world frame."""
+    and bias forces, all in the world frame. One function on purpose: split into helpers (placement,
+    body inertia) the plant measured 10–25 % slower (array arguments passed per call)."""
     oR, op, S, v, c, IA, pA = work[0], work[1], work[2], work[3], work[4], work[5], work[6]
     tmp = work[11]
     Rq, liR, Iw, T = tmp[0:3], tmp[3:6], tmp[6:9], tmp[9:12]
@@ -255,45 +256,43 @@ def aba_into(q: Vec, qd: Vec, tau: Vec, cp: Vec, parent: np.ndarray, rot: Mat, p
     pA[j, 4] += F[4] + p[2] * F[0] - p[0] * F[2]
     pA[j, 5] += F[5] + p[0] * F[1] - p[1] * F[0]
     for i in range(n - 1, -1, -1):  # second pass: articulated inertias towards the base
-        Ui, Si, Ii, pi, ci = U[i], S[i], IA[i], pA[i], c[i]
+        # (plain 2-D indexing, no row views: a view costs a reference count in the loop)
         dU = du = 0.0
         for r in range(6):
             acc = 0.0
             for s in range(6):
-                acc += Ii[r, s] * Si[s]
-            Ui[r] = acc
-            dU += Si[r] * acc
-            du += Si[r] * pi[r]
+                acc += IA[i, r, s] * S[i, s]
+            U[i, r] = acc
+            dU += S[i, r] * acc
+            du += S[i, r] * pA[i, r]
         D[i] = dU + armature[i]
         u[i] = tau[i] - du
         k = parent[i]
         if k >= 0:
             Uc = 0.0
             for r in range(6):
-                Uc += Ui[r] * ci[r]
-            Ik, pk = IA[k], pA[k]
+                Uc += U[i, r] * c[i, r]
             inv = 1.0 / D[i]
             for r in range(6):
-                a_r = Ui[r] * inv
+                a_r = U[i, r] * inv
                 Ic = 0.0
                 for s in range(6):
-                    Ik[r, s] += Ii[r, s] - a_r * Ui[s]
-                    Ic += Ii[r, s] * ci[s]
-                pk[r] += pi[r] + Ic + a_r * (u[i] - Uc)
+                    IA[k, r, s] += IA[i, r, s] - a_r * U[i, s]
+                    Ic += IA[i, r, s] * c[i, s]
+                pA[k, r] += pA[i, r] + Ic + a_r * (u[i] - Uc)
     a = c  # third pass: accelerations from the base out, in place of the bias accelerations
     for i in range(n):
-        ai = a[i]
         k = parent[i]
         if k >= 0:
             for r in range(6):
-                ai[r] += a[k, r]
+                a[i, r] += a[k, r]
         else:  # the base accelerates against gravity
-            ai[0] -= gravity[0]
-            ai[1] -= gravity[1]
-            ai[2] -= gravity[2]
+            a[i, 0] -= gravity[0]
+            a[i, 1] -= gravity[1]
+            a[i, 2] -= gravity[2]
         Ua = 0.0
         for r in range(6):
-            Ua += U[i, r] * ai[r]
+            Ua += U[i, r] * a[i, r]
         qdd[i] = (u[i] - Ua) / D[i]
         for r in range(6):
-            ai[r] += S[i, r] * qdd[i]
+            a[i, r] += S[i, r] * qdd[i]
