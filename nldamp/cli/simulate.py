@@ -11,10 +11,13 @@ from pathlib import Path
 
 import numpy as np
 
-from nldamp.app import study
+from nldamp.app import spatial_study, study
 from nldamp.cli.common import Subparsers, add_scenario_args, controller_spec, defaults, number, study_spec, table
 from nldamp.control.controller import PRESETS
+from nldamp.errors import NldampError
+from nldamp.model.robots import ROBOTS as ROBOT_NAMES
 from nldamp.sim.scenario import SimResult
+from nldamp.sim.spatial_scenario import MODES, SpatialResult
 
 
 def add_parser(subparsers: Subparsers[argparse.ArgumentParser], summary: str) -> argparse.ArgumentParser:
@@ -27,6 +30,12 @@ def add_parser(subparsers: Subparsers[argparse.ArgumentParser], summary: str) ->
     p.add_argument("--rate", type=number("rate [Hz]", 0.0), default=None, metavar="HZ",
                    help="control rate [Hz], a divisor of the 10 kHz plant rate (default: the plant "
                         "rate, i.e. the paper's continuous-time study); e.g. 1000 or 500 as on a CAN bus")
+    p.add_argument("--robot", choices=["paper", *(r for r in ROBOT_NAMES if r != "paper")], default="paper",
+                   help="the arm: the paper's planar arm (default), or a UR5 or a Panda pressing on a table in "
+                        "SE(3) (docs/se3.md; needs 'nldamp[robots]'; --rate defaults to 1000 Hz there)")
+    p.add_argument("--variant", choices=list(MODES), default="A",
+                   help="with --robot ur5|panda: A, the tool face parallel to the table; B, tilted by --tilt "
+                        "[rad] to it, k_τ = 50 N m/rad and the in-plane moments controlled to 0 (default A)")
     p.add_argument("--config", default=None, metavar="FILE.toml",
                    help="the arm ([robot]) and task ([task] force, gap, tilt, stiffness) of a service config")
     p.add_argument("--out", metavar="DIR", default=None,
@@ -47,6 +56,8 @@ def _progress(result: SimResult, seconds: float) -> str:
 
 def main(args: argparse.Namespace) -> int:
     names = list(PRESETS) if args.controller == "all" else [args.controller]
+    if args.robot != "paper":
+        return _robot(args, names)
     task, _ = study_spec(args, defaults(add_parser))
     specs = {name: replace(task, controller=controller_spec(args, name)) for name in names}
     results: dict[str, SimResult] = {}
@@ -65,6 +76,39 @@ def main(args: argparse.Namespace) -> int:
         print(json.dumps(study.payload(results), indent=2))
     else:
         print(table(results))
+        if write:
+            print(f"\nwrote CSV{'' if args.no_plots else ', PNG'} and metrics.json to {out}/")
+    return 0
+
+
+def _robot(args: argparse.Namespace, names: list[str]) -> int:
+    """``--robot ur5|panda``: the SE(3) study (nldamp.sim.spatial_scenario) with the paper's controllers."""
+    given = defaults(add_parser)
+    bad = [k for k in ("config", "ka", "kv", "alpha", "sigma", "horizon") if getattr(args, k) != given[k]]
+    if bad:
+        raise NldampError(f"--robot {args.robot} runs the paper's gains on the fixed scenario of docs/se3.md; drop "
+                          f"{', '.join('--' + k for k in bad)}")
+    tilt = {} if args.tilt == given["tilt"] else {"tilt": args.tilt}
+    sc = spatial_study.scenario(args.robot, args.variant, gap=args.gap, force=args.force, k_f=args.stiffness,
+                                duration=args.duration, **tilt)
+    rate = 1000.0 if args.rate is None else args.rate
+    results: dict[str, SpatialResult] = {}
+    for name in names:
+        if not args.json:
+            print(f"simulating {name} on the {args.robot} …", file=sys.stderr, flush=True)
+        t0 = time.perf_counter()
+        results.update(spatial_study.run(sc, [name], rate))
+        if not args.json:
+            print(f"  {results[name].t[-1]:g} s simulated in {time.perf_counter() - t0:.2f} s (control at "
+                  f"{rate:g} Hz)", file=sys.stderr)
+    write = args.out is not None or not args.json
+    out = Path(args.out or "nldamp-out")
+    if write:
+        spatial_study.write(results, out, figures=not args.no_plots)
+    if args.json:
+        print(json.dumps(spatial_study.payload(results), indent=2))
+    else:
+        print(spatial_study.table(results))
         if write:
             print(f"\nwrote CSV{'' if args.no_plots else ', PNG'} and metrics.json to {out}/")
     return 0

@@ -3,7 +3,7 @@ lifted to SE(3), with optional normal damping and regularised Coulomb friction.
 
 The surface is the plane through ``point`` with inward unit normal n (pointing into the workpiece).
 With the tool point p, its velocity v, the tool's rotation R (base ← tool) and the tool face's outward
-normal a = R · face, the penetration is d = n·(p − point) and
+normal a = R · face, the penetration is d = n·(p − point) and::
 
     d ≤ 0:  F_s = 0                                                          (no contact, no force)
     d > 0:  F_n = max(k_f d + d_f ḋ, 0)                                      (never pulls)
