@@ -13,10 +13,10 @@ from typing import Any
 import numpy as np
 
 from nldamp.app import spatial_plots
-from nldamp.app.study import gains_dict
+from nldamp.app.study import gains_dict, writing
 from nldamp.control.controller import PRESETS
 from nldamp.control.force_loop import ForceLaw
-from nldamp.errors import ConfigError, NldampError
+from nldamp.errors import ConfigError
 from nldamp.model.robots import load_robot
 from nldamp.sim.spatial_scenario import SpatialResult, SpatialScenario, simulate_spatial, table_scenario
 
@@ -72,14 +72,10 @@ def write_csv(result: SpatialResult, path: Path) -> None:
 def write(results: Mapping[str, SpatialResult], out: Path, figures: bool) -> None:
     """Into ``out``: a CSV per controller and metrics.json; with ``figures``, F_n, the drift and orientation
     error against time, and the arm in 3-D (the nonlinear controller's run, else the first)."""
-    try:
-        out.mkdir(parents=True, exist_ok=True)
+    with writing(out):
         for name, r in results.items():
             write_csv(r, out / f"{name}.csv")
         (out / "metrics.json").write_text(json.dumps(payload(results), indent=2) + "\n")
-    except OSError as exc:
-        raise NldampError(f"cannot write the results to {out}: {exc.strerror or exc}; choose another output "
-                          "directory") from exc
     if figures:
         spatial_plots.responses(results, out)
         name = "nonlinear_damping" if "nonlinear_damping" in results else next(iter(results))

@@ -7,7 +7,8 @@ figures (Figs. 3–7), all in :func:`write` — built here, printed by :mod:`nld
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -65,17 +66,24 @@ def write_csv(result: SimResult, path: Path) -> None:
     np.savetxt(path, data, delimiter=",", header=",".join(cols), comments="", fmt="%.9g")
 
 
-def write(results: Mapping[str, SimResult], out: Path, figures: bool) -> None:
-    """Into ``out``: a CSV per controller and metrics.json; with ``figures``, the force responses
-    (Figs. 5–7) and the arm snapshots (Figs. 3–4) of the nonlinear controller (else the first)."""
+@contextmanager
+def writing(out: Path) -> Iterator[None]:
+    """Make the directory ``out`` for the writes inside; an OSError there is a clear NldampError."""
     try:
         out.mkdir(parents=True, exist_ok=True)
-        for name, r in results.items():
-            write_csv(r, out / f"{name}.csv")
-        (out / "metrics.json").write_text(json.dumps(payload(results), indent=2) + "\n")
+        yield
     except OSError as exc:
         msg = f"cannot write the results to {out}: {exc.strerror or exc}; choose another output directory"
         raise NldampError(msg) from exc
+
+
+def write(results: Mapping[str, SimResult], out: Path, figures: bool) -> None:
+    """Into ``out``: a CSV per controller and metrics.json; with ``figures``, the force responses
+    (Figs. 5–7) and the arm snapshots (Figs. 3–4) of the nonlinear controller (else the first)."""
+    with writing(out):
+        for name, r in results.items():
+            write_csv(r, out / f"{name}.csv")
+        (out / "metrics.json").write_text(json.dumps(payload(results), indent=2) + "\n")
     if figures:
         plots.force_responses(results, out)
         arm_name = "nonlinear_damping" if "nonlinear_damping" in results else next(iter(results))

@@ -6,8 +6,10 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -68,17 +70,7 @@ def main(args: argparse.Namespace) -> int:
         results[name] = study.simulate_spec(spec)
         if not args.json:
             print(_progress(results[name], time.perf_counter() - t0), file=sys.stderr)
-    write = args.out is not None or not args.json
-    out = Path(args.out or "nldamp-out")
-    if write:
-        study.write(results, out, figures=not args.no_plots)
-    if args.json:
-        print(json.dumps(study.payload(results), indent=2))
-    else:
-        print(table(results))
-        if write:
-            print(f"\nwrote CSV{'' if args.no_plots else ', PNG'} and metrics.json to {out}/")
-    return 0
+    return _emit(args, results, study.write, study.payload, table)
 
 
 def _robot(args: argparse.Namespace, names: list[str]) -> int:
@@ -101,14 +93,20 @@ def _robot(args: argparse.Namespace, names: list[str]) -> int:
         if not args.json:
             print(f"  {results[name].t[-1]:g} s simulated in {time.perf_counter() - t0:.2f} s (control at "
                   f"{rate:g} Hz)", file=sys.stderr)
-    write = args.out is not None or not args.json
+    return _emit(args, results, spatial_study.write, spatial_study.payload, spatial_study.table)
+
+
+def _emit(args: argparse.Namespace, results: Any, write: Callable[..., None], payload: Callable[[Any], Any],
+          table: Callable[[Any], str]) -> int:
+    """The results written to --out (by default unless --json) and printed: the table, or the JSON payload."""
+    files = args.out is not None or not args.json
     out = Path(args.out or "nldamp-out")
-    if write:
-        spatial_study.write(results, out, figures=not args.no_plots)
+    if files:
+        write(results, out, figures=not args.no_plots)
     if args.json:
-        print(json.dumps(spatial_study.payload(results), indent=2))
+        print(json.dumps(payload(results), indent=2))
     else:
-        print(spatial_study.table(results))
-        if write:
+        print(table(results))
+        if files:
             print(f"\nwrote CSV{'' if args.no_plots else ', PNG'} and metrics.json to {out}/")
     return 0

@@ -122,8 +122,8 @@ class Plant:
         self._m = np.array(arm.masses)
         self._l = np.array(arm.lengths)
         self._cp = workpiece.params()
-        self.q = _joint_vector("q0", q0, n)
-        self.qd = _joint_vector("qd0", np.zeros(n) if qd0 is None else qd0, n)
+        self.q = joint_vector("q0", q0, n)
+        self.qd = joint_vector("qd0", np.zeros(n) if qd0 is None else qd0, n)
         self.steps = 0
         self.wrench = workpiece.wrench(arm.pose(self.q))
 
@@ -162,7 +162,8 @@ class Plant:
                           np.tile(self.wrench, (steps, 1)))
 
 
-def _joint_vector(name: str, value: ArrayLike, n: int) -> Vec:
+def joint_vector(name: str, value: ArrayLike, n: int) -> Vec:
+    """``value`` as n finite joint values (ConfigError naming ``name`` if not)."""
     arr = np.array(value, dtype=float)
     if arr.shape != (n,) or not np.all(np.isfinite(arr)):
         raise ConfigError(f"{name} must be {n} finite joint values, got {value!r}")

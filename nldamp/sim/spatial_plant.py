@@ -30,7 +30,7 @@ from nldamp.model.base import Mat, Vec
 from nldamp.model.spatial import SpatialArm
 from nldamp.sim._aba import Chain, aba_into, workspace
 from nldamp.sim.plane_contact import NO_CONTACT, PlaneContact
-from nldamp.sim.plant import MAX_STEP, PlantSteps
+from nldamp.sim.plant import MAX_STEP, PlantSteps, joint_vector
 
 __all__ = ["SpatialPlant"]
 
@@ -94,8 +94,8 @@ class SpatialPlant:
         self._args = self._chain.kernel_args()
         self._cp = NO_CONTACT.copy() if contact is None else contact.params()
         n = arm.n_joints
-        self.q = _joint_vector("q0", q0, n)
-        self.qd = _joint_vector("qd0", np.zeros(n) if qd0 is None else qd0, n)
+        self.q = joint_vector("q0", q0, n)
+        self.qd = joint_vector("qd0", np.zeros(n) if qd0 is None else qd0, n)
         self.steps = 0
         self.wrench = self._wrench_at(self.q, self.qd)
 
@@ -147,9 +147,3 @@ class SpatialPlant:
         return PlantSteps(t, np.tile(self.q, (steps, 1)), np.zeros((steps, self.q.shape[0])),
                           np.tile(self.wrench, (steps, 1)))
 
-
-def _joint_vector(name: str, value: ArrayLike, n: int) -> Vec:
-    arr = np.array(value, dtype=float)
-    if arr.shape != (n,) or not np.all(np.isfinite(arr)):
-        raise ConfigError(f"{name} must be {n} finite joint values, got {value!r}")
-    return arr
