@@ -122,13 +122,16 @@ def recording_plots(recording: Any, out: Path) -> list[Path]:
             continue
         t = r.t - r.t[0]
         fig, axes = plt.subplots(4, 1, figsize=(9, 10), sharex=True, constrained_layout=True)
-        for i, (name, color) in enumerate(zip(("F_x [N]", "F_y [N]", "τ_z [N m]"), ("tab:blue", "tab:orange",
-                                                                                     "tab:green"), strict=True)):
+        planar = r.arrays["f_meas"].shape[1] == 3  # else SE(3): (F; τ), F_r and ρ in the task frame's axes
+        wrench = ("F_x [N]", "F_y [N]", "τ_z [N m]") if planar else \
+            ("F_x [N]", "F_y [N]", "F_z [N]", "τ_x [N m]", "τ_y [N m]", "τ_z [N m]")
+        colors = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")
+        for i, (name, color) in enumerate(zip(wrench, colors, strict=False)):
             axes[0].plot(t, r.arrays["f_meas"][:, i], color=color, lw=1.1, label=f"{name} measured")
             axes[0].plot(t, r.arrays["f_ref"][:, i], color=color, lw=0.9, ls="--", label=f"{name} reference")
-        axes[0].set_ylabel("wrench")
+        axes[0].set_ylabel("wrench" if planar else "wrench (measured: base axes; reference: task axes)")
         axes[0].legend(fontsize=7, ncol=3)
-        for i, name in enumerate(("x", "y", "φ")):
+        for i, name in enumerate(("x", "y", "φ") if planar else ("x", "y", "z", "rx", "ry", "rz")):
             axes[1].plot(t, r.arrays["rho"][:, i], lw=1.0, label=f"ρ_{name}")
         axes[1].set_ylabel("ρ [N s/m]")
         axes[1].legend(fontsize=7)

@@ -33,7 +33,7 @@ import numpy as np
 from nldamp.errors import ConfigError, NldampError
 from nldamp.hal.zenoh.wire import key
 from nldamp.runtime.faultlog import FAULT_FORMAT
-from nldamp.runtime.record import PUBLISHED, FtStatus, LoopState, from_columns, jsonable
+from nldamp.runtime.record import JOINTS, PUBLISHED, TASK_AXES, FtStatus, LoopState, from_columns, jsonable
 
 _NUMBER_OR_NULL = {"type": ["number", "null"]}
 TELEMETRY_SCHEMA = {
@@ -148,8 +148,9 @@ def _number(v: Any, null: bool = True) -> bool:
     return (v is None and null) or (isinstance(v, int | float) and not isinstance(v, bool))
 
 
-def _telemetry_problem(m: Any, joints: int | None) -> str | None:
-    """What is wrong with one telemetry message (None: nothing), ``joints`` the width of q seen before."""
+def _telemetry_problem(m: Any, joints: int | None, axes: int | None = None) -> str | None:
+    """What is wrong with one telemetry message (None: nothing), ``joints`` the width of q and ``axes`` that of
+    the task fields (3 planar, 6 in SE(3)) seen before."""
     if not isinstance(m, dict):
         return "not a JSON object"
     missing = [k for k in ("cycle", "t", "state", "ft", "period_error", "compute", *(n for n, _ in PUBLISHED))
@@ -163,10 +164,14 @@ def _telemetry_problem(m: Any, joints: int | None) -> str | None:
     if not (_number(m["period_error"]) and _number(m["compute"])):
         return "period_error or compute is not a number"
     n = joints if joints is not None else len(m["q"]) if isinstance(m["q"], list) else -1
+    f = m["f_meas"]
+    a = axes if axes is not None else len(f) if isinstance(f, list) and len(f) in TASK_AXES else 3
     for name, size in PUBLISHED:
-        v, want = m[name], n if size is None else size
+        v, want = m[name], n if size == JOINTS else a
         if not (isinstance(v, list) and len(v) == want and all(map(_number, v))):
-            return f"{name} is not {want} numbers" + (" (as many as the joints before)" if size is None else "")
+            before = " (as many as the joints before)" if size == JOINTS else \
+                " (as many as the task axes before)" if axes is not None else ""
+            return f"{name} is not {want} numbers{before}"
     return None
 
 
@@ -278,8 +283,8 @@ def read_recording(path: str | Path) -> Recording:
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise _damaged(p, f"message {i} on /nldamp/{robot}/{kind}", exc) from None
         got = rows.setdefault(robot, []) if kind == "telemetry" else faults.setdefault(robot, [])
-        joints = len(got[0]["q"]) if kind == "telemetry" and got else None
-        problem = _telemetry_problem(msg, joints) if kind == "telemetry" else _fault_problem(msg)
+        joints, axes = (len(got[0]["q"]), len(got[0]["f_meas"])) if kind == "telemetry" and got else (None, None)
+        problem = _telemetry_problem(msg, joints, axes) if kind == "telemetry" else _fault_problem(msg)
         if problem is not None:
             raise _damaged(p, f"message {i} on /nldamp/{robot}/{kind}", problem)
         got.append(msg)

@@ -10,8 +10,9 @@ the last cycles of the ring buffer), encoded and sent by a thread of its own
 the one the loop is stopping or stopped for — so a monitor that connects later sees it too (none while running).
 
 Layout (version 1, little-endian): u8 magic 0x54, u8 version, u8 n (joints), u8 state code,
-u8 F/T status code, 3 pad bytes, u64 cycle, f64 t [s], f64 period error [s], f64 compute [s], then
-f64 arrays q[n], q̇[n], F_s raw[3], F_s filtered[3], F_r[3], ρ[3], p_r[3], τ[n]. NaN where the cycle
+u8 F/T status code, u8 m (task axes: 3 planar, 6 in SE(3); 0, as senders before SE(3) left the byte, is 3),
+2 pad bytes, u64 cycle, f64 t [s], f64 period error [s], f64 compute [s], then
+f64 arrays q[n], q̇[n], F_s raw[m], F_s filtered[m], F_r[m], ρ[m], p_r[m], τ[n]. NaN where the cycle
 had nothing (as in the ring buffer). :func:`decode_telemetry` reads it back.
 """
 
@@ -26,11 +27,11 @@ import zenoh
 from nldamp._validate import whole
 from nldamp.hal.zenoh.wire import VERSION, ZenohError, key
 from nldamp.runtime.faultlog import FaultFollower
-from nldamp.runtime.record import PUBLISHED, FtStatus, LoopState
+from nldamp.runtime.record import JOINTS, PUBLISHED, TASK_AXES, FtStatus, LoopState
 from nldamp.runtime.safety import Fault
 
 MAGIC = 0x54  # "T"
-_HEAD = struct.Struct("<BBBBB3xQddd")
+_HEAD = struct.Struct("<BBBBBB2xQddd")
 STATES = tuple(LoopState)  #: the wire's state byte is the index in these
 FT_STATUS = tuple(FtStatus)
 _LATCHED = (LoopState.STOPPING, LoopState.STOPPED)  #: the states in which the loop's last fault holds it
@@ -45,8 +46,8 @@ def fault_key(robot: str) -> str:
 
 
 def encode_telemetry(row: np.void) -> bytes:
-    n = int(row["q"].shape[0])
-    head = _HEAD.pack(MAGIC, VERSION, n, STATES.index(str(row["state"])), FT_STATUS.index(str(row["ft"])),
+    n, m = int(row["q"].shape[0]), int(row["f_meas"].shape[0])
+    head = _HEAD.pack(MAGIC, VERSION, n, STATES.index(str(row["state"])), FT_STATUS.index(str(row["ft"])), m,
                       int(row["cycle"]), float(row["t"]), float(row["period_error"]), float(row["compute"]))
     return head + np.concatenate([np.asarray(row[name], dtype="<f8").ravel() for name, _ in PUBLISHED]).tobytes()
 
@@ -54,10 +55,12 @@ def encode_telemetry(row: np.void) -> bytes:
 def decode_telemetry(data: bytes) -> dict[str, Any]:
     if len(data) < _HEAD.size or data[0] != MAGIC or data[1] != VERSION:
         raise ZenohError(f"not a version {VERSION} telemetry sample ({len(data)} bytes, starts {data[:2].hex()})")
-    _, _, n, state, ft, cycle, t, period_error, compute = _HEAD.unpack_from(data)
-    sizes = [n if size is None else size for _, size in PUBLISHED]
-    if len(data) != _HEAD.size + 8 * sum(sizes) or state >= len(STATES) or ft >= len(FT_STATUS):
-        raise ZenohError(f"telemetry sample of {len(data)} bytes does not fit {n} joints")
+    _, _, n, state, ft, m, cycle, t, period_error, compute = _HEAD.unpack_from(data)
+    m = m or 3
+    sizes = [n if size == JOINTS else m for _, size in PUBLISHED]
+    if m not in TASK_AXES or len(data) != _HEAD.size + 8 * sum(sizes) or state >= len(STATES) \
+            or ft >= len(FT_STATUS):
+        raise ZenohError(f"telemetry sample of {len(data)} bytes does not fit {n} joints and {m} task axes")
     values = np.frombuffer(data, dtype="<f8", offset=_HEAD.size)
     out: dict[str, Any] = {"cycle": cycle, "t": t, "period_error": period_error, "compute": compute,
                            "state": str(STATES[state]), "ft": str(FT_STATUS[ft])}

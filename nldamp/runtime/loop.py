@@ -21,21 +21,23 @@ import queue
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from nldamp._validate import positive, whole
 from nldamp.clock import Clock
-from nldamp.control.controller import ControlOutput, ForceController
+from nldamp.control.controller import ForceController
+from nldamp.control.spatial import SpatialForceController
+from nldamp.control.task import TaskController, TaskOutput, TaskTerms
 from nldamp.errors import BackendError, ConfigError, DeviceFault, DeviceLost, PeerLost, SensorFault, StaleData
 from nldamp.ft.chain import TaskWrench, WrenchChain
-from nldamp.ft.frames import planar_tool_pose
 from nldamp.hal.base import ForceSensor, Robot
-from nldamp.model.base import DynamicsTerms, Vec
+from nldamp.model.base import Vec
 from nldamp.runtime.record import FtStatus, LoopState, cycle_dtype
 from nldamp.runtime.safety import Fault, FaultCode, SafeStop, SafetyLimits, check_state, check_wrench, saturated
+from nldamp.runtime.tasks import task_controller
 from nldamp.types import JointState, Wrench
 
 log = logging.getLogger(__name__)
@@ -161,20 +163,26 @@ class LoopReport:
 class ControlLoop:
     """Runs ``controller`` on ``robot`` and ``sensor`` at a fixed rate on ``clock``."""
 
-    def __init__(self, robot: Robot, sensor: ForceSensor, controller: ForceController, chain: WrenchChain,
+    def __init__(self, robot: Robot, sensor: ForceSensor,
+                 controller: ForceController | SpatialForceController | TaskController, chain: WrenchChain,
                  clock: Clock, limits: SafetyLimits, config: LoopConfig | None = None,
                  observer: Callable[[np.void], None] | None = None) -> None:
-        self.robot, self.sensor, self.controller, self.chain = robot, sensor, controller, chain
+        self.controller: TaskController = task_controller(controller)
+        self.robot, self.sensor, self.chain = robot, sensor, chain
         self.clock, self.limits = clock, limits
         self.config = config or LoopConfig()
-        if abs(controller.period - self.config.period) > 1e-12:
-            raise ConfigError(f"controller period {controller.period} s differs from the loop's "
+        if abs(self.controller.period - self.config.period) > 1e-12:
+            raise ConfigError(f"controller period {self.controller.period} s differs from the loop's "
                               f"{self.config.period} s")
+        self.task_dim = self.controller.task_dim  #: the axes of F_r and of the task wrench (3 planar, 6 in SE(3))
+        if tuple(chain.params.components) != tuple(self.controller.components):
+            raise ConfigError(f"the F/T chain selects components {chain.params.components} of the wrench, the "
+                              f"controller's task needs {self.controller.components}")
         self.observer = observer
         self.state = LoopState.IDLE
         self.report = LoopReport()
         n = robot.n_joints
-        self._ring = np.zeros(self.config.history, dtype=cycle_dtype(n))
+        self._ring = np.zeros(self.config.history, dtype=cycle_dtype(n, self.task_dim))
         self._blank = np.zeros(1, dtype=self._ring.dtype)[0]
         for name in self._ring.dtype.names or ():
             if self._ring.dtype[name].base.kind == "f":
@@ -197,8 +205,9 @@ class ControlLoop:
         self._ramp: RateLimiter | None = None
         self._cycle = 0
         self.t_active = 0.0  #: clock time of the first cycle of the last run()
-        self.f_target = np.zeros(3)  #: the force reference F_r is ramped towards
-        self.task_direction: Vec | None = None  #: the unit (x, y) of the run's F_r: new ones stay near it
+        self.f_target = np.zeros(self.task_dim)  #: the force reference F_r is ramped towards
+        #: the unit force direction of the run's F_r ((x, y) planar, (x, y, z) in SE(3)): new ones stay near it
+        self.task_direction: Vec | None = None
         self._commands: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
 
     # -- lifecycle -----------------------------------------------------------------------------
@@ -209,15 +218,15 @@ class ControlLoop:
         must not happen inside the first real cycle, where it would read as a stale sample.
         """
         q = np.asarray(q, dtype=float)
-        terms = self.controller.model.terms(q, np.zeros_like(q))
-        R, p = planar_tool_pose(terms.pose)
+        terms = self.controller.evaluate(q, np.zeros_like(q))
         for seq in range(3):  # initialise, then update: every code path of the filter
-            self.chain.process(Wrench(np.zeros(6), 0.0, seq), R, p)
+            self.chain.process(Wrench(np.zeros(6), 0.0, seq), terms.rotation, terms.position)
         self.chain.filter.reset()
         self.controller.reset(q, np.zeros_like(q))
-        self.controller.step(q, np.zeros_like(q), np.zeros(3), np.zeros(3), terms)
+        zero = np.zeros(self.task_dim)
+        self.controller.step(q, np.zeros_like(q), zero, zero, terms)
         check_state(self.limits, q, np.zeros_like(q))
-        check_wrench(self.limits, np.zeros(3))
+        check_wrench(self.limits, zero)
         saturated(self.limits, terms.gravity)
 
     def start(self) -> None:
@@ -250,7 +259,7 @@ class ControlLoop:
 
     def _enable_holding(self, q: Vec) -> None:
         """Enable the drives holding gravity at joint angles q: no drop when the brakes open."""
-        g = self.controller.model.terms(q, np.zeros_like(q)).gravity
+        g = self.controller.evaluate(q, np.zeros_like(q)).gravity
         self.robot.enable(hold=np.clip(g, -self.limits.tau_max, self.limits.tau_max))
 
     def tare(self, q: Vec, samples: int) -> None:
@@ -271,7 +280,7 @@ class ControlLoop:
                 got.append(w)
         if len(got) < samples:
             raise BackendError(f"tare got {len(got)} of {samples} F/T samples: is the sensor connected?")
-        R, p = planar_tool_pose(self.controller.model.pose(q))
+        R, p = self.controller.tool_pose(q)
         self.chain.tare(got, R, p)
         self.clock.sleep_until(t + self.config.period)  # the first cycle then has a fresh sample
 
@@ -304,8 +313,8 @@ class ControlLoop:
         self._commands.put(command)
 
     def set_force_reference(self, f_ref: Vec) -> None:
-        """A new F_r (F_x, F_y, τ_z), checked against the limits (ConfigError with the reason);
-        the loop ramps to it from its next cycle."""
+        """A new F_r (F_x, F_y, τ_z; in SE(3) six values in the task frame's axes), checked against the limits
+        (ConfigError with the reason); the loop ramps to it from its next cycle."""
         f = self._checked_reference(f_ref)
         self.submit(lambda: setattr(self, "f_target", f))
 
@@ -313,13 +322,20 @@ class ControlLoop:
         """``f_ref`` if the limits allow it (ConfigError with the reason if not); ``task``: the run's
         own F_r, whose direction every later one must stay near."""
         f = np.asarray(f_ref, dtype=float)
-        if f.shape != (3,) or not np.all(np.isfinite(f)):
-            raise ConfigError(f"force reference must be 3 finite values (F_x, F_y, τ_z), got {f_ref!r}")
+        n = self.task_dim
+        if f.shape != (n,) or not np.all(np.isfinite(f)):
+            axes = "F_x, F_y, τ_z" if n == 3 else "forces and moments in the task frame's axes"
+            raise ConfigError(f"force reference must be {n} finite values ({axes}), got {f_ref!r}")
+        fixed = [i for i, free in enumerate(self.controller.force_axes) if not free and f[i] != 0.0]
+        if fixed:
+            raise ConfigError(f"force reference {f.tolist()} refused: axes {fixed} are not force-controlled "
+                              "(the task's modes): F_r must be 0 there")
         problem = self.limits.reference_problem(f, None if task else self.task_direction)
         if problem:
             raise ConfigError(f"force reference {f.tolist()} refused: {problem}")
-        if task and math.hypot(f[0], f[1]) > 0.0:
-            self.task_direction = f[:2] / math.hypot(f[0], f[1])
+        force = f[:2] if n == 3 else f[:3]
+        if task and math.hypot(*force) > 0.0:
+            self.task_direction = force / math.hypot(*force)
         return f
 
     def _run_commands(self) -> None:
@@ -410,13 +426,14 @@ class ControlLoop:
         js = self._read_joints()
         sample = self._sample_sensor()
         c0 = time.perf_counter()  # compute: F/T chain, controller, supervisor — not device I/O
-        terms = None if js is None else self.controller.model.terms(js.q, js.qd)
+        terms = None if js is None else self.controller.evaluate(js.q, js.qd)
         task = self._process_wrench(sample, terms)
-        out: ControlOutput | None = None
+        out: TaskOutput | None = None
         tau: Vec | None = None
         if self.state is LoopState.RUNNING and js is not None and terms is not None and task is not None:
-            out = self._control(js, terms, task, f_target)
-            tau = None if out is None else out.tau
+            decided = self._control(js, terms, task, f_target)
+            if decided is not None:
+                out, tau = decided
         if self.state is LoopState.STOPPING:
             tau = self._stopping(js, terms)
         elif self.state is LoopState.RUNNING and tau is None and terms is not None:
@@ -460,7 +477,7 @@ class ControlLoop:
             self._backend_fault("F/T sensor", exc)
             return None
 
-    def _process_wrench(self, sample: Wrench | str | None, terms: DynamicsTerms | None) -> TaskWrench | None:
+    def _process_wrench(self, sample: Wrench | str | None, terms: TaskTerms | None) -> TaskWrench | None:
         """The task wrench to control with: a new accepted sample, else the last one held —
         never zeros. Faults when samples stay missing, invalid or rejected."""
         if not isinstance(sample, Wrench) or terms is None:
@@ -474,8 +491,7 @@ class ControlLoop:
                                  f"no F/T sample for {self._missing} periods", periods=self._missing)
             return self._last_task
         self._missing = 0
-        R, p = planar_tool_pose(terms.pose)
-        task = self.chain.process(sample, R, p)
+        task = self.chain.process(sample, terms.rotation, terms.position)
         self._ft_status = FtStatus.FRESH if task.accepted else FtStatus.REJECTED
         self._rejects.append((not task.accepted) or task.reinit)
         if not task.accepted:
@@ -493,11 +509,12 @@ class ControlLoop:
                 self.safe_stop(bad[0], bad[2], bad[1], wrench=task.raw.tolist())
         return task
 
-    def _control(self, js: JointState, terms: DynamicsTerms, task: TaskWrench,
-                 f_target: Vec) -> ControlOutput | None:
+    def _control(self, js: JointState, terms: TaskTerms, task: TaskWrench,
+                 f_target: Vec) -> tuple[TaskOutput, Vec] | None:
+        """The controller's output and the torque to write (clipped to the limit), or None after a fault."""
         if self._ramp is None:  # activation: bumpless reference, F_r ramps from the measured force
             self.controller.reset(js.q, js.qd)
-            self._ramp = RateLimiter(task.value, self.config.force_ramp)
+            self._ramp = RateLimiter(self.controller.reference_of(task.value), self.config.force_ramp)
             self._alpha = np.zeros_like(js.q)
         f_ref = self._ramp.step(f_target, self.config.period)
         q, qd = js.q, js.qd
@@ -507,7 +524,7 @@ class ControlLoop:
             T = self.config.period * self.robot.actuation_delay
             q = q + T * qd + 0.5 * T * T * self._alpha
             qd = qd + T * self._alpha
-            terms = self.controller.model.terms(q, qd)
+            terms = self.controller.evaluate(q, qd)
         out = self.controller.step(q, qd, task.value, f_ref, terms, f_rate=task.rate)
         bad = np.flatnonzero(~np.isfinite(out.tau))
         if bad.size:  # a law's bug: clipped, an inf would be written as the full torque limit
@@ -522,7 +539,7 @@ class ControlLoop:
         j = saturated(self.limits, out.tau)
         if j is None:
             self._saturated = 0
-            return out
+            return out, out.tau
         self._saturated += 1
         self.report.saturated_cycles += 1
         if self._saturated * self.config.period > self.limits.saturation_time:
@@ -533,9 +550,9 @@ class ControlLoop:
         clipped = np.clip(out.tau, -self.limits.tau_max, self.limits.tau_max)
         if self.robot.actuation_delay:  # the acceleration the clipped torque gives, for the prediction
             self._alpha = self._alpha + np.linalg.solve(terms.mass, clipped - out.tau)
-        return replace(out, tau=clipped)
+        return out, clipped
 
-    def _stopping(self, js: JointState | None, terms: DynamicsTerms | None) -> Vec | None:
+    def _stopping(self, js: JointState | None, terms: TaskTerms | None) -> Vec | None:
         """The safe-stop torque; disables the drives once the arm is at rest — or at once when the
         joint state is stale: damping a velocity that is no longer measured would push, not brake."""
         if self._stop is None:
@@ -586,7 +603,7 @@ class ControlLoop:
             self.safe_stop(code, message, joint, **values)
 
     # -- ring buffer ---------------------------------------------------------------------------
-    def _record(self, t: float, js: JointState | None, task: TaskWrench | None, out: ControlOutput | None,
+    def _record(self, t: float, js: JointState | None, task: TaskWrench | None, out: TaskOutput | None,
                 period_error: float, compute: float) -> None:
         """One row per cycle; what a cycle did not have stays NaN (a row is never half old).
 

@@ -34,17 +34,26 @@ class FtStatus(enum.StrEnum):
     INVALID = "invalid"      #: the sensor reported an error
 
 
-#: the array fields telemetry publishes and recordings keep, with their length (None: one per joint)
-PUBLISHED: tuple[tuple[str, int | None], ...] = (
-    ("q", None), ("qd", None), ("f_raw", 3), ("f_meas", 3), ("f_ref", 3), ("rho", 3), ("p_r", 3), ("tau", None))
+#: the array fields telemetry publishes and recordings keep, with their length: JOINTS (one per joint) or TASK
+#: (one per task axis: 3 for the planar task (x, y, φ), 6 in SE(3))
+JOINTS, TASK = "joints", "task"
+PUBLISHED: tuple[tuple[str, str], ...] = (
+    ("q", JOINTS), ("qd", JOINTS), ("f_raw", TASK), ("f_meas", TASK), ("f_ref", TASK), ("rho", TASK), ("p_r", TASK),
+    ("tau", JOINTS))
+#: the task widths a record may have: the planar task's and SE(3)'s
+TASK_AXES = (3, 6)
 
 
-def cycle_dtype(n: int) -> np.dtype[Any]:
-    """One cycle of an n-joint arm: times [s], joint state [rad, rad/s], task wrenches [N, N, N m] and their
-    rate, ρ, the reference pose p_r, the commanded τ [N m], the timing, the loop's state and the F/T status."""
-    return np.dtype([("cycle", "i8"), ("t", "f8"), ("q", "f8", n), ("qd", "f8", n), ("f_raw", "f8", 3),
-                     ("f_meas", "f8", 3), ("f_rate", "f8", 3), ("f_ref", "f8", 3), ("rho", "f8", 3),
-                     ("p_r", "f8", 3), ("tau", "f8", n), ("period_error", "f8"), ("compute", "f8"),
+def cycle_dtype(n: int, axes: int = 3) -> np.dtype[Any]:
+    """One cycle of an n-joint arm with a task of ``axes`` axes: times [s], joint state [rad, rad/s], task
+    wrenches [N, N m] and their rate, ρ, the reference pose p_r, the commanded τ [N m], the timing, the loop's
+    state and the F/T status. In SE(3) (6 axes) the wrenches are (F; τ) — f_raw, f_meas, f_rate in base axes,
+    f_ref and ρ in the task frame's — and p_r is (position [m]; rotation vector [rad]), base axes."""
+    if axes not in TASK_AXES:
+        raise ConfigError(f"a task has {' or '.join(map(str, TASK_AXES))} axes, got {axes!r}")
+    return np.dtype([("cycle", "i8"), ("t", "f8"), ("q", "f8", n), ("qd", "f8", n), ("f_raw", "f8", axes),
+                     ("f_meas", "f8", axes), ("f_rate", "f8", axes), ("f_ref", "f8", axes), ("rho", "f8", axes),
+                     ("p_r", "f8", axes), ("tau", "f8", n), ("period_error", "f8"), ("compute", "f8"),
                      ("state", "U8"), ("ft", "U8")])
 
 
@@ -116,9 +125,10 @@ def from_columns(columns: Any) -> np.ndarray:
     otherwise."""
     if not isinstance(columns, dict) or not isinstance(columns.get("q"), list):
         raise ConfigError("history: expected the columns of the cycle record (cycle, t, q, …)")
-    q = columns["q"]
+    q, f = columns["q"], columns.get("f_meas")
     n = len(q[0]) if q and isinstance(q[0], list) else 0
-    dtype = cycle_dtype(max(n, 1))
+    axes = len(f[0]) if isinstance(f, list) and f and isinstance(f[0], list) and len(f[0]) in TASK_AXES else 3
+    dtype = cycle_dtype(max(n, 1), axes)
     missing = [name for name in dtype.names or () if name not in columns]
     if missing:
         raise ConfigError(f"history: missing {', '.join(missing)}")

@@ -97,8 +97,8 @@ DIRECTION_CONE = 0.35
 class SafetyLimits:
     """Limits checked every cycle; any violation is a latched fault and a safe stop.
 
-    Per joint: q_min/q_max [rad], qd_max [rad/s], tau_max [N m]; task: max_force on |F_xy| [N]
-    and max_moment on |τ_z| [N m]; stop_damping D [N m s/rad] and stop_ramp [s] shape the stop;
+    Per joint: q_min/q_max [rad], qd_max [rad/s], tau_max [N m]; task: max_force on |F| [N] and max_moment on
+    |τ| [N m] (a planar task's |F_xy| and |τ_z|); stop_damping D [N m s/rad] and stop_ramp [s] shape the stop;
     the drives are disabled once every joint is slower than rest_speed [rad/s], or at the latest
     stop_timeout [s] after the fault (a stop of bounded duration). A torque command above tau_max
     is clipped to it, as a drive saturates; saturation lasting longer than saturation_time [s] is
@@ -123,19 +123,24 @@ class SafetyLimits:
     direction_cone: float = DIRECTION_CONE
 
     def reference_problem(self, f_ref: Vec, direction: Vec | None = None) -> str | None:
-        """Why the force reference (F_x, F_y, τ_z) would trip these limits by the law's overshoot, or
-        point outside the cone about the task's ``direction`` (a unit (x, y); None: any), or None."""
+        """Why the force reference — (F_x, F_y, τ_z), or six values (forces; moments) in SE(3) — would trip these
+        limits by the law's overshoot, or point outside the cone about the task's ``direction`` (a unit (x, y), or
+        (x, y, z) in SE(3); None: any), or None."""
         m = 1.0 + self.overshoot_margin
-        force, moment = math.hypot(f_ref[0], f_ref[1]), abs(f_ref[2])
+        forces, moment = _parts(f_ref)
+        force = math.hypot(*forces)
         if direction is not None and force > 0.0:
-            turn = math.acos(max(-1.0, min(1.0, (f_ref[0] * direction[0] + f_ref[1] * direction[1]) / force)))
+            cos = sum(float(a) * float(b) for a, b in zip(forces, direction, strict=True)) / force
+            turn = math.acos(max(-1.0, min(1.0, cos)))
             if turn > self.direction_cone:
-                return (f"F_r points {turn:.3f} rad from the task's direction ({direction[0]:.4f}, "
-                        f"{direction[1]:.4f}), into the workpiece: at most {self.direction_cone:g} rad "
-                        f"(limits.direction_cone)")
+                along = ", ".join(f"{float(d):.4f}" for d in direction)
+                return (f"F_r points {turn:.3f} rad from the task's direction ({along}), into the workpiece: at "
+                        f"most {self.direction_cone:g} rad (limits.direction_cone)")
         if force * m > self.max_force or moment * m > self.max_moment:
-            return (f"|F_r| = {force:g} N, |τ_zr| = {moment:g} N m with the law's overshoot (× {m:g}) would reach "
-                    f"the limits |F_xy| ≤ {self.max_force:g} N, |τ_z| ≤ {self.max_moment:g} N m: at most "
+            planar = len(forces) == 2
+            return (f"|F_r| = {force:g} N, |{'τ_zr' if planar else 'τ_r'}| = {moment:g} N m with the law's overshoot "
+                    f"(× {m:g}) would reach the limits |{'F_xy' if planar else 'F'}| ≤ {self.max_force:g} N, "
+                    f"|{'τ_z' if planar else 'τ'}| ≤ {self.max_moment:g} N m: at most "
                     f"{self.max_force / m:g} N and {self.max_moment / m:g} N m (limits.overshoot_margin "
                     f"{self.overshoot_margin:g})")
         return None
@@ -194,13 +199,28 @@ def saturated(limits: SafetyLimits, tau: Vec) -> int | None:
     return j if j >= 0 else None
 
 
+def _parts(f: Vec) -> tuple[Vec, float]:
+    """The force part and |moment| of a task wrench: (F_x, F_y) and |τ_z| of a planar (F_x, F_y, τ_z); F and |τ| of
+    a 6-D (F; τ)."""
+    if len(f) == 3:
+        return f[:2], abs(float(f[2]))
+    if len(f) == 6:
+        return f[:3], math.hypot(*(float(x) for x in f[3:]))
+    raise ConfigError(f"a task wrench has 3 values (F_x, F_y, τ_z) or 6 (F; τ), got {len(f)}")
+
+
 def check_wrench(limits: SafetyLimits, wrench: Vec) -> tuple[FaultCode, int | None, str] | None:
-    """Task wrench (F_x, F_y, τ_z) in the base frame."""
-    f = float(np.hypot(wrench[0], wrench[1]))
+    """Task wrench (F_x, F_y, τ_z) in the base frame — or the 6-D (F; τ) about the tool point: |F| and |τ|."""
+    if len(wrench) == 3:
+        f = float(np.hypot(wrench[0], wrench[1]))
+        moment = float(wrench[2])
+    else:
+        forces, moment = _parts(wrench)
+        f = math.hypot(*(float(x) for x in forces))
     if f > limits.max_force:
         return FaultCode.FORCE_LIMIT, None, f"contact force {f:.2f} N above the limit {limits.max_force:.2f} N"
-    if abs(wrench[2]) > limits.max_moment:
-        return (FaultCode.FORCE_LIMIT, None, f"contact moment {wrench[2]:.2f} N m above the limit "
+    if abs(moment) > limits.max_moment:
+        return (FaultCode.FORCE_LIMIT, None, f"contact moment {moment:.2f} N m above the limit "
                 f"{limits.max_moment:.2f} N m")
     return None
 

@@ -5,6 +5,10 @@ It advances the plant to whatever time the loop's clock says (whole plant steps)
 plant sample (unless ``record`` is off: a run until stopped keeps no trace), and produces sensor
 samples as a real sensor would read them: in the sensor frame, with the tool's weight, and
 corrupted by a :class:`~nldamp.sim.sensor.SensorModel`.
+
+The plant is the planar arm's (:class:`~nldamp.sim.plant.Plant`, wrench (F_x, F_y, τ_z)) or any URDF arm's in
+SE(3) (:class:`~nldamp.sim.spatial_plant.SpatialPlant`, the 6-D wrench about the tool point); the tool pose
+and the wrench's components come from it.
 """
 
 from __future__ import annotations
@@ -15,10 +19,11 @@ import time
 import numpy as np
 
 from nldamp.errors import ConfigError
-from nldamp.ft.frames import SensorMounting, ToolLoad, planar_tool_pose
+from nldamp.ft.frames import PLANAR_COMPONENTS, SensorMounting, ToolLoad, planar_tool_pose
 from nldamp.model.base import Mat, Vec
 from nldamp.sim.plant import Plant
 from nldamp.sim.sensor import SensorModel, SensorNoise, sensor_reading
+from nldamp.sim.spatial_plant import SpatialPlant
 
 #: the injected spike [N, N m] on each sensor-frame axis
 SPIKE = np.array([50.0, 50.0, 50.0, 5.0, 5.0, 5.0])
@@ -27,16 +32,23 @@ SPIKE = np.array([50.0, 50.0, 50.0, 5.0, 5.0, 5.0])
 class SimWorld:
     """A plant under a held torque, with brakes and a sensor; see the module docstring."""
 
-    def __init__(self, plant: Plant, mounting: SensorMounting | None = None, tool: ToolLoad | None = None,
-                 sensor: SensorModel | None = None, record: bool = True) -> None:
+    def __init__(self, plant: Plant | SpatialPlant, mounting: SensorMounting | None = None,
+                 tool: ToolLoad | None = None, sensor: SensorModel | None = None, record: bool = True) -> None:
         self.plant = plant
         self.n_joints = plant.arm.n_joints
         # load the compiled plant kernels now, not inside the first control cycle
-        Plant(plant.arm, plant.workpiece, plant.q, plant.qd, plant.dt).advance(np.zeros(self.n_joints), 1)
+        zero = np.zeros(self.n_joints)
+        if isinstance(plant, SpatialPlant):
+            SpatialPlant(plant.arm, plant.contact, plant.q, plant.qd, plant.dt).advance(zero, 1)
+            self.components: tuple[int, ...] = (0, 1, 2, 3, 4, 5)  #: what the plant's wrench holds of the 6-D one
+        else:
+            Plant(plant.arm, plant.workpiece, plant.q, plant.qd, plant.dt).advance(zero, 1)
+            self.components = PLANAR_COMPONENTS
         self.mounting = mounting or SensorMounting()
         self.tool = tool or ToolLoad()
         # and the sensor's frame kernels: compiling them in a cold cache can take seconds, inside a first request
-        sensor_reading(np.zeros(3), np.eye(3), np.zeros(3), self.mounting, self.tool)
+        sensor_reading(np.zeros(len(self.components)), np.eye(3), np.zeros(3), self.mounting, self.tool,
+                       self.components)
         self._noise = SensorNoise(sensor or SensorModel())
         self._tau = np.zeros(self.n_joints)
         self._braked = True
@@ -100,8 +112,9 @@ class SimWorld:
         return self.plant.q.copy(), self.plant.qd.copy(), self.plant.t, self.plant.steps
 
     def sensor_sample(self) -> tuple[Vec | None, float, int]:
-        R, p = planar_tool_pose(self.plant.arm.pose(self.plant.q))
-        clean = sensor_reading(self.plant.wrench, R, p, self.mounting, self.tool) - self._sensor_off
+        plant = self.plant
+        R, p = plant.tool_pose() if isinstance(plant, SpatialPlant) else planar_tool_pose(plant.arm.pose(plant.q))
+        clean = sensor_reading(plant.wrench, R, p, self.mounting, self.tool, self.components) - self._sensor_off
         sample = self._noise.apply(clean)
         if "drop" in self.inject:
             sample = None
@@ -117,5 +130,6 @@ class SimWorld:
         self._sensor_off = np.asarray(self._noise.model.bias, dtype=float).copy()
 
     def trace(self) -> tuple[Vec, Mat, Mat]:
-        """Every plant sample so far: times [s], joint angles, true contact wrench (F_x, F_y, τ_z)."""
+        """Every plant sample so far: times [s], joint angles, true contact wrench (F_x, F_y, τ_z; the 6-D one of
+        a spatial plant)."""
         return np.concatenate(self._t), np.concatenate(self._q), np.concatenate(self._w)

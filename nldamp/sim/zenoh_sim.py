@@ -68,7 +68,8 @@ from nldamp.hal.zenoh.wire import (
     step_key,
     torque_key,
 )
-from nldamp.model.base import ArmModel
+from nldamp.model.planar import PlanarArm
+from nldamp.model.spatial import SpatialArm
 from nldamp.sim.world import SimWorld
 
 log = logging.getLogger(__name__)
@@ -355,7 +356,7 @@ class ZenohSim:
             if gc_was_enabled:
                 gc.enable()
 
-    def _tick_loop(self, k: int, arm: ArmModel) -> None:
+    def _tick_loop(self, k: int, arm: PlanarArm | SpatialArm) -> None:
         while not self._stop.is_set():
             k += 1
             if self.clock.now() < (k - 0.5) * self.period:
