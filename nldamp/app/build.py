@@ -5,7 +5,8 @@
 (:func:`sim_session`), the Zenoh simulator process or CiA 402 drives and an ATI sensor on SocketCAN
 (:func:`backend_session`, e.g. ``nldamp sim``, ``nldamp can-sim``) — and puts the same
 :class:`~nldamp.runtime.loop.ControlLoop` on it: F/T chain, controller, supervisor and clock
-(:func:`paper_loop`). The runtime never imports the simulator; this is where the two meet.
+(:func:`paper_loop`). The runtime never imports the simulator; this is where the two meet. A named URDF arm
+in SE(3) (``spec.robot.arm``) gets its loop from :mod:`nldamp.app.spatial_build` (:func:`open_spatial_session`).
 """
 
 from __future__ import annotations
@@ -16,8 +17,10 @@ from dataclasses import replace
 
 import numpy as np
 
+from nldamp.app import spatial_build
 from nldamp.app.devices import sensor_model
 from nldamp.app.session import MeasuredTrace, Session
+from nldamp.app.spatial_study import preset_law
 from nldamp.app.spec import RunSpec
 from nldamp.clock import Clock, LockstepClock, RealTimeClock
 from nldamp.control.controller import ForceController
@@ -33,8 +36,11 @@ from nldamp.hal.can.config import CanConfig
 from nldamp.model.base import ArmModel
 from nldamp.runtime.loop import ControlLoop, LoopConfig
 from nldamp.runtime.safety import SafetyLimits
+from nldamp.runtime.tasks import SPATIAL_COMPONENTS
 from nldamp.sim.plant import Plant
 from nldamp.sim.scenario import Scenario, periods, scenario_inner_gains
+from nldamp.sim.spatial_scenario import SpatialScenario
+from nldamp.sim.spatial_scenario import periods as spatial_periods
 from nldamp.sim.world import SimWorld
 
 
@@ -123,6 +129,52 @@ def sim_session(scenario: Scenario, law: ForceLaw, rate_hz: float, lockstep: boo
     return Session(scenario, loop, clock, world=world)
 
 
+def spatial_sim_session(scenario: SpatialScenario, law: ForceLaw, rate_hz: float, lockstep: bool = True,
+                        ideal: bool = False, seed: int = 0, chain: ChainParams | None = None,
+                        kalman: KalmanParams | None = None) -> Session:
+    """An SE(3) table scenario through the in-process backend, as :func:`sim_session` (ideal: the settings of
+    :func:`~nldamp.sim.spatial_scenario.simulate_spatial`, which this then reproduces)."""
+    period, _ = spatial_periods(scenario, rate_hz)
+    chain = chain or ChainParams(components=SPATIAL_COMPONENTS, tool=ToolLoad(gravity=(0.0, 0.0, -9.81)))
+    clock: Clock = LockstepClock() if lockstep else RealTimeClock()
+    world = spatial_build.spatial_world(scenario, chain, sensor_model(ideal, seed))
+    robot, sensor = registry.get("sim").open(world=world, clock=clock, max_age=3.5 * period)
+    loop = spatial_build.spatial_loop(scenario, law, robot, sensor, clock, rate_hz, ideal, chain, kalman)
+    return Session(scenario, loop, clock, world=world)
+
+
+def open_spatial_session(spec: RunSpec) -> Session:
+    """The spec's run of a named URDF arm (:mod:`nldamp.app.spatial_build`), ready to run; what it does not take
+    yet is refused before anything opens."""
+    spatial_build.check(spec)
+    rate = spec.loop.rate
+    if rate is None:
+        raise ConfigError("a run needs a control rate (loop.rate), e.g. 1000 Hz")
+    scenario = spatial_build.arm_scenario(spec)
+    period, _ = spatial_periods(scenario, rate)
+    law, chain = preset_law(spec.controller.preset), spatial_build.chain_params(spec)
+    kalman, limits = spatial_build.kalman(spec.sensor, period), spatial_build.urdf_limits(scenario)
+    problem = limits.reference_problem(scenario.f_ref)
+    if problem:
+        raise ConfigError(f"the task's force: {problem}")
+    b, lockstep = spec.backend, spec.loop.lockstep
+    if b.kind == "sim":
+        return spatial_sim_session(scenario, law, rate, lockstep, b.ideal, b.seed, chain, kalman)
+    clock: Clock = LockstepClock() if lockstep else RealTimeClock()
+    robot, sensor = registry.get("zenoh").open(
+        clock=clock if lockstep else None, realtime=not lockstep, connect=spec.zenoh.connect, robot=spec.robot.id,
+        n_joints=scenario.arm.n_joints, max_age=3.5 * period, zenoh_config=spec.zenoh.config)
+    try:
+        trace = MeasuredTrace()
+        loop = spatial_build.spatial_loop(scenario, law, robot, sensor, robot.clock, rate, b.ideal, chain, kalman,
+                                          limits, observer=trace)
+        return Session(scenario, loop, robot.clock, trace=trace)
+    except BaseException:
+        robot.close()
+        sensor.close()
+        raise
+
+
 def _carried(chain: ChainParams | None) -> tuple[SensorMounting | None, ToolLoad | None]:
     """What a simulated arm's sensor is mounted as and carries."""
     return (None, None) if chain is None else (chain.mounting, chain.tool)
@@ -137,6 +189,8 @@ def within_drives(limits: SafetyLimits, config: CanConfig) -> SafetyLimits:
 
 def open_session(spec: RunSpec) -> Session:
     """The spec's run on its backend, ready to run; a backend opened here is closed again if the rest fails."""
+    if spec.robot.spatial:
+        return open_spatial_session(spec)
     scenario, law, lockstep = spec.scenario(), spec.controller.law(), spec.loop.lockstep
     rate = spec.loop.rate
     if rate is None:

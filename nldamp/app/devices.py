@@ -12,7 +12,9 @@ from typing import Any
 
 import can
 import zenoh
+from numpy.typing import ArrayLike
 
+from nldamp.app import spatial_build
 from nldamp.app.spec import RunSpec
 from nldamp.clock import Clock, RealTimeClock, SyncClock
 from nldamp.errors import NldampError
@@ -42,17 +44,24 @@ class ZenohDevices:
     def open(cls, spec: RunSpec, listen: str | None, rate: float | None, hold_after: float) -> ZenohDevices:
         """Listen at ``listen`` (None: tcp/127.0.0.1:7447, or the spec's Zenoh config alone); lockstep, or
         in real time at ``rate`` [Hz], holding a safe torque ``hold_after`` [s] without a command."""
-        scenario = spec.scenario()
-        plant = Plant(scenario.arm, scenario.workpiece, scenario.q0, dt=scenario.plant_dt)
-        chain = spec.chain()
-        world = SimWorld(plant, chain.mounting, chain.tool, sensor_model(spec.backend.ideal, spec.backend.seed),
-                         record=False)
+        sensor = sensor_model(spec.backend.ideal, spec.backend.seed)
+        # the torques it takes are bounded by the run's torque limit, if the spec has one (else the paper's; a
+        # named URDF arm's: its URDF effort)
+        tau_max: ArrayLike = TAU_MAX if spec.limits is None else spec.limits.tau_max
+        if spec.robot.spatial:
+            spatial_build.check(spec)
+            spatial = spatial_build.arm_scenario(spec)
+            world = spatial_build.spatial_world(spatial, spatial_build.chain_params(spec), sensor, record=False)
+            tau_max = spatial.arm.limits.tau_max
+        else:
+            scenario = spec.scenario()
+            plant = Plant(scenario.arm, scenario.workpiece, scenario.q0, dt=scenario.plant_dt)
+            chain = spec.chain()
+            world = SimWorld(plant, chain.mounting, chain.tool, sensor, record=False)
         endpoint = listen or (None if spec.zenoh.config else DEFAULT_ENDPOINT)
         session = open_session(listen=endpoint, config_file=spec.zenoh.config)
         try:
-            # the torques it takes are bounded by the run's torque limit, if the spec has one (else the paper's)
-            sim = ZenohSim(world, session, spec.robot.id, rate=rate, hold_after=hold_after,
-                           tau_max=TAU_MAX if spec.limits is None else spec.limits.tau_max)
+            sim = ZenohSim(world, session, spec.robot.id, rate=rate, hold_after=hold_after, tau_max=tau_max)
         except BaseException:
             session.close()  # type: ignore[no-untyped-call]
             raise

@@ -1,6 +1,7 @@
-"""A control session: the paper scenario through a :class:`~nldamp.runtime.loop.ControlLoop` on a
-backend (built by :mod:`nldamp.app.build`), run for its duration or until stopped, and its force
-metrics — the plant's where the simulator runs in-process, else those the sensor measured.
+"""A control session: the paper scenario — or an SE(3) arm's table scenario (nldamp.sim.spatial_scenario) —
+through a :class:`~nldamp.runtime.loop.ControlLoop` on a backend (built by :mod:`nldamp.app.build`), run for its
+duration or until stopped, and its force metrics — the plant's where the simulator runs in-process, else those the
+sensor measured (on the normal force F_n and the moment about the normal either way).
 
 A run until stopped (a service, for months) keeps no trace that grows with it: the plant's is not
 recorded and the measured force goes into running metrics (:class:`MeasuredTrace`, streaming).
@@ -17,9 +18,22 @@ import numpy as np
 from nldamp.clock import Clock
 from nldamp.control.metrics import ForceMetrics, StreamingMetrics
 from nldamp.errors import BackendError
+from nldamp.model.base import Mat, Vec
 from nldamp.runtime.loop import ControlLoop
+from nldamp.sim import spatial_scenario
 from nldamp.sim.scenario import Scenario, trace_metrics
+from nldamp.sim.spatial_scenario import SpatialScenario
 from nldamp.sim.world import SimWorld
+
+#: what a session runs: the planar paper scenario or an SE(3) table scenario
+AnyScenario = Scenario | SpatialScenario
+
+
+def scenario_metrics(scenario: AnyScenario, t: Vec, w: Mat) -> ForceMetrics:
+    """The force metrics of a wrench trace of ``scenario`` ((F_x, F_y, τ_z), or the 6-D wrench in SE(3))."""
+    if isinstance(scenario, SpatialScenario):
+        return spatial_scenario.trace_metrics(scenario, t, w)
+    return trace_metrics(scenario, t, w)
 
 
 class MeasuredTrace:
@@ -34,31 +48,36 @@ class MeasuredTrace:
         self.w: list[np.ndarray] = []
         self._stream: StreamingMetrics | None = None
         self._normal = np.zeros(2)
+        self._about = np.zeros(3)  #: SE(3): the axis of the moment the metrics keep (the task frame's z)
 
-    def stream(self, scenario: Scenario) -> None:
+    def stream(self, scenario: AnyScenario) -> None:
         """From now on keep no samples, only the running metrics of ``scenario``'s force."""
         self.t, self.w = [], []
         self._stream = StreamingMetrics(scenario.force)
         self._normal = np.asarray(scenario.normal, dtype=float)
+        if isinstance(scenario, SpatialScenario):
+            self._about = np.asarray(scenario.task_rotation, dtype=float)[:, 2]
 
     def __call__(self, row: np.void) -> None:
         w = row["f_raw"]
         if np.all(np.isfinite(w)):
-            if self._stream is not None:
+            if self._stream is not None and w.shape[0] == 6:
+                self._stream.add(float(row["t"]), float(w[:3] @ self._normal), float(w[3:] @ self._about))
+            elif self._stream is not None:
                 n = self._normal
                 self._stream.add(float(row["t"]), float(w[0] * n[0] + w[1] * n[1]), float(w[2]))
             else:
                 self.t.append(float(row["t"]))
                 self.w.append(np.array(w))
 
-    def metrics(self, scenario: Scenario, t0: float) -> ForceMetrics:
+    def metrics(self, scenario: AnyScenario, t0: float) -> ForceMetrics:
         if self._stream is not None and self._stream.n:
             return self._stream.result(t0)  # (the loop's rows: every one at or after t0)
         if not self.t:
             raise BackendError("no F/T sample was recorded: nothing to measure")
         t = np.array(self.t)
         keep = t >= t0 - 1e-12
-        return trace_metrics(scenario, t[keep] - t0, np.array(self.w)[keep])
+        return scenario_metrics(scenario, t[keep] - t0, np.array(self.w)[keep])
 
 
 @contextlib.contextmanager
@@ -80,14 +99,14 @@ def observing(loop: ControlLoop, observer: Callable[[np.void], None]) -> Iterato
 
 @dataclass
 class Session:
-    """The paper scenario on a backend: run it, get the force metrics.
+    """The paper scenario (or an SE(3) table scenario) on a backend: run it, get the force metrics.
 
     With a world (the in-process simulator) the metrics are the plant's, at the plant rate; else
     those of the force the sensor measured, at the control rate (:class:`MeasuredTrace`) — also
     with a world when run until stopped (the plant's trace would grow without bound).
     """
 
-    scenario: Scenario
+    scenario: AnyScenario
     loop: ControlLoop
     clock: Clock
     world: SimWorld | None = None
@@ -122,7 +141,7 @@ class Session:
         self.world.advance_to(t0 + (duration if cycles >= round(duration / T) else cycles * T))
         t, _, w = self.world.trace()
         keep = t >= t0 - 1e-12
-        return trace_metrics(self.scenario, t[keep] - t0, w[keep])
+        return scenario_metrics(self.scenario, t[keep] - t0, w[keep])
 
     def close(self) -> None:
         try:

@@ -37,6 +37,8 @@ from nldamp.sim.scenario import Scenario
 
 BACKENDS = ("sim", "zenoh", "can")  #: where the arm is: the in-process simulator, `nldamp sim`, SocketCAN
 MODELS = ("planar", "urdf")  #: the controller's arm model: closed form, or a URDF through Pinocchio
+#: the arm: the paper's planar one (of the [robot] joints), or a named URDF arm in SE(3) (nldamp.model.robots)
+ARMS = ("paper", "ur5", "panda")
 LOG_LEVELS = ("debug", "info", "warning", "error")
 
 
@@ -64,7 +66,9 @@ class RobotSpec:
     """The arm: its id (one segment of the Zenoh key expressions), its joints in order from the base,
     gravity along −y of the base frame [m/s²], and the controller's model — ``planar`` (closed form,
     from the joints) or ``urdf`` (Pinocchio: the file ``urdf``, the task at ``tool_frame``; the
-    joints still give the simulated arm and the start pose)."""
+    joints still give the simulated arm and the start pose). ``arm``: "paper" (these joints, the planar
+    task), or a named URDF arm in SE(3) (:data:`ARMS`: the UR5 or the Panda pressing on a table,
+    nldamp.sim.spatial_scenario; the joints, gravity and model then play no part)."""
 
     id: str = "arm"
     joints: tuple[JointSpec, ...] = tuple(JointSpec(m, ln) for m, ln in zip(PAPER_ARM.masses, PAPER_ARM.lengths,
@@ -73,10 +77,17 @@ class RobotSpec:
     model: str = "planar"
     urdf: str = ""
     tool_frame: str = "tool"
+    arm: str = "paper"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "joints", tuple(self.joints))
         _choice("robot model", self.model, MODELS)
+        _choice("arm", self.arm, ARMS)
+
+    @property
+    def spatial(self) -> bool:
+        """A named URDF arm in SE(3), not the planar one of the joints."""
+        return self.arm != "paper"
 
     @property
     def n_joints(self) -> int:

@@ -11,7 +11,7 @@ from dataclasses import replace
 from typing import Any
 
 from nldamp.app.config import RunConfig, load
-from nldamp.app.spec import BACKENDS, BackendSpec, ControllerSpec, LoopSpec, RunSpec, TaskSpec
+from nldamp.app.spec import ARMS, BACKENDS, BackendSpec, ControllerSpec, LoopSpec, RunSpec, TaskSpec
 from nldamp.control.controller import PRESETS
 from nldamp.control.metrics import METRIC_NAMES, ForceMetrics
 from nldamp.errors import NldampError
@@ -139,6 +139,13 @@ def add_zenoh_args(p: argparse.ArgumentParser, endpoint: str, endpoint_help: str
     p.add_argument("--zenoh-config", default=None, metavar="FILE",
                    help="a Zenoh config file for every Zenoh session instead of the loopback-only default "
                         "(a router, TLS: deploy/zenoh)")
+
+
+def add_arm_arg(p: argparse.ArgumentParser) -> None:
+    """The arm: the paper's planar one, or a named URDF arm in SE(3) (--robot is the Zenoh robot id here)."""
+    p.add_argument("--arm", choices=list(ARMS), default="paper",
+                   help="the arm: the paper's planar one (default), or a UR5 or a Panda pressing on a table in SE(3) "
+                        "(docs/se3.md; needs 'nldamp[robots]'; backends sim and zenoh)")
 
 
 def add_device_args(p: argparse.ArgumentParser) -> None:

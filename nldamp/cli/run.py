@@ -10,6 +10,7 @@ from nldamp.app.service import RunOutcome, serve
 from nldamp.app.spec import BackendSpec, CanSpec, LoopSpec, RobotSpec, RunSpec, TelemetrySpec, ZenohSpec
 from nldamp.cli.common import (
     Subparsers,
+    add_arm_arg,
     add_backend_arg,
     add_can_args,
     add_scenario_args,
@@ -40,6 +41,7 @@ def add_parser(subparsers: Subparsers[argparse.ArgumentParser], summary: str) ->
                        "ATI sensor on SocketCAN (e.g. served by `nldamp can-sim`); zenoh, the simulator "
                        "process `nldamp sim`")
     add_scenario_args(p, list(PRESETS), "nonlinear_damping")
+    add_arm_arg(p)
     p.add_argument("--rate", type=number("rate [Hz]", 0.0), default=1000.0, metavar="HZ",
                    help="control rate [Hz] (default 1000)")
     p.add_argument("--lockstep", action="store_true",
@@ -101,7 +103,8 @@ def run_spec(args: argparse.Namespace) -> RunSpec:
     can = CanSpec(args.interface, tuple(args.channel.split(",")) if args.channel else CanSpec.channels,
                   args.bitrate, args.nodes, args.joint_buses, args.sensor_bus, args.ati_base, args.response_timeout,
                   args.allow_overload)
-    return RunSpec(robot=RobotSpec(id=args.robot), backend=BackendSpec(args.backend, args.ideal, args.seed),
+    return RunSpec(robot=RobotSpec(id=args.robot, arm=args.arm),
+                   backend=BackendSpec(args.backend, args.ideal, args.seed),
                    zenoh=ZenohSpec(args.connect, args.zenoh_config), can=can,
                    controller=controller_spec(args, args.controller),
                    task=task_spec(args, until_stopped=args.until_stopped),

@@ -9,7 +9,7 @@ import threading
 
 from nldamp.app.devices import ZenohDevices
 from nldamp.app.spec import RobotSpec, ZenohSpec
-from nldamp.cli.common import Subparsers, add_device_args, add_zenoh_args, device_spec, number
+from nldamp.cli.common import Subparsers, add_arm_arg, add_device_args, add_zenoh_args, device_spec, number
 
 
 def add_parser(subparsers: Subparsers[argparse.ArgumentParser], summary: str) -> argparse.ArgumentParser:
@@ -32,17 +32,20 @@ def add_parser(subparsers: Subparsers[argparse.ArgumentParser], summary: str) ->
                         "as a CiA 402 drive's 3 missed heartbeats of 50 ms)")
     add_zenoh_args(p, "--listen", "where to listen (default tcp/127.0.0.1:7447)")
     add_device_args(p)
+    add_arm_arg(p)
     p.set_defaults(func=main)
     return p
 
 
 def main(args: argparse.Namespace) -> int:
-    spec = device_spec(args, robot=RobotSpec(id=args.robot), zenoh=ZenohSpec(config=args.zenoh_config))
+    spec = device_spec(args, robot=RobotSpec(id=args.robot, arm=args.arm), zenoh=ZenohSpec(config=args.zenoh_config))
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     devices = ZenohDevices.open(spec, args.listen, args.rate if args.realtime else None, args.hold_after)
     mode = f"real time at {args.rate:g} Hz" if args.realtime else "lockstep"
-    print(f"sim: robot {args.robot!r} ({spec.robot.n_joints} joints) on {devices.where}, {mode}: ready", flush=True)
+    joints = devices.sim.world.n_joints
+    arm = "" if args.arm == "paper" else f", the {args.arm}"
+    print(f"sim: robot {args.robot!r} ({joints} joints{arm}) on {devices.where}, {mode}: ready", flush=True)
     print(json.dumps(devices.serve(stop)), flush=True)
     return 0

@@ -267,11 +267,17 @@ def _pose_errors(scenario: SpatialScenario, q: Mat) -> tuple[Vec, Vec]:
     return drift, orient
 
 
+def trace_metrics(scenario: SpatialScenario, t: Vec, w: Mat) -> ForceMetrics:
+    """The planar study's metrics of a wrench trace (6-D, base axes): F_n = n·F against |F_r|, τ about the task
+    frame's z."""
+    return force_metrics(t, w[:, :3] @ scenario.normal, scenario.force, w[:, 3:] @ scenario.task_rotation[:, 2])
+
+
 def _metrics(scenario: SpatialScenario, t: Vec, q: Mat, qd: Mat, w: Mat, drift: Vec, orient: Vec, tau: Mat,
              period: float, saturated: float, sigma: float, fault: str | None) -> SpatialMetrics:
     n = scenario.normal
     f_n = w[:, :3] @ n
-    fm = force_metrics(t, f_n, scenario.force, w[:, 3:] @ scenario.task_rotation[:, 2])  # τ about the task z
+    fm = trace_metrics(scenario, t, w)
     touching = np.flatnonzero(f_n > 0.0)
     after = slice(int(touching[0]), None) if touching.size else slice(0, 0)
     impact = None
