@@ -1,0 +1,159 @@
+"""The control loop on a 6/7-DOF URDF arm in SE(3) (issue 15): the in-process backend in lockstep reproduces
+``simulate_spatial``; through ``nldamp sim --arm`` over Zenoh it is the in-process run; a URDF limit stops it with
+its fault; a real-time run completes; what is not supported yet is refused before anything opens."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from nldamp.app.build import open_session, spatial_sim_session
+from nldamp.app.spatial_study import preset_law, scenario
+from nldamp.app.spec import BackendSpec, ControllerSpec, LoopSpec, RobotSpec, RunSpec, TaskSpec, ZenohSpec
+from nldamp.clock import RealTimeClock
+from nldamp.errors import ConfigError
+from nldamp.runtime.record import LoopState
+from nldamp.runtime.safety import FaultCode
+from nldamp.sim.spatial_scenario import simulate_spatial
+from tests.integration._zenoh import REPO, sim_process
+
+pytest.importorskip("example_robot_data")
+
+DURATION = 0.4  # s: the approach, the impact (≈ 0.09 s) and the settling (≈ 0.13 s) of the UR5's contact
+#: the laws each arm runs to the end of the scenario: the Panda's low-damped ones trip its joint-4 speed limit
+FAULT_FREE = [("ur5", "high_damping"), ("ur5", "low_damping"), ("ur5", "nonlinear_damping"), ("ur5", "improved"),
+              ("panda", "high_damping")]
+
+
+def _spec(arm: str, controller: str = "nonlinear_damping", backend: str = "sim", lockstep: bool = True,
+          ideal: bool = True, duration: float = DURATION, **sections: object) -> RunSpec:
+    return RunSpec(robot=RobotSpec(arm=arm), backend=BackendSpec(backend, ideal), controller=ControllerSpec(controller),
+                   task=TaskSpec(duration=duration), loop=LoopSpec(1000.0, lockstep), **sections)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(("arm", "name"), FAULT_FREE)
+def test_lockstep_loop_reproduces_simulate_spatial(arm: str, name: str) -> None:
+    """The loop's in-process lockstep run of the table scenario is simulate_spatial's, plant sample for plant sample:
+    the same controller on the same samples, the wrench through the sensor frame and back (rounding)."""
+    sc = scenario(arm, "A", duration=DURATION)
+    expected = simulate_spatial(sc, preset_law(name), 1000.0)
+    assert expected.metrics.fault is None
+    session = open_session(_spec(arm, name))
+    got = session.run()
+    loop = session.loop
+    assert loop.report.faults == [] and loop.report.cycles == round(DURATION * 1000)
+    assert session.world is not None
+    t, q, w = session.world.trace()
+    np.testing.assert_array_equal(t, expected.t)
+    np.testing.assert_allclose(q, expected.q, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(w, expected.wrench, rtol=0, atol=1e-9)  # the sensor-frame round trip
+    for key, value in expected.metrics.force.to_dict().items():
+        assert getattr(got, key) == (None if value is None else pytest.approx(value, rel=1e-9, abs=1e-9)), key
+
+
+def test_the_cycle_record_carries_six_task_axes() -> None:
+    session = open_session(_spec("ur5", duration=0.15))
+    rows: list[np.void] = []
+    session.loop.observer = lambda r: rows.append(r.copy())
+    session.run()
+    last = rows[-1]
+    for name in ("f_raw", "f_meas", "f_rate", "f_ref", "rho", "p_r"):
+        assert last[name].shape == (6,), name
+    assert last["q"].shape == (6,)
+    np.testing.assert_array_equal(last["f_ref"], session.scenario.f_ref)  # task axes: 20 N along the normal
+    _, p0 = session.scenario.arm.tool_pose(np.array(session.scenario.q0))
+    assert np.linalg.norm(last["p_r"][:3] - p0) < 0.06  # the reference position: from the start towards the table
+    assert float(np.max(last["rho"])) > 0.0  # ρ on the force-controlled axis after the impact
+
+
+def test_a_urdf_speed_limit_stops_the_loop_with_its_fault() -> None:
+    """The Panda under the low-damped law: its joint 4 passes the URDF's 2.175 rad/s just before the impact
+    (simulate_spatial ends there); the loop's supervisor safe-stops with that fault, at that time."""
+    sc = scenario("panda", "A", duration=DURATION)
+    expected = simulate_spatial(sc, preset_law("low_damping"), 1000.0)
+    assert expected.metrics.fault is not None and expected.metrics.fault.startswith("velocity_limit: joint 4")
+    session = open_session(_spec("panda", "low_damping", duration=1.2))  # the stop takes at most 1 s
+    session.run()
+    fault = session.loop.report.faults[0]
+    assert fault.code is FaultCode.VELOCITY_LIMIT and fault.joint == 3
+    assert fault.t == pytest.approx(expected.t[-1], abs=1e-9)
+    assert session.loop.state is LoopState.STOPPED and not session.loop.robot.enabled  # stopped, drives off
+
+
+def test_a_urdf_torque_limit_stops_the_loop_with_its_fault() -> None:
+    """The UR5's nonlinear law saturates the shoulder's 150 N m at impact for less than 20 ms; below a third of
+    that effort the saturation lasts: torque_limit, on the joint that saturated."""
+    session = open_session(_spec("ur5", duration=1.2))  # the stop takes at most 1 s
+    loop = session.loop
+    loop.limits = replace(loop.limits, tau_max=loop.limits.tau_max / 3)
+    session.run()
+    fault = loop.report.faults[0]
+    assert fault.code is FaultCode.TORQUE_LIMIT and "saturated" in fault.message
+    assert loop.state is LoopState.STOPPED
+
+
+def test_a_real_sensor_through_the_six_axis_chain_presses_with_the_force() -> None:
+    """Noise, a bias tared away, one sample late, the Kalman filter on six axes, F_r ramped: the force settles."""
+    session = open_session(_spec("ur5", ideal=False, duration=0.6))
+    got = session.run()
+    assert session.loop.report.faults == []
+    assert got.final_force_n == pytest.approx(20.0, abs=0.5) and got.contact_losses == 0
+
+
+def test_a_real_time_run_of_the_panda_completes_and_reports_its_compute_time() -> None:
+    session = open_session(_spec("panda", "high_damping", lockstep=False, ideal=False, duration=0.3))
+    assert isinstance(session.clock, RealTimeClock)
+    session.run()
+    summary = session.loop.report.summary()
+    assert summary["cycles"] == 300  # deadlines missed on a busy machine are skipped, and counted
+    stats = summary["compute_us"]
+    assert 0.0 <= stats["p50"] <= stats["p99"] <= stats["max"]
+
+
+def test_lockstep_through_a_simulator_process_is_the_in_process_run() -> None:
+    """`nldamp sim --arm ur5` and the loop over Zenoh in lockstep: float64 on the wire, the same kernels in both
+    processes — the force the sensor measured is the in-process run's, bit for bit."""
+    proc, ep = sim_process("--arm", "ur5")
+    try:
+        session = open_session(_spec("ur5", backend="zenoh", zenoh=ZenohSpec(connect=ep)))
+        got = session.run()
+        session.close()
+        assert session.loop.report.faults == []
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    assert json.loads(out.splitlines()[-1])["refused"] == 0
+    sc = scenario("ur5", "A", duration=DURATION)
+    ref = spatial_sim_session(sc, preset_law("nonlinear_damping"), 1000.0, ideal=True)
+    rows: list[np.void] = []
+    ref.loop.observer = lambda r: rows.append(r.copy())
+    ref.run()
+    assert session.trace is not None
+    w = np.array([r["f_raw"] for r in rows])
+    assert np.array_equal(np.array(session.trace.t), np.array([r["t"] for r in rows]))
+    assert np.array_equal(np.array(session.trace.w), w)
+    assert got.peak_force_n == pytest.approx(float(np.max(w[:, :3] @ sc.normal)), rel=1e-12)
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    (dict(backend=BackendSpec("can")), "the CAN backend drives the planar arm's three joints only"),
+    (dict(controller=ControllerSpec("nonlinear_damping", kv=(30.0,))), "drop gains"),
+    (dict(task=TaskSpec(tilt=0.3)), "tilt"),
+])
+def test_what_is_not_supported_yet_is_refused_before_anything_opens(change: dict[str, object], message: str) -> None:
+    spec = replace(_spec("ur5"), **change)  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match=message):
+        open_session(spec)
+
+
+def test_nldamp_run_arm_refuses_the_can_backend_with_its_reason() -> None:
+    run = subprocess.run([sys.executable, "-m", "nldamp.cli", "run", "--arm", "ur5", "--backend", "can",
+                          "--channel", "vcan0", "--lockstep"], capture_output=True, text=True, cwd=REPO, timeout=120)
+    assert run.returncode == 2 and "the CAN backend drives the planar arm's three joints only" in run.stderr
