@@ -32,9 +32,10 @@ def add_parser(subparsers: Subparsers[argparse.ArgumentParser], summary: str) ->
     p.add_argument("--rate", type=number("rate [Hz]", 0.0), default=None, metavar="HZ",
                    help="control rate [Hz], a divisor of the 10 kHz plant rate (default: the plant "
                         "rate, i.e. the paper's continuous-time study); e.g. 1000 or 500 as on a CAN bus")
-    p.add_argument("--robot", choices=["paper", *(r for r in ROBOT_NAMES if r != "paper")], default="paper",
+    p.add_argument("--robot", "--arm", choices=["paper", *(r for r in ROBOT_NAMES if r != "paper")], default="paper",
                    help="the arm: the paper's planar arm (default), or a UR5 or a Panda pressing on a table in "
-                        "SE(3) (docs/se3.md; needs 'nldamp[robots]'; --rate defaults to 1000 Hz there)")
+                        "SE(3) (docs/se3.md; needs 'nldamp[robots]'; --rate defaults to 1000 Hz there); --arm, "
+                        "as in nldamp run")
     p.add_argument("--variant", choices=list(MODES), default="A",
                    help="with --robot ur5|panda: A, the tool face parallel to the table; B, tilted by --tilt "
                         "[rad] to it, k_τ = 50 N m/rad and the in-plane moments controlled to 0 (default A)")
