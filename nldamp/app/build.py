@@ -131,20 +131,34 @@ def sim_session(scenario: Scenario, law: ForceLaw, rate_hz: float, lockstep: boo
 
 def spatial_sim_session(scenario: SpatialScenario, law: ForceLaw, rate_hz: float, lockstep: bool = True,
                         ideal: bool = False, seed: int = 0, chain: ChainParams | None = None,
-                        kalman: KalmanParams | None = None) -> Session:
+                        kalman: KalmanParams | None = None, limits: SafetyLimits | None = None) -> Session:
     """An SE(3) table scenario through the in-process backend, as :func:`sim_session` (ideal: the settings of
-    :func:`~nldamp.sim.spatial_scenario.simulate_spatial`, which this then reproduces)."""
+    :func:`~nldamp.sim.spatial_scenario.simulate_spatial`, which this then reproduces); limits: default the
+    URDF's (:func:`nldamp.app.spatial_build.urdf_limits`)."""
     period, _ = spatial_periods(scenario, rate_hz)
     chain = chain or ChainParams(components=SPATIAL_COMPONENTS, tool=ToolLoad(gravity=(0.0, 0.0, -9.81)))
     clock: Clock = LockstepClock() if lockstep else RealTimeClock()
     world = spatial_build.spatial_world(scenario, chain, sensor_model(ideal, seed))
     robot, sensor = registry.get("sim").open(world=world, clock=clock, max_age=3.5 * period)
-    loop = spatial_build.spatial_loop(scenario, law, robot, sensor, clock, rate_hz, ideal, chain, kalman)
+    loop = spatial_build.spatial_loop(scenario, law, robot, sensor, clock, rate_hz, ideal, chain, kalman, limits)
     return Session(scenario, loop, clock, world=world)
 
 
+def spatial_backend_session(spec: RunSpec, scenario: SpatialScenario, robot: Robot, sensor: ForceSensor,
+                            clock: Clock, limits: SafetyLimits) -> Session:
+    """The spec's SE(3) run on a backend's devices (Zenoh, CAN), measured by its sensor."""
+    rate = spec.loop.rate
+    assert rate is not None  # open_spatial_session's
+    period, _ = spatial_periods(scenario, rate)
+    law, chain = preset_law(spec.controller.preset), spatial_build.chain_params(spec)
+    trace = MeasuredTrace()
+    loop = spatial_build.spatial_loop(scenario, law, robot, sensor, clock, rate, spec.backend.ideal, chain,
+                                      spatial_build.kalman(spec.sensor, period), limits, observer=trace)
+    return Session(scenario, loop, clock, trace=trace)
+
+
 def open_spatial_session(spec: RunSpec) -> Session:
-    """The spec's run of a named URDF arm (:mod:`nldamp.app.spatial_build`), ready to run; what it does not take
+    """The spec's run of a URDF arm in SE(3) (:mod:`nldamp.app.spatial_build`), ready to run; what it does not take
     yet is refused before anything opens."""
     spatial_build.check(spec)
     rate = spec.loop.rate
@@ -153,22 +167,33 @@ def open_spatial_session(spec: RunSpec) -> Session:
     scenario = spatial_build.arm_scenario(spec)
     period, _ = spatial_periods(scenario, rate)
     law, chain = preset_law(spec.controller.preset), spatial_build.chain_params(spec)
-    kalman, limits = spatial_build.kalman(spec.sensor, period), spatial_build.urdf_limits(scenario)
+    kalman, limits = spatial_build.kalman(spec.sensor, period), spatial_build.limits(spec, scenario)
     problem = limits.reference_problem(scenario.f_ref)
     if problem:
         raise ConfigError(f"the task's force: {problem}")
     b, lockstep = spec.backend, spec.loop.lockstep
     if b.kind == "sim":
-        return spatial_sim_session(scenario, law, rate, lockstep, b.ideal, b.seed, chain, kalman)
+        return spatial_sim_session(scenario, law, rate, lockstep, b.ideal, b.seed, chain, kalman, limits)
+    robot: Robot
+    sensor: ForceSensor
     clock: Clock = LockstepClock() if lockstep else RealTimeClock()
-    robot, sensor = registry.get("zenoh").open(
-        clock=clock if lockstep else None, realtime=not lockstep, connect=spec.zenoh.connect, robot=spec.robot.id,
-        n_joints=scenario.arm.n_joints, max_age=3.5 * period, zenoh_config=spec.zenoh.config)
+    if b.kind == "zenoh":
+        robot, sensor = registry.get("zenoh").open(
+            clock=clock if lockstep else None, realtime=not lockstep, connect=spec.zenoh.connect,
+            robot=spec.robot.id, n_joints=scenario.arm.n_joints, max_age=3.5 * period,
+            zenoh_config=spec.zenoh.config)
+        clock = robot.clock
+    else:
+        c, config = spec.can, spec.can_config(period)
+        if len(config.joints) != scenario.arm.n_joints:
+            raise ConfigError(f"the CAN backend has {len(config.joints)} drives for the {scenario.arm.n_joints} "
+                              f"joints of {scenario.arm.name}: one [[robot.joints]] (node, bus, scale) per joint")
+        limits = within_drives(limits, config)
+        robot, sensor = registry.get("can").open(
+            config=config, clock=clock, interface=c.interface, channel=list(c.channels), bitrate=c.bitrate,
+            allow_overload=c.allow_overload)
     try:
-        trace = MeasuredTrace()
-        loop = spatial_build.spatial_loop(scenario, law, robot, sensor, robot.clock, rate, b.ideal, chain, kalman,
-                                          limits, observer=trace)
-        return Session(scenario, loop, robot.clock, trace=trace)
+        return spatial_backend_session(spec, scenario, robot, sensor, clock, limits)
     except BaseException:
         robot.close()
         sensor.close()

@@ -17,15 +17,17 @@ import json
 import math
 import os
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from nldamp.app import spatial_build
 from nldamp.app.build import paper_limits
 from nldamp.app.spec import (
     BACKENDS,
     LOG_LEVELS,
     MODELS,
+    ROBOT_ARMS,
     BackendSpec,
     CanSpec,
     ControllerSpec,
@@ -48,8 +50,11 @@ from nldamp.hal.can.frame import INT16_MAX
 from nldamp.hal.can.scaling import JointScale
 from nldamp.hal.zenoh.session import is_loopback
 from nldamp.hal.zenoh.wire import key
+from nldamp.model.robots import load_robot
+from nldamp.model.spatial import SpatialArm
 from nldamp.runtime.safety import DIRECTION_CONE, OVERSHOOT_MARGIN
 from nldamp.sim.scenario import Scenario, periods
+from nldamp.sim.spatial_scenario import periods as spatial_periods
 
 MAX_JOINTS = 12
 MAX_BUSES = 8
@@ -89,9 +94,9 @@ _PAPER_JOINTS = [{"name": name, "mass": m, "length": ln} for name, m, ln in zip(
 #: the keys of each ``[[robot.joints]]`` table: the link, its drive (backend can) and its limits
 JOINT: dict[str, Key] = {
     "name": Key("str", None, "how errors and logs name the joint", max_len=64),
-    "mass": Key("float", None, "point mass at the end of the link [kg] (the simulated arm; the controller's with "
-                "model = planar)", low=0, above=True, high=1e4, required=True),
-    "length": Key("float", None, "link length [m]", low=0, above=True, high=10.0, required=True),
+    "mass": Key("float", None, "arm = paper: point mass at the end of the link [kg] (the simulated arm; the "
+                "controller's with model = planar)", low=0, above=True, high=1e4, required=True),
+    "length": Key("float", None, "arm = paper: link length [m]", low=0, above=True, high=10.0, required=True),
     "node": Key("int", None, "CiA 402 node id of the joint's drive (default: the joint's number)", low=1, high=127),
     "bus": Key("int", 0, "bus index of the drive: an index into can.channels", low=0, high=MAX_BUSES - 1),
     "rated_torque": Key("float", EXAMPLE_SCALE.rated_torque, "joint torque at 1000 ‰ [N m]: 0x6076 × gear × "
@@ -104,24 +109,35 @@ JOINT: dict[str, Key] = {
     "direction": Key("int", 1, "+1, or -1 when positive joint motion is negative on the drive", choices=(1, -1)),
     "offset": Key("float", 0.0, "joint angle at encoder count 0 [rad]", low=-TURN, high=TURN),
     "tau_max": Key("float", None, "torque limit [N m], at most what the drive's target torque can carry, "
-                   "32.767 × rated_torque (the default)", low=0, above=True),
-    "qd_max": Key("float", 5.0, "speed limit [rad/s]", low=0, above=True, high=100.0),
-    "q_min": Key("float", -math.pi, "angle range, lower end [rad] (within a turn each way)", low=-TURN,
-                 high=TURN),
-    "q_max": Key("float", math.pi, "angle range, upper end [rad]", low=-TURN, high=TURN),
+                   "32.767 × rated_torque (the default; a URDF arm: its effort, which this may only lower)", low=0,
+                   above=True),
+    "qd_max": Key("float", 5.0, "speed limit [rad/s] (a URDF arm: its velocity, which this may only lower)", low=0,
+                  above=True, high=100.0),
+    "q_min": Key("float", -math.pi, "angle range, lower end [rad] (within a turn each way; a URDF arm: its lower "
+                 "limit, which this may only raise)", low=-TURN, high=TURN),
+    "q_max": Key("float", math.pi, "angle range, upper end [rad] (a URDF arm: its upper limit, which this may only "
+                 "lower)", low=-TURN, high=TURN),
     "stop_damping": Key("float", None, "joint damping of the safe stop [N m s/rad] (default 200, 100, 20 for the "
-                        "first three joints of an arm of up to three, else 50)", low=0, above=True, high=1e5),
+                        "first three joints of an arm of up to three, else 50; a URDF arm: 20)", low=0, above=True,
+                        high=1e5),
 }
 
 SCHEMA: dict[str, dict[str, Key]] = {
     "robot": {
         "id": Key("str", "arm", "robot id: one segment of the Zenoh key expressions", max_len=64),
-        "model": Key("str", "planar", "the controller's arm model: planar (closed form, from the joints' masses and "
-                     "lengths) or urdf (Pinocchio)", choices=MODELS),
-        "urdf": Key("str", "", "model = urdf: the URDF file (joints about its base z: the planar task)",
-                    max_len=4096),
-        "tool_frame": Key("str", "tool", "model = urdf: the frame whose x, y, yaw are the task"),
-        "gravity": Key("float", 9.81, "gravity along −y of the base frame [m/s²]", low=0, high=50.0),
+        "arm": Key("str", "paper", "paper: the planar arm of the joints' masses and lengths (the paper's task); "
+                   "ur5, panda: a named URDF arm in SE(3) on a table (docs/se3.md); urdf: the SE(3) arm of the file "
+                   "urdf at tool_frame", choices=ROBOT_ARMS),
+        "model": Key("str", "planar", "arm = paper: the controller's arm model, planar (closed form, from the joints' "
+                     "masses and lengths) or urdf (Pinocchio)", choices=MODELS),
+        "urdf": Key("str", "", "model = urdf: the URDF file (joints about its base z: the planar task); arm = urdf: "
+                    "the SE(3) arm's", max_len=4096),
+        "tool_frame": Key("str", "tool", "model = urdf: the frame whose x, y, yaw are the task; arm = urdf: the "
+                          "tool frame (the task's point and axes)"),
+        "lock": Key("strs", None, "arm = urdf: joints held at their neutral value (e.g. a gripper's fingers)",
+                    axes="joint names", max_len=64),
+        "gravity": Key("float", 9.81, "arm = paper: gravity along −y of the base frame [m/s²] (SE(3): −9.81 along "
+                       "z)", low=0, high=50.0),
     },
     "backend": {
         "kind": Key("str", "sim", "where the arm is", choices=BACKENDS),
@@ -179,8 +195,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "direction": Key("floats", [float(x) for x in _PAPER.normal], "F_r's direction (x, y) in the base frame, "
                          "into the workpiece (default: the paper's study, 0.1 rad off the tool at q0)", sizes=(2,),
                          axes="x, y", low=-1e3, high=1e3),
-        "q0": Key("floats", list(_PAPER.q0), "the simulators' start pose [rad] (default: the paper's), within the "
-                  "joints' ranges", per_joint=True, low=-TURN, high=TURN),
+        "q0": Key("floats", list(_PAPER.q0), "the simulators' start pose [rad] (default: the paper's; a named URDF "
+                  "arm's own), within the joints' ranges", per_joint=True, low=-TURN, high=TURN),
         "gap": Key("float", 0.05, "tool tip to surface along F_r at the start pose [m] (the simulators' workpiece)",
                    low=0, above=True, high=2.0),
         "stiffness": Key("float", 10_000.0, "the workpiece's contact stiffness k_f [N/m]: the inner loop's speed rule "
@@ -190,10 +206,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
                         "for the metrics: at most an hour", low=0, high=3600.0),
     },
     "limits": {
-        "max_force": Key("float", 150.0, "contact force |F_xy| that stops the arm [N]", low=0, above=True,
-                          high=1e4),
-        "max_moment": Key("float", 20.0, "contact moment |τ_z| that stops the arm [N m]", low=0, above=True,
-                           high=1e3),
+        "max_force": Key("float", 150.0, "contact force |F_xy| (SE(3): |F|) that stops the arm [N]", low=0,
+                          above=True, high=1e4),
+        "max_moment": Key("float", 20.0, "contact moment |τ_z| (SE(3): |τ|) that stops the arm [N m]", low=0,
+                           above=True, high=1e3),
         "overshoot_margin": Key("float", OVERSHOOT_MARGIN, "how far the law may overshoot F_r at impact, as a fraction "
                                 "of |F_r|, without reaching max_force: the paper's controller overshoots by 1.2 to "
                                 "1.9 (docs/study.md)", low=0, high=10.0),
@@ -250,7 +266,7 @@ def _spec(values: dict[str, dict[str, Any]]) -> RunSpec:
     duration = task["duration"]
     return RunSpec(
         robot=RobotSpec(r["id"], tuple(JointSpec(j["mass"], j["length"], j["name"]) for j in joints), r["gravity"],
-                        r["model"], r["urdf"], r["tool_frame"]),
+                        r["model"], r["urdf"], r["tool_frame"], r["arm"], tuple(r["lock"] or ())),
         backend=BackendSpec(b["kind"], b["ideal"], b["seed"]),
         zenoh=ZenohSpec(connect=z["connect"] if b["kind"] == "zenoh" else None, config=z["config"] or None),
         can=CanSpec(c["interface"], tuple(c["channels"]), c["bitrate"], each("node"), each("bus"), c["sensor_bus"],
@@ -336,28 +352,116 @@ def _table(where: str, keys: dict[str, Key], given: dict[str, Any], n: int, defa
     return values
 
 
-def _joints(given: Any, errors: list[str]) -> list[dict[str, Any]]:
-    """The ``[[robot.joints]]`` tables, each with its defaults filled in (the paper's arm if none is given)."""
+#: the keys of the planar arm, which an SE(3) arm (robot.arm ur5, panda, urdf) refuses: its links are its URDF's
+_PLANAR_ROBOT, _PLANAR_JOINT = ("model", "gravity"), ("mass", "length")
+#: the joint limits a config may narrow for an SE(3) arm: the URDF's side that is wider (np.greater: a larger value)
+_NARROWED = (("tau_max", "effort", 1), ("qd_max", "velocity", 1), ("q_min", "lower", -1), ("q_max", "upper", 1))
+
+
+@dataclass(frozen=True)
+class _UrdfArm:
+    """A config's SE(3) arm, loaded while checking: its URDF's joints and limits, its start pose."""
+
+    arm: SpatialArm
+    names: list[str]
+    q0: list[float] | None  #: a named arm's; None: arm = urdf, the task must give it
+
+
+def _urdf_arm(robot: dict[str, Any], given: dict[str, Any], errors: list[str]) -> _UrdfArm | None:
+    """The SE(3) arm robot.arm names, loaded (None: the planar arm, or a problem added to ``errors``)."""
+    name = robot["arm"]
+    if name == "paper" or name not in ROBOT_ARMS:
+        if "lock" in given:
+            errors.append("robot.lock: the locked joints of arm = \"urdf\"; the planar arm has none: drop it")
+        return None
+    for k in _PLANAR_ROBOT:
+        if k in given:
+            errors.append(f"robot.{k}: the planar arm's; arm = {name} is in SE(3) (its model its URDF, gravity "
+                          f"−9.81 m/s² along the base z): drop it")
+    if name == "urdf":
+        missing = [k for k in ("urdf", "tool_frame") if k not in given]
+        if missing:
+            errors.append(f"robot.{missing[0]}: missing: arm = \"urdf\" needs the URDF file (urdf) and its tool "
+                          f"frame (tool_frame)")
+            return None
+        lock = robot["lock"] or []
+        if not all(isinstance(x, str) for x in robot["urdf"] + robot["tool_frame"] + "".join(lock)):
+            return None  # (a wrong type: its key's error is there)
+        try:
+            arm = SpatialArm.from_urdf(robot["urdf"], robot["tool_frame"], lock=lock, name=Path(robot["urdf"]).stem)
+        except NldampError as exc:
+            errors.append(f"robot.urdf: {exc}")
+            return None
+        return _UrdfArm(arm, spatial_build.joint_names(arm), None)
+    for k in ("urdf", "tool_frame", "lock"):
+        if k in given:
+            errors.append(f"robot.{k}: arm = {name} brings its own URDF, tool frame and locked joints "
+                          f"(nldamp.model.robots): drop it, or say arm = \"urdf\"")
+    try:
+        arm, q0 = load_robot(name)
+    except NldampError as exc:
+        errors.append(f"robot.arm: {exc}")
+        return None
+    return _UrdfArm(arm, spatial_build.joint_names(arm), [float(x) for x in q0])
+
+
+def _joints(given: Any, errors: list[str], urdf: _UrdfArm | None = None) -> list[dict[str, Any]]:
+    """The ``[[robot.joints]]`` tables, each with its defaults filled in (the paper's arm if none is given; an
+    SE(3) arm's: one table of defaults per URDF joint, its limits the URDF's)."""
     if given is None:
-        given = _PAPER_JOINTS
+        given = _PAPER_JOINTS if urdf is None else [{} for _ in urdf.names]
     if not isinstance(given, list) or not given or not all(isinstance(j, dict) for j in given):
         errors.append(f"robot.joints: expected one [[robot.joints]] table per joint, got {_show(given)}")
-        given = _PAPER_JOINTS
+        given = _PAPER_JOINTS if urdf is None else [{} for _ in urdf.names]
     if len(given) > MAX_JOINTS:
         errors.append(f"robot.joints: expected at most {MAX_JOINTS} joints, got {len(given)}")
         given = given[:MAX_JOINTS]
     n = len(given)
-    damping = paper_limits(n).stop_damping
-    joints = [_table(f"robot.joints[{i}]", JOINT, j, n, {"node": i + 1, "stop_damping": float(damping[i])}, errors)
-              for i, j in enumerate(given)]
+    if urdf is None:
+        damping = paper_limits(n).stop_damping
+        joints = [_table(f"robot.joints[{i}]", JOINT, j, n, {"node": i + 1, "stop_damping": float(damping[i])},
+                         errors) for i, j in enumerate(given)]
+    else:
+        joints = _urdf_joints(given, urdf, errors)
     for i, j in enumerate(joints):
         rated = j["rated_torque"]
         peak = JointScale(rated, 1).peak_torque if isinstance(rated, int | float) and rated > 0 else None
         if j["tau_max"] is None:
             j["tau_max"] = peak
-        elif peak is not None and isinstance(j["tau_max"], int | float) and j["tau_max"] > peak:
+        elif peak is not None and isinstance(j["tau_max"], int | float) and j["tau_max"] > peak \
+                and (urdf is None or "tau_max" in given[i]):
             errors.append(f"robot.joints[{i}].tau_max = {j['tau_max']!r} N m is above what its drive can be asked for: "
                           f"{INT16_MAX} ‰ of rated_torque {rated!r} N m = {peak:g} N m")
+    return joints
+
+
+def _urdf_joints(given: list[dict[str, Any]], urdf: _UrdfArm, errors: list[str]) -> list[dict[str, Any]]:
+    """An SE(3) arm's joint tables: one per URDF joint; no mass or length; the limits the URDF's unless narrowed."""
+    n, arm = len(given), urdf.arm
+    if n != arm.n_joints:
+        errors.append(f"robot.joints: {n} [[robot.joints]] tables for the {arm.n_joints} joints of {arm.name} "
+                      f"({', '.join(urdf.names)}): one per joint, from the base out")
+    keys = {k: replace(v, required=False) for k, v in JOINT.items()}
+    lim = arm.limits
+    joints = []
+    for i, j in enumerate(given):
+        where = f"robot.joints[{i}]"
+        defaults: dict[str, Any] = {"node": i + 1, "stop_damping": spatial_build.STOP_DAMPING}
+        if i < arm.n_joints:
+            defaults |= {"name": urdf.names[i], "tau_max": float(lim.tau_max[i]), "qd_max": float(lim.qd_max[i]),
+                         "q_min": float(lim.q_min[i]), "q_max": float(lim.q_max[i])}
+        values = _table(where, keys, j, n, defaults, errors)
+        for k in _PLANAR_JOINT:
+            if k in j:
+                errors.append(f"{where}.{k}: the planar arm's link; {arm.name}'s links are its URDF's: drop it")
+        for k, what, sign in _NARROWED:
+            v = j.get(k)
+            if i < arm.n_joints and k in j and _check(f"{where}.{k}", JOINT[k], v, n) is None \
+                    and sign * float(j[k]) > sign * defaults[k]:
+                errors.append(f"{where}.{k} = {v!r} is {'below' if sign < 0 else 'above'} the URDF's {what} limit "
+                              f"{defaults[k]:g} of {urdf.names[i]!r} ({arm.name}): a config may narrow the URDF's "
+                              f"limits, never widen them")
+        joints.append(values)
     return joints
 
 
@@ -371,12 +475,21 @@ def parse(data: dict[str, Any], source: str = "<config>") -> RunConfig:
             errors.append(f"{section}: expected a table [{section}], got {_show(data[section])}")
     robot = data.get("robot", {})
     robot = dict(robot) if isinstance(robot, dict) else {}
-    joints = _joints(robot.pop("joints", None), errors)
+    given_joints = robot.pop("joints", None)
+    robot_values = _table("robot", SCHEMA["robot"], robot, 0, {}, errors)  # (no per-joint key in [robot])
+    urdf = _urdf_arm(robot_values, robot, errors)
+    spatial = robot_values["arm"] != "paper"
+    joints = _joints(given_joints, errors, urdf)
     n = len(joints)
-    values: dict[str, dict[str, Any]] = {}
+    values: dict[str, dict[str, Any]] = {"robot": robot_values}
+    task = data.get("task")
+    task = task if isinstance(task, dict) else {}
     for section, keys in SCHEMA.items():
-        given = robot if section == "robot" else data.get(section, {})
-        values[section] = _table(section, keys, given if isinstance(given, dict) else {}, n, {}, errors)
+        if section != "robot":
+            given = data.get(section, {})
+            # an SE(3) arm: the start pose its own (arm = urdf: the file's, required), no planar direction
+            defaults = {"q0": urdf.q0 if urdf else None, "direction": None} if spatial and section == "task" else {}
+            values[section] = _table(section, keys, given if isinstance(given, dict) else {}, n, defaults, errors)
     values["robot"]["joints"] = joints
     bad = {e.split(":")[0].split("[")[0] for e in errors}  # keys already wrong: no cross-checks on them
 
@@ -384,8 +497,14 @@ def parse(data: dict[str, Any], source: str = "<config>") -> RunConfig:
         return not any(k in bad for k in keys)
 
     joints = values["robot"]["joints"]
-    task = data.get("task")
-    if len(joints) != len(_PAPER.q0) and not (isinstance(task, dict) and "q0" in task):
+    if spatial:
+        if "direction" in task:
+            errors.append("task.direction: the planar task's F_r direction; an SE(3) arm presses along the table's "
+                          "normal (docs/se3.md): drop it")
+        if urdf is not None and urdf.q0 is None and "q0" not in task:
+            errors.append(f"task.q0: missing: arm = \"urdf\" starts at the file's pose, one angle [rad] per joint "
+                          f"({urdf.arm.n_joints})")
+    elif len(joints) != len(_PAPER.q0) and "q0" not in task:
         errors.append(f"task.q0: the paper's start pose is for 3 joints, the robot has {len(joints)}: give its start "
                       f"pose, one angle [rad] per joint")
     if ok("robot.joints"):
@@ -443,19 +562,10 @@ def _build_errors(values: dict[str, dict[str, Any]]) -> list[str]:
         spec = _spec(values)
     except ConfigError as exc:
         return [*errors, f"robot/sensor: {exc}"]
-    try:
-        scenario = spec.scenario()
-    except ConfigError as exc:
-        errors.append(f"task: {exc}")
+    if spec.robot.spatial:
+        errors += _spatial_errors(spec)
     else:
-        try:
-            periods(scenario, spec.loop.rate)
-        except ConfigError as exc:
-            errors.append(f"loop.rate: {exc}")
-        if spec.limits is not None:
-            problem = spec.limits.safety_limits(spec.robot.n_joints).reference_problem(scenario.f_ref)
-            if problem:
-                errors.append(f"task.force: {problem}")
+        errors += _planar_errors(spec)
     for i, (q, j) in enumerate(zip(values["task"]["q0"], values["robot"]["joints"], strict=True)):
         if not j["q_min"] < q < j["q_max"]:
             errors.append(f"task.q0[{i}] = {q!r} is outside robot.joints[{i}]'s range ({j['q_min']!r}, "
@@ -478,6 +588,51 @@ def _build_errors(values: dict[str, dict[str, Any]]) -> list[str]:
             spec.can_config(1.0 / values["loop"]["rate"]).plan(spec.can.buses(), allow_overload=spec.can.allow_overload)
         except (ConfigError, TypeError, ValueError) as exc:
             errors.append(f"can: {exc}")
+    return errors
+
+
+def _planar_errors(spec: RunSpec) -> list[str]:
+    """What the planar arm's run would refuse: its scenario, rate and force against its limits."""
+    errors: list[str] = []
+    try:
+        scenario = spec.scenario()
+    except ConfigError as exc:
+        errors.append(f"task: {exc}")
+    else:
+        try:
+            periods(scenario, spec.loop.rate)
+        except ConfigError as exc:
+            errors.append(f"loop.rate: {exc}")
+        if spec.limits is not None:
+            problem = spec.limits.safety_limits(spec.robot.n_joints).reference_problem(scenario.f_ref)
+            if problem:
+                errors.append(f"task.force: {problem}")
+    return errors
+
+
+def _spatial_errors(spec: RunSpec) -> list[str]:
+    """What the SE(3) arm's run would refuse (nldamp.app.build.open_spatial_session's checks, devices aside)."""
+    try:
+        spatial_build.check(spec)
+    except ConfigError as exc:
+        return [f"robot.arm: {exc}"]
+    try:
+        scenario = spatial_build.arm_scenario(spec)
+    except NldampError as exc:
+        return [f"task: {exc}"]
+    errors = []
+    try:
+        period, _ = spatial_periods(scenario, spec.loop.rate or 0.0)
+        spatial_build.kalman(spec.sensor, period)
+    except ConfigError as exc:
+        errors.append(f"loop.rate/sensor: {exc}")
+    try:
+        problem = spatial_build.limits(spec, scenario).reference_problem(scenario.f_ref)
+    except ConfigError as exc:
+        errors.append(f"robot.joints: {exc}")
+    else:
+        if problem:
+            errors.append(f"task.force: {problem}")
     return errors
 
 

@@ -14,18 +14,21 @@ The same :class:`~nldamp.runtime.loop.ControlLoop` as the planar arm's (:mod:`nl
 - the simulated arm (in-process, :func:`nldamp.app.build.spatial_sim_session`, or in ``nldamp sim``): a
   :class:`~nldamp.sim.spatial_plant.SpatialPlant` on the table in a :class:`~nldamp.sim.world.SimWorld`.
 
-What is not there yet is refused before anything opens: the CAN backend (its drives carry three joints), gains
-other than a preset's, a [limits] table or a planar task's direction, start pose or tilt.
+The arm is a named one (``ur5``, ``panda``) or, from a config file, any URDF (``arm = "urdf"``); the start pose
+the task's q0 if given, else the named arm's. A config file's limits narrow the URDF's (:func:`limits`), never widen
+them. On the CAN backend the drives are the config file's [[robot.joints]]. What is not there yet is refused before
+anything opens: gains other than a preset's, a planar task's direction or tilt.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
-from nldamp.app.spec import ControllerSpec, RunSpec, SensorSpec, TaskSpec
+from nldamp.app.spec import ControllerSpec, LimitsSpec, RunSpec, SensorSpec, TaskSpec
 from nldamp.clock import Clock
 from nldamp.control.force_loop import ForceLaw
 from nldamp.errors import ConfigError
@@ -40,7 +43,9 @@ from nldamp.ft.filters import (
 )
 from nldamp.ft.frames import ToolLoad
 from nldamp.hal.base import ForceSensor, Robot
+from nldamp.model.base import Vec
 from nldamp.model.robots import load_robot, robot_spec
+from nldamp.model.spatial import SpatialArm
 from nldamp.runtime.loop import ControlLoop, LoopConfig
 from nldamp.runtime.safety import SafetyLimits
 from nldamp.runtime.tasks import SPATIAL_COMPONENTS
@@ -63,29 +68,44 @@ MAX_FORCE, MAX_MOMENT = 150.0, 20.0
 def check(spec: RunSpec) -> None:
     """Refuse, naming it, what the SE(3) run of ``spec.robot.arm`` does not take (yet); changes nothing."""
     arm, given = spec.robot.arm, []
-    if spec.backend.kind == "can":
-        raise ConfigError(f"--arm {arm}: the CAN backend drives the planar arm's three joints only (its drives and "
-                          f"their scales for {arm} are not there yet): use --backend sim or zenoh")
+    if spec.backend.kind == "can" and spec.can.scales is None:
+        raise ConfigError(f"arm {arm} on the CAN backend: each joint's drive (node, bus, scale) comes from a config "
+                          f"file's [[robot.joints]] (docs/can.md): nldamp run --config FILE")
     if spec.controller != ControllerSpec(spec.controller.preset):
-        given.append("gains (--ka, --kv, --alpha, --sigma, --horizon)")
-    if spec.limits is not None:
-        given.append("a [limits] table (the limits are the URDF's)")
+        given.append("gains (--ka, --kv, --alpha, --sigma, --horizon; controller.ka, …)")
     t, default = spec.task, TaskSpec()
-    if t.direction is not None or t.q0 is not None or t.tilt != default.tilt:
-        given.append("a planar task's direction, start pose or tilt (--tilt)")
+    if t.direction is not None or t.tilt != default.tilt:
+        given.append("a planar task's direction or tilt (--tilt; task.direction)")
     if spec.robot.model != "planar":
-        given.append("a URDF model for the planar arm")
+        given.append("a URDF model for the planar arm (robot.model)")
     if given:
-        raise ConfigError(f"--arm {arm} runs a preset on the fixed table scenario of docs/se3.md: drop "
+        raise ConfigError(f"arm {arm} runs a preset on the fixed table scenario of docs/se3.md: drop "
                           + "; ".join(given))
 
 
+def load_arm(spec: RunSpec) -> tuple[SpatialArm, Vec]:
+    """The spec's SE(3) arm — named (:mod:`nldamp.model.robots`), or arm = urdf: its file at its tool frame with its
+    locked joints — and the start pose: the task's q0, else the named arm's."""
+    r, q0 = spec.robot, spec.task.q0
+    if r.arm == "urdf":
+        arm = SpatialArm.from_urdf(r.urdf, r.tool_frame, lock=r.lock, name=Path(r.urdf).stem)
+        if q0 is None:
+            raise ConfigError(f"arm urdf ({r.urdf}): its start pose is the task's q0, one angle [rad] per joint "
+                              f"({arm.n_joints}): give it")
+        start = np.array(q0, dtype=float)
+    else:
+        arm, start = load_robot(r.arm)
+        start = start if q0 is None else np.array(q0, dtype=float)
+    if start.shape != (arm.n_joints,):
+        raise ConfigError(f"the start pose q0 has {start.size} values, the arm {arm.name} {arm.n_joints} joints")
+    return arm, start
+
+
 def arm_scenario(spec: RunSpec) -> SpatialScenario:
-    """The table scenario of the spec's arm at its task's gap, force, stiffness and duration (variant A)."""
-    arm, q0 = load_robot(spec.robot.arm)
+    """The table scenario of the spec's arm at its task's start pose, gap, force, stiffness and duration (variant A)."""
+    arm, q0 = load_arm(spec)
     t = spec.task
-    return table_scenario(spec.robot.arm, arm, q0, "A", gap=t.gap, force=t.force, k_f=t.stiffness,
-                          duration=t.duration)
+    return table_scenario(arm.name, arm, q0, "A", gap=t.gap, force=t.force, k_f=t.stiffness, duration=t.duration)
 
 
 def urdf_limits(scenario: SpatialScenario) -> SafetyLimits:
@@ -96,9 +116,44 @@ def urdf_limits(scenario: SpatialScenario) -> SafetyLimits:
                              stop_damping=STOP_DAMPING)
 
 
+def joint_names(arm: SpatialArm) -> list[str]:
+    """The URDF's names of the arm's joints, from the base out (the locked ones taken out)."""
+    return [str(n) for n in list(arm.model.names)[1:]]  # type: ignore[attr-defined]  # [0]: Pinocchio's "universe"
+
+
+def narrowing_problems(spec: LimitsSpec, arm: SpatialArm) -> list[str]:
+    """Where ``spec``'s joint limits are wider than the URDF's (each naming the joint and both values)."""
+    lim, names = arm.limits, joint_names(arm)
+    problems = []
+    for key, urdf, wider in (("tau_max", lim.tau_max, np.greater), ("qd_max", lim.qd_max, np.greater),
+                             ("q_min", lim.q_min, np.less), ("q_max", lim.q_max, np.greater)):
+        given = np.asarray(getattr(spec, key), dtype=float)
+        if given.shape != urdf.shape:
+            problems.append(f"{key}: {given.size} values for the {urdf.size} joints of {arm.name}")
+            continue
+        for i in np.flatnonzero(wider(given, urdf)):
+            side = "below" if key == "q_min" else "above"
+            problems.append(f"joint {i + 1} {names[i]!r}: {key} {given[i]:g} is {side} the URDF's {urdf[i]:g}")
+    return problems
+
+
+def limits(spec: RunSpec, scenario: SpatialScenario) -> SafetyLimits:
+    """The spec's limits (a config file's: the URDF's unless it narrows them), else :func:`urdf_limits`; limits
+    wider than the URDF's are refused, naming the joint and both values."""
+    s = spec.limits
+    if s is None:
+        return urdf_limits(scenario)
+    problems = narrowing_problems(s, scenario.arm)
+    if problems:
+        raise ConfigError(f"the limits may narrow the URDF's, never widen them: {'; '.join(problems)}")
+    return SafetyLimits.make(scenario.arm.n_joints, q_min=s.q_min, q_max=s.q_max, qd_max=s.qd_max, tau_max=s.tau_max,
+                             max_force=s.max_force, max_moment=s.max_moment, stop_damping=s.stop_damping,
+                             overshoot_margin=s.overshoot_margin, direction_cone=s.direction_cone)
+
+
 def chain_params(spec: RunSpec) -> ChainParams:
     """The sensor's mounting and tool under the arm's gravity, all six components of the wrench."""
-    gravity = robot_spec(spec.robot.arm).gravity or (0.0, 0.0, -9.81)
+    gravity = (robot_spec(spec.robot.arm).gravity if spec.robot.arm != "urdf" else None) or (0.0, 0.0, -9.81)
     s = spec.sensor
     return ChainParams(s.mounting(), ToolLoad(s.tool_mass, s.tool_com, gravity), SPATIAL_COMPONENTS)
 

@@ -39,6 +39,8 @@ BACKENDS = ("sim", "zenoh", "can")  #: where the arm is: the in-process simulato
 MODELS = ("planar", "urdf")  #: the controller's arm model: closed form, or a URDF through Pinocchio
 #: the arm: the paper's planar one (of the [robot] joints), or a named URDF arm in SE(3) (nldamp.model.robots)
 ARMS = ("paper", "ur5", "panda")
+#: what a config file's robot.arm may say: the arms of :data:`ARMS`, or "urdf" — an SE(3) arm from a URDF file
+ROBOT_ARMS = (*ARMS, "urdf")
 LOG_LEVELS = ("debug", "info", "warning", "error")
 
 
@@ -53,11 +55,12 @@ def _floats(values: Sequence[float] | None) -> tuple[float, ...] | None:
 
 @dataclass(frozen=True)
 class JointSpec:
-    """One link of the planar arm, from the base out: the point mass at its end [kg], its length [m],
-    and the joint's name (None: known by its number), which errors and logs use."""
+    """One joint, from the base out: of the planar arm, the point mass at the end of its link [kg] and the link's
+    length [m] (None for an SE(3) arm, whose links are its URDF's); the joint's name (None: known by its number),
+    which errors and logs use."""
 
-    mass: float
-    length: float
+    mass: float | None
+    length: float | None
     name: str | None = None
 
 
@@ -78,11 +81,17 @@ class RobotSpec:
     urdf: str = ""
     tool_frame: str = "tool"
     arm: str = "paper"
+    lock: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "joints", tuple(self.joints))
+        object.__setattr__(self, "lock", tuple(self.lock))
         _choice("robot model", self.model, MODELS)
-        _choice("arm", self.arm, ARMS)
+        _choice("arm", self.arm, ROBOT_ARMS)
+        if self.arm == "urdf" and not self.urdf:
+            raise ConfigError("arm urdf: needs the URDF file (robot.urdf) and its tool frame (robot.tool_frame)")
+        if self.lock and self.arm != "urdf":
+            raise ConfigError(f"locked joints {list(self.lock)} belong to arm = urdf (a named arm locks its own)")
 
     @property
     def spatial(self) -> bool:
@@ -99,7 +108,11 @@ class RobotSpec:
 
     def planar_arm(self) -> PlanarArm:
         """The closed-form arm of the joints: the simulated one, and the controller's with model = planar."""
-        return PlanarArm(tuple(j.mass for j in self.joints), tuple(j.length for j in self.joints), self.gravity)
+        masses = tuple(j.mass for j in self.joints if j.mass is not None)
+        lengths = tuple(j.length for j in self.joints if j.length is not None)
+        if len(masses) != self.n_joints or len(lengths) != self.n_joints:
+            raise ConfigError("the planar arm needs every joint's mass and length")
+        return PlanarArm(masses, lengths, self.gravity)
 
     def arm_model(self) -> ArmModel | None:
         """The controller's model if it is not :meth:`planar_arm` (the URDF's), loaded and checked."""

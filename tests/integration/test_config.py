@@ -18,6 +18,7 @@ from nldamp.app.config import example, load, parse
 from nldamp.cli import main
 from nldamp.errors import ConfigError
 from nldamp.model.planar import PAPER_ARM, PlanarArm
+from nldamp.model.robots import robot_spec
 from tests.integration._zenoh import ANY_PORT, REPO, process_endpoint
 
 
@@ -41,11 +42,58 @@ def _joints(last: str) -> str:
         f"[[robot.joints]]\nmass = 1.0\nlength = 0.5\n{last}\n"
 
 
+_UR5 = "[robot]\narm = \"ur5\"\n"
+_UR5_URDF = str(robot_spec("ur5").urdf_path())
+
+
+def _ur5_joints(k: int, extra: str, joints: int = 6) -> str:
+    """The UR5 with ``joints`` joint tables, joint ``k``'s with ``extra``."""
+    return _UR5 + "".join(f"[[robot.joints]]\nnode = {i + 1}\n{extra if i == k else ''}\n" for i in range(joints))
+
+
+SE3_BAD = [  # an SE(3) arm's file: the planar arm's keys refused, the URDF's limits only narrowed
+    ("[robot]\narm = \"ur3\"", "robot.arm: 'ur3' is not one of paper, ur5, panda, urdf"),
+    (_UR5 + "gravity = 9.81", "robot.gravity: the planar arm's; arm = ur5 is in SE(3)"),
+    (_UR5 + "model = \"urdf\"", "robot.model: the planar arm's; arm = ur5 is in SE(3)"),
+    (_UR5 + "tool_frame = \"tool0\"", "robot.tool_frame: arm = ur5 brings its own URDF, tool frame and locked "
+                                      "joints (nldamp.model.robots): drop it, or say arm = \"urdf\""),
+    ("[robot]\nlock = [\"j1\"]", "robot.lock: the locked joints of arm = \"urdf\"; the planar arm has none"),
+    ("[robot]\narm = \"urdf\"\nurdf = \"/no/such.urdf\"\ntool_frame = \"tool0\"",
+     "robot.urdf: cannot load URDF '/no/such.urdf': no such file"),
+    (f"[robot]\narm = \"urdf\"\nurdf = \"{_UR5_URDF}\"", "robot.tool_frame: missing: arm = \"urdf\" needs the URDF "
+                                                       "file (urdf) and its tool frame (tool_frame)"),
+    (f"[robot]\narm = \"urdf\"\nurdf = \"{_UR5_URDF}\"\ntool_frame = \"hand\"",
+     "robot.urdf: tool frame 'hand' not in the model"),
+    (f"[robot]\narm = \"urdf\"\nurdf = \"{_UR5_URDF}\"\ntool_frame = \"tool0\"",
+     "task.q0: missing: arm = \"urdf\" starts at the file's pose, one angle [rad] per joint (6)"),
+    (f"[robot]\narm = \"urdf\"\nurdf = \"{_UR5_URDF}\"\ntool_frame = \"tool0\"\nlock = [\"elbow\"]",
+     "robot.urdf: joint 'elbow' to lock is not a joint of the model"),
+    (_ur5_joints(0, "", joints=3), "robot.joints: 3 [[robot.joints]] tables for the 6 joints of ur5 "
+                                   "(shoulder_pan_joint, shoulder_lift_joint"),
+    (_ur5_joints(1, "mass = 1.0"), "robot.joints[1].mass: the planar arm's link; ur5's links are its URDF's: drop it"),
+    (_ur5_joints(3, "tau_max = 50.0"), "robot.joints[3].tau_max = 50.0 is above the URDF's effort limit 28 of "
+                                       "'wrist_1_joint' (ur5): a config may narrow the URDF's limits"),
+    (_ur5_joints(0, "qd_max = 4.0"), "robot.joints[0].qd_max = 4.0 is above the URDF's velocity limit 3.15"),
+    (_ur5_joints(2, "q_min = -3.5"), "robot.joints[2].q_min = -3.5 is below the URDF's lower limit -3.14159 of "
+                                     "'elbow_joint'"),
+    (_ur5_joints(2, "q_max = 1.0"), "task.q0[2] = 1.5707963267948966 is outside robot.joints[2]'s range"),
+    (_ur5_joints(0, "tau_max = 2000.0"), "robot.joints[0].tau_max = 2000.0 is above the URDF's effort limit 150"),
+    (_UR5 + "[task]\ndirection = [1.0, 0.0]", "task.direction: the planar task's F_r direction; an SE(3) arm presses "
+                                            "along the table's normal (docs/se3.md): drop it"),
+    (_UR5 + "[task]\nq0 = [0.0, 0.0, 0.0]", "task.q0: expected 6 values (one per joint), got 3"),
+    (_UR5 + "[controller]\nkv = [30.0]", "robot.arm: arm ur5 runs a preset on the fixed table scenario of "
+                                        "docs/se3.md: drop gains"),
+    (_UR5 + "[task]\nforce = 80.0", "task.force: |F_r| = 80 N, |τ_r| = 0 N m with the law's overshoot"),
+    (_UR5 + "[backend]\nkind = \"can\"\n[loop]\nrate = 1000.0\n[can]\nchannels = [\"vcan0\", \"vcan1\"]\n"
+     + "".join(f"[[robot.joints]]\nbus = {j // 3}\n" for j in range(6)),  # 1 kHz: four buses (docs/can.md)
+     "can: bus vcan0: worst-case load 134.0 % at 1000 Hz is above 90 %"),
+]
+
 BAD = [  # (TOML, the message) — each fails with its key, its value and what is allowed
     ("[nonsense]\nx = 1", "[nonsense]: unknown table (allowed: robot, backend"),
-    ("[robot]\nmass = [1.0]", "robot.mass: unknown key (allowed: id, model, urdf, tool_frame, gravity)"),
+    ("[robot]\nmass = [1.0]", "robot.mass: unknown key (allowed: id, arm, model, urdf, tool_frame, lock, gravity)"),
     ("[robot]\njoints = 3", "robot.joints: expected one [[robot.joints]] table per joint, got 3"),
-    ("[[robot.joints]]\nmass = 1.0", "robot.joints[0].length: missing (link length [m])"),
+    ("[[robot.joints]]\nmass = 1.0", "robot.joints[0].length: missing (arm = paper: link length [m])"),
     ("[[robot.joints]]\nmass = 1.0\nlength = -1.0", "robot.joints[0].length: expected > 0 and ≤ 10, got -1.0"),
     ("[[robot.joints]]\nmass = 1.0\nlength = 1.0\nmas = 2.0", "robot.joints[0].mas: unknown key (allowed: name, "
                                                              "mass, length, node, bus, rated_torque"),
@@ -109,6 +157,7 @@ BAD = [  # (TOML, the message) — each fails with its key, its value and what i
      "telemetry.listen: 'tcp/0.0.0.0:7448' is not a loopback"),
     ("[telemetry]\nevery = 0", "telemetry.every: expected ≥ 1 and ≤ 10000, got 0"),
     ("[logging]\nlevel = \"loud\"", "logging.level: 'loud' is not one of debug, info, warning, error"),
+    *SE3_BAD,
 ]
 
 

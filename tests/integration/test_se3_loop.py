@@ -9,15 +9,18 @@ import signal
 import subprocess
 import sys
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from nldamp.app.build import open_session, spatial_sim_session
+from nldamp.app.config import load
 from nldamp.app.spatial_study import preset_law, scenario
 from nldamp.app.spec import BackendSpec, ControllerSpec, LoopSpec, RobotSpec, RunSpec, TaskSpec, ZenohSpec
 from nldamp.clock import RealTimeClock
 from nldamp.errors import ConfigError
+from nldamp.model.robots import robot_spec
 from nldamp.runtime.record import LoopState
 from nldamp.runtime.safety import FaultCode
 from nldamp.sim.spatial_scenario import simulate_spatial
@@ -143,7 +146,7 @@ def test_lockstep_through_a_simulator_process_is_the_in_process_run() -> None:
 
 
 @pytest.mark.parametrize(("change", "message"), [
-    (dict(backend=BackendSpec("can")), "the CAN backend drives the planar arm's three joints only"),
+    (dict(backend=BackendSpec("can")), r"each joint's drive \(node, bus, scale\) comes from a config file's"),
     (dict(controller=ControllerSpec("nonlinear_damping", kv=(30.0,))), "drop gains"),
     (dict(task=TaskSpec(tilt=0.3)), "tilt"),
 ])
@@ -156,4 +159,35 @@ def test_what_is_not_supported_yet_is_refused_before_anything_opens(change: dict
 def test_nldamp_run_arm_refuses_the_can_backend_with_its_reason() -> None:
     run = subprocess.run([sys.executable, "-m", "nldamp.cli", "run", "--arm", "ur5", "--backend", "can",
                           "--channel", "vcan0", "--lockstep"], capture_output=True, text=True, cwd=REPO, timeout=120)
-    assert run.returncode == 2 and "the CAN backend drives the planar arm's three joints only" in run.stderr
+    assert run.returncode == 2 and "each joint's drive (node, bus, scale) comes from a config file's" in run.stderr
+
+
+def _ur5_file(tmp_path: Path, robot: str = 'arm = "ur5"', joints: str = "", task: str = "",
+              duration: float = 0.2) -> RunSpec:
+    path = tmp_path / "ur5.toml"
+    path.write_text(f"[robot]\n{robot}\n{joints}[backend]\nideal = true\n[task]\nduration = {duration}\n{task}"
+                    "[loop]\nlockstep = true\n")
+    return load(path).spec
+
+
+def test_a_config_files_ur5_is_the_flags_run_and_a_urdf_file_of_it_the_same(tmp_path: Path) -> None:
+    """`[robot] arm = "ur5"` runs what `--arm ur5` runs (the URDF's limits, its q0); `arm = "urdf"` with the UR5's
+    file, tool frame and q0 is the same arm: the same run, bit for bit."""
+    expected = open_session(_spec("ur5", duration=0.2)).run()
+    assert open_session(_ur5_file(tmp_path)).run() == expected
+    q0 = ", ".join(map(repr, robot_spec("ur5").q0))
+    spec = _ur5_file(tmp_path, f'arm = "urdf"\nurdf = "{robot_spec("ur5").urdf_path()}"\ntool_frame = "tool0"',
+                     task=f"q0 = [{q0}]\n")
+    assert open_session(spec).run() == expected
+
+
+def test_a_config_file_narrows_the_urdfs_limits_and_they_stop_the_loop(tmp_path: Path) -> None:
+    """The shoulder lift's effort lowered from the URDF's 150 N m to 40 N m: the impact saturates it for longer than
+    the saturation time, torque_limit on joint 2; the other joints keep the URDF's."""
+    joints = "".join(f"[[robot.joints]]\n{'tau_max = 40.0' if j == 1 else ''}\n" for j in range(6))
+    spec = _ur5_file(tmp_path, joints=joints, duration=1.2)
+    session = open_session(spec)
+    np.testing.assert_array_equal(session.loop.limits.tau_max, [150.0, 40.0, 150.0, 28.0, 28.0, 28.0])
+    session.run()
+    fault = session.loop.report.faults[0]
+    assert fault.code is FaultCode.TORQUE_LIMIT and fault.message.startswith("joint 2 torque saturated at the limit 40")
