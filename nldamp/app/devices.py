@@ -17,7 +17,7 @@ from numpy.typing import ArrayLike
 from nldamp.app import spatial_build
 from nldamp.app.spec import RunSpec
 from nldamp.clock import Clock, RealTimeClock, SyncClock
-from nldamp.errors import NldampError
+from nldamp.errors import ConfigError, NldampError
 from nldamp.hal.zenoh.session import DEFAULT_ENDPOINT, open_session
 from nldamp.sim.can.devices import SimCanDevices, config_devices, serve
 from nldamp.sim.plant import Plant
@@ -89,16 +89,29 @@ class CanDevices:
     def open(cls, spec: RunSpec, period: float) -> CanDevices:
         """The buses opened and the robot's devices on them (its drives with their scales, its sensor
         with the tool), SYNC every ``period`` [s] until the master writes its own."""
-        c, chain = spec.can, spec.chain()
+        c = spec.can
         robot = spec.can_config(period)  # checked before any bus is opened
+        sensor = sensor_model(spec.backend.ideal, spec.backend.seed)
+        world = None
+        if spec.robot.spatial:  # a URDF arm on its table (nldamp.app.spatial_build), built before any bus opens
+            spatial_build.check(spec)
+            scenario = spatial_build.arm_scenario(spec)
+            if len(robot.joints) != scenario.arm.n_joints:
+                raise ConfigError(f"{len(robot.joints)} drives for the {scenario.arm.n_joints} joints of "
+                                  f"{scenario.arm.name}: one [[robot.joints]] per joint")
+            world = spatial_build.spatial_world(scenario, spatial_build.chain_params(spec), sensor, record=False)
         try:
             buses = [can.Bus(interface=c.interface, channel=ch) for ch in c.channels]
         except (can.CanError, OSError, ValueError) as exc:
             raise NldampError(f"cannot open CAN interface {c.interface} channel(s) {list(c.channels)}: {exc}") from exc
         clock: Clock = SyncClock() if spec.loop.lockstep else RealTimeClock()
         try:
-            peers = config_devices(buses, robot, spec.scenario(), mounting=chain.mounting, tool=chain.tool,
-                                   sensor_model=sensor_model(spec.backend.ideal, spec.backend.seed), clock=clock).peers
+            if world is not None:
+                peers = config_devices(buses, robot, world=world, clock=clock).peers
+            else:
+                chain = spec.chain()
+                peers = config_devices(buses, robot, spec.scenario(), mounting=chain.mounting, tool=chain.tool,
+                                       sensor_model=sensor, clock=clock).peers
         except NldampError:
             for b in buses:
                 b.shutdown()

@@ -357,10 +357,20 @@ def scenario_devices(bus: can.BusABC | Sequence[can.BusABC], scenario: Scenario 
     On several buses (a list; ``joint_buses[j]`` and ``sensor_bus`` are indices into it) each bus
     gets its own SimCanDevices over the same arm; the first is returned, all are in its ``peers``
     (serve them together with :func:`serve`)."""
-    buses = [bus] if isinstance(bus, can.BusABC) else list(bus)
     sc = scenario or Scenario()
     plant = Plant(sc.arm, sc.workpiece, sc.q0, dt=sc.plant_dt)
     world = SimWorld(plant, mounting, tool, sensor_model, record=record)
+    return world_devices(bus, world, nodes=nodes, scales=scales, period=period, ati_base=ati_base, config=config,
+                         clock=clock, joint_buses=joint_buses, sensor_bus=sensor_bus)
+
+
+def world_devices(bus: can.BusABC | Sequence[can.BusABC], world: SimWorld, *, nodes: Sequence[int],
+                  scales: JointScale | Sequence[JointScale] = EXAMPLE_SCALE, period: float = 1e-3,
+                  ati_base: int | None = 0x68, config: DriveConfig | None = None, clock: Clock | None = None,
+                  joint_buses: Sequence[int] | None = None, sensor_bus: int = 0) -> SimCanDevices:
+    """The devices of any simulated arm — ``world``: the paper's planar plant or a URDF arm's SpatialPlant, with
+    its sensor — one drive per joint and the ATI sensor, as :func:`scenario_devices` says."""
+    buses = [bus] if isinstance(bus, can.BusABC) else list(bus)
     arm = SimCanArm(world, nodes, scales, period, config)
     on = [0] * len(arm.drives) if joint_buses is None else list(joint_buses)
     if len(on) != len(arm.drives) or not all(0 <= b < len(buses) for b in [*on, sensor_bus]):
@@ -377,17 +387,24 @@ def scenario_devices(bus: can.BusABC | Sequence[can.BusABC], scenario: Scenario 
 
 
 def config_devices(bus: can.BusABC | Sequence[can.BusABC], robot: CanConfig, scenario: Scenario | None = None,
-                   **options: Any) -> SimCanDevices:
+                   world: SimWorld | None = None, **options: Any) -> SimCanDevices:
     """The devices of the robot ``robot`` describes for the master — each joint's drive at its
     node, with its scale, on its bus; the period; the sensor at its base on its bus — on the
     scenario's arm: :func:`scenario_devices` with those, and ``options`` for the rest (sensor
-    model, mounting, tool, drive config, clock, record)."""
+    model, mounting, tool, drive config, clock, record); or on ``world`` (any simulated arm with its sensor:
+    :func:`world_devices`, ``options`` the drive config and the clock)."""
     given = set(options) & {"nodes", "scales", "period", "ati_base", "joint_buses", "sensor_bus"}
     if given:
         raise ConfigError(f"{sorted(given)} come from the CanConfig: give the robot's description only once")
-    return scenario_devices(bus, scenario, nodes=robot.nodes, scales=robot.scales, period=robot.period,
-                            ati_base=None if robot.sensor is None else robot.sensor.base,
-                            joint_buses=[j.bus for j in robot.joints], sensor_bus=robot.sensor_bus, **options)
+    described = dict(nodes=robot.nodes, scales=robot.scales, period=robot.period,
+                     ati_base=None if robot.sensor is None else robot.sensor.base,
+                     joint_buses=[j.bus for j in robot.joints], sensor_bus=robot.sensor_bus)
+    if world is None:
+        return scenario_devices(bus, scenario, **described, **options)  # type: ignore[arg-type]
+    if scenario is not None or set(options) - {"config", "clock"}:
+        raise ConfigError(f"a world brings its arm, sensor and record: give it no scenario and no "
+                          f"{sorted(set(options) - {'config', 'clock'})}")
+    return world_devices(bus, world, **described, **options)  # type: ignore[arg-type]
 
 
 def serve(devices: Sequence[SimCanDevices], stop: threading.Event, max_wait: float = 0.01) -> None:
