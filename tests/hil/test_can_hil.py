@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from nldamp.app.build import backend_session
+from nldamp.app.build import backend_session, spatial_backend_session, within_drives
 from nldamp.control import PRESETS
 from nldamp.hal.can.busplan import Bus
 from nldamp.hal.can.canopen301 import HEARTBEAT_BASE, SYNC_ID
@@ -48,7 +48,14 @@ from nldamp.sim.scenario import Scenario
 from tests.hil.vm import require_vcan, run_with_vcan
 from tests.integration._can import make_rig
 from tests.integration.test_can_robot import robot_rig
+from tests.integration.test_can_ur5 import LIMITS as UR5_LIMITS
+from tests.integration.test_can_ur5 import SCENARIO as UR5_SCENARIO
+from tests.integration.test_can_ur5 import ur5_rig
 from tests.integration.three_drives import CHAIN, FILE, RATE, SPEC, robot_config
+from tests.integration.ur5_drives import FILE as UR5_FILE
+from tests.integration.ur5_drives import RATE as UR5_RATE
+from tests.integration.ur5_drives import SPEC as UR5_SPEC
+from tests.integration.ur5_drives import robot_config as ur5_robot_config
 
 pytestmark = pytest.mark.hil
 
@@ -67,6 +74,11 @@ class Case:
     joint_buses: tuple[int, ...] = (0, 0, 0)
     sensor_bus: int = 0
     three_drives: bool = False
+    ur5: bool = False  #: the UR5's file (tests/integration/ur5_drives.toml): six drives, two buses, SE(3)
+
+    @property
+    def duration(self) -> float:
+        return UR5_SPEC.task.duration if self.ur5 else DURATION
 
     @property
     def flags(self) -> str:
@@ -78,21 +90,28 @@ class Case:
         if self.three_drives:
             assert SPEC.task.duration == DURATION and SPEC.can.channels == self.channels
             return f"nldamp can-sim --config {FILE}", f"nldamp run --config {FILE} --json"
+        if self.ur5:
+            assert UR5_SPEC.can.channels == self.channels and UR5_SPEC.loop.rate == self.rate
+            return f"nldamp can-sim --config {UR5_FILE}", f"nldamp run --config {UR5_FILE} --json"
         return (f"nldamp can-sim {self.flags} --lockstep --ideal",
                 f"nldamp run --backend can {self.flags} --lockstep --ideal --duration {DURATION} --json")
 
     def config(self) -> CanConfig:
         if self.three_drives:
             return robot_config(1.0 / self.rate)
+        if self.ur5:
+            return ur5_robot_config(1.0 / self.rate)
         return CanConfig.make((1, 2, 3), EXAMPLE_SCALE, buses=self.joint_buses, period=1.0 / self.rate,
                               sensor_bus=self.sensor_bus)
 
 
 #: 500 Hz with everything on one bus (67 %); 1 kHz with the joints split (71 % | 69 %); the three
-#: different drives with the sensor mounted and a tool, at 500 Hz on one bus
+#: different drives with the sensor mounted and a tool, at 500 Hz on one bus; the UR5's six drives in SE(3), at
+#: 500 Hz on two buses (52 % | 67 %)
 CASES = {"one-bus-500hz": Case(500.0, ("vcan0",)),
          "two-buses-1khz": Case(1000.0, ("vcan0", "vcan1"), (0, 0, 1), 1),
-         "three-drives-500hz": Case(RATE, ("vcan0",), three_drives=True)}
+         "three-drives-500hz": Case(RATE, ("vcan0",), three_drives=True),
+         "ur5-500hz": Case(UR5_RATE, ("vcan0", "vcan1"), ur5=True)}
 
 _RUN = """
 dumps=
@@ -185,8 +204,10 @@ def hil(tmp_path_factory: pytest.TempPathFactory) -> HilRun:
     rwdir = tmp_path_factory.mktemp("hil-can")
     env = _numba_env(rwdir)
     # fill the generic numba cache on the host: the plant, controller and supervisor kernels
-    subprocess.run([sys.executable, "-m", "nldamp.cli", "run", "--lockstep", "--ideal", "--duration", "0.02",
-                    "--json"], check=True, cwd=REPO, env={**os.environ, **env}, capture_output=True, timeout=300)
+    for arm in ("paper", "ur5"):
+        subprocess.run([sys.executable, "-m", "nldamp.cli", "run", "--arm", arm, "--lockstep", "--ideal", "--duration",
+                        "0.02", "--json"], check=True, cwd=REPO, env={**os.environ, **env}, capture_output=True,
+                       timeout=300)
     result = run_with_vcan(_script(), timeout=1200.0, rwdir=rwdir, cwd=REPO, mode=mode, env=env)
     files = "\n".join(f"--- {p.name}\n{p.read_text()[-2000:]}" for p in sorted(rwdir.glob("*.err"))
                       if p.stat().st_size) + "".join(f"\n--- {p.name}: {p.read_text()}" for p in rwdir.glob("*.status"))
@@ -195,6 +216,14 @@ def hil(tmp_path_factory: pytest.TempPathFactory) -> HilRun:
 
 
 def _in_process_metrics(case: Case) -> dict[str, Any]:
+    if case.ur5:  # the file's devices on python-can's virtual buses (tests/integration/test_can_ur5.py)
+        rig = ur5_rig()
+        try:
+            robot, sensor = rig.open()
+            return spatial_backend_session(UR5_SPEC, UR5_SCENARIO, robot, sensor, rig.clock,
+                                           within_drives(UR5_LIMITS, rig.config)).run().to_dict()
+        finally:
+            rig.close()
     sc = SPEC.scenario() if case.three_drives else Scenario(duration=DURATION)
     if case.three_drives:
         r = robot_rig(case.config(), sc)
@@ -218,7 +247,7 @@ def test_the_force_response_is_the_in_process_one(hil: HilRun, name: str) -> Non
     case = CASES[name]
     run = json.loads(hil.read(f"{name}.run.json"))
     assert run["faults"] == [], run["faults"]
-    assert run["cycles"] == round(DURATION * case.rate)
+    assert run["cycles"] == round(case.duration * case.rate)
     assert run["bus"]["missing_tpdo"] == run["bus"]["missing_ft"] == run["bus"]["malformed"] == 0, run["bus"]
     got, expected = run["metrics"], _in_process_metrics(case)
     assert got["contact_time_s"] == pytest.approx(expected["contact_time_s"], abs=1e-9)

@@ -52,7 +52,7 @@ LIMITS = spatial_build.limits(SPEC, SCENARIO)
 T = 1.0 / RATE
 
 
-def _rig() -> Rig:
+def ur5_rig() -> Rig:
     """The file's devices on fresh virtual buses, stepped by the master's reads."""
     config, clock = robot_config(), LockstepClock()
     channels = [uuid.uuid4().hex for _ in range(config.bus_count)]
@@ -84,7 +84,7 @@ def test_the_files_bus_plan_two_buses_at_500_hz() -> None:
 
 
 def test_each_drive_has_its_joints_scale_and_reports_the_urdf_arms_pose() -> None:
-    r = _rig()
+    r = ur5_rig()
     try:
         arm = r.arm.arm
         assert arm is not None and len(arm.drives) == 6
@@ -99,7 +99,7 @@ def test_each_drive_has_its_joints_scale_and_reports_the_urdf_arms_pose() -> Non
 
 
 def test_the_ur5_over_can_is_the_in_process_run_with_the_drives_delay() -> None:
-    r = _rig()
+    r = ur5_rig()
     try:
         robot, sensor = r.open()
         session = spatial_backend_session(SPEC, SCENARIO, robot, sensor, r.clock, within_drives(LIMITS, r.config))
