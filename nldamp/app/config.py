@@ -17,12 +17,13 @@ import json
 import math
 import os
 import tomllib
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from nldamp.app import spatial_build
 from nldamp.app.build import paper_limits
+from nldamp.app.config_arm import UrdfArm, spatial_errors, urdf_arm, urdf_joints
+from nldamp.app.config_keys import Key, show, table
 from nldamp.app.spec import (
     BACKENDS,
     LOG_LEVELS,
@@ -50,40 +51,13 @@ from nldamp.hal.can.frame import INT16_MAX
 from nldamp.hal.can.scaling import JointScale
 from nldamp.hal.zenoh.session import is_loopback
 from nldamp.hal.zenoh.wire import key
-from nldamp.model.robots import load_robot
-from nldamp.model.spatial import SpatialArm
 from nldamp.runtime.safety import DIRECTION_CONE, OVERSHOOT_MARGIN
 from nldamp.sim.scenario import Scenario, periods
-from nldamp.sim.spatial_scenario import periods as spatial_periods
 
 MAX_JOINTS = 12
 MAX_BUSES = 8
-MAX_TEXT = 256  #: the longest string a key takes (a path: 4096)
 MAX_FILE = 1 << 20  #: the largest config file read [bytes]
 TURN = 2.0 * math.pi
-
-
-def _show(v: Any) -> str:
-    """A value as an error message quotes it: its repr, cut short (a hostile file may hold megabytes)."""
-    text = repr(v)
-    return text if len(text) <= 80 else text[:77] + "…"
-
-
-@dataclass(frozen=True)
-class Key:
-    kind: str  #: str, bool, int, float, ints, floats, strs
-    default: Any  #: None: optional, absent unless given
-    help: str
-    choices: tuple[Any, ...] = ()
-    low: float | None = None  #: lower bound of a number (each element of a list)
-    above: bool = False  #: the bound is strict
-    per_joint: bool = False  #: a list with one value per joint
-    high: float | None = None  #: upper bound (inclusive)
-    sizes: tuple[int, ...] = ()  #: the lengths a list may have (empty: any; per_joint: one per joint)
-    hex: bool = False  #: written in hex in examples
-    axes: str = "x, y, φ"  #: what the values of a list of ``sizes`` are
-    required: bool = False  #: no default: must be given
-    max_len: int = MAX_TEXT  #: the longest string (str, strs)
 
 
 #: the paper's study: its arm (Section IV), start pose and F_r direction (docs/study.md)
@@ -289,129 +263,13 @@ def _spec_can(values: dict[str, dict[str, Any]]) -> CanSpec:
     return CanSpec(c["interface"], tuple(c["channels"]))
 
 
-def _check(where: str, k: Key, v: Any, n: int) -> str | None:
-    """The problem with value v of key k, or None."""
-    def bad(expected: str) -> str:
-        return f"{where}: expected {expected}, got {_show(v)}"
-
-    scalar: dict[str, type | tuple[type, ...]] = {"str": str, "bool": bool, "int": int, "float": (int, float)}
-    if k.kind in scalar:
-        if (isinstance(v, bool) and k.kind != "bool") or not isinstance(v, scalar[k.kind]):
-            return bad({"str": "a string", "bool": "true or false", "int": "an integer",
-                        "float": "a number"}[k.kind])
-        items: list[Any] = [v]
-    else:
-        lists: dict[str, type | tuple[type, ...]] = {"ints": int, "floats": (int, float), "strs": str}
-        item = lists[k.kind]
-        if not isinstance(v, list) or not v or any(isinstance(x, bool) or not isinstance(x, item) for x in v):
-            return bad({"ints": "a list of integers", "floats": "a list of numbers", "strs": "a list of strings"}
-                       [k.kind])
-        if k.per_joint and len(v) != n:
-            return f"{where}: expected {n} values (one per joint), got {len(v)}: {_show(v)}"
-        if k.sizes and len(v) not in k.sizes:
-            sizes = f"{k.sizes[0]} to {k.sizes[-1]}" if len(k.sizes) > 2 else " or ".join(map(str, k.sizes))
-            return f"{where}: expected {sizes} values ({k.axes}), got {len(v)}: {_show(v)}"
-        items = v
-    if k.choices and v not in k.choices:
-        return f"{where}: {_show(v)} is not one of {', '.join(map(str, k.choices))}"
-    if k.kind in ("str", "strs") and any(len(x) > k.max_len or not x.isprintable() for x in items):
-        return bad(f"printable text of at most {k.max_len} characters")
-    if k.kind in ("int", "float", "ints", "floats"):
-        for x in items:
-            x = float(x)
-            if not math.isfinite(x):
-                return bad("finite numbers")
-            too_low = k.low is not None and (x <= k.low if k.above else x < k.low)
-            if too_low or (k.high is not None and x > k.high):
-                def num(b: float) -> str:
-                    return str(int(b)) if k.kind in ("int", "ints") else f"{b:g}"
-                low = "" if k.low is None else f"{'> ' if k.above else '≥ '}{num(k.low)}"
-                high = "" if k.high is None else f"≤ {num(k.high)}"
-                return bad(" and ".join(b for b in (low, high) if b))
-    return None
-
-
-def _table(where: str, keys: dict[str, Key], given: dict[str, Any], n: int, defaults: dict[str, Any],
-           errors: list[str]) -> dict[str, Any]:
-    """A table's values, ``defaults`` (else the keys') for those not given; its problems added to ``errors``."""
-    for name in given:
-        if name not in keys:
-            errors.append(f"{where}.{name}: unknown key (allowed: {', '.join(keys)})")
-    values: dict[str, Any] = {}
-    for name, k in keys.items():
-        if name in given:
-            problem = _check(f"{where}.{name}", k, given[name], n)
-            if problem:
-                errors.append(problem)
-            values[name] = given[name]
-        elif k.required:
-            errors.append(f"{where}.{name}: missing ({k.help})")
-            values[name] = None
-        else:
-            values[name] = defaults.get(name, k.default)
-    return values
-
-
-#: the keys of the planar arm, which an SE(3) arm (robot.arm ur5, panda, urdf) refuses: its links are its URDF's
-_PLANAR_ROBOT, _PLANAR_JOINT = ("model", "gravity"), ("mass", "length")
-#: the joint limits a config may narrow for an SE(3) arm: the URDF's side that is wider (np.greater: a larger value)
-_NARROWED = (("tau_max", "effort", 1), ("qd_max", "velocity", 1), ("q_min", "lower", -1), ("q_max", "upper", 1))
-
-
-@dataclass(frozen=True)
-class _UrdfArm:
-    """A config's SE(3) arm, loaded while checking: its URDF's joints and limits, its start pose."""
-
-    arm: SpatialArm
-    names: list[str]
-    q0: list[float] | None  #: a named arm's; None: arm = urdf, the task must give it
-
-
-def _urdf_arm(robot: dict[str, Any], given: dict[str, Any], errors: list[str]) -> _UrdfArm | None:
-    """The SE(3) arm robot.arm names, loaded (None: the planar arm, or a problem added to ``errors``)."""
-    name = robot["arm"]
-    if name == "paper" or name not in ROBOT_ARMS:
-        if "lock" in given:
-            errors.append("robot.lock: the locked joints of arm = \"urdf\"; the planar arm has none: drop it")
-        return None
-    for k in _PLANAR_ROBOT:
-        if k in given:
-            errors.append(f"robot.{k}: the planar arm's; arm = {name} is in SE(3) (its model its URDF, gravity "
-                          f"−9.81 m/s² along the base z): drop it")
-    if name == "urdf":
-        missing = [k for k in ("urdf", "tool_frame") if k not in given]
-        if missing:
-            errors.append(f"robot.{missing[0]}: missing: arm = \"urdf\" needs the URDF file (urdf) and its tool "
-                          f"frame (tool_frame)")
-            return None
-        lock = robot["lock"] or []
-        if not all(isinstance(x, str) for x in robot["urdf"] + robot["tool_frame"] + "".join(lock)):
-            return None  # (a wrong type: its key's error is there)
-        try:
-            arm = SpatialArm.from_urdf(robot["urdf"], robot["tool_frame"], lock=lock, name=Path(robot["urdf"]).stem)
-        except NldampError as exc:
-            errors.append(f"robot.urdf: {exc}")
-            return None
-        return _UrdfArm(arm, spatial_build.joint_names(arm), None)
-    for k in ("urdf", "tool_frame", "lock"):
-        if k in given:
-            errors.append(f"robot.{k}: arm = {name} brings its own URDF, tool frame and locked joints "
-                          f"(nldamp.model.robots): drop it, or say arm = \"urdf\"")
-    try:
-        arm, q0 = load_robot(name)
-    except NldampError as exc:
-        errors.append(f"robot.arm: {exc}")
-        return None
-    return _UrdfArm(arm, spatial_build.joint_names(arm), [float(x) for x in q0])
-
-
-def _joints(given: Any, errors: list[str], urdf: _UrdfArm | None = None) -> list[dict[str, Any]]:
+def _joints(given: Any, errors: list[str], urdf: UrdfArm | None = None) -> list[dict[str, Any]]:
     """The ``[[robot.joints]]`` tables, each with its defaults filled in (the paper's arm if none is given; an
     SE(3) arm's: one table of defaults per URDF joint, its limits the URDF's)."""
     if given is None:
         given = _PAPER_JOINTS if urdf is None else [{} for _ in urdf.names]
     if not isinstance(given, list) or not given or not all(isinstance(j, dict) for j in given):
-        errors.append(f"robot.joints: expected one [[robot.joints]] table per joint, got {_show(given)}")
+        errors.append(f"robot.joints: expected one [[robot.joints]] table per joint, got {show(given)}")
         given = _PAPER_JOINTS if urdf is None else [{} for _ in urdf.names]
     if len(given) > MAX_JOINTS:
         errors.append(f"robot.joints: expected at most {MAX_JOINTS} joints, got {len(given)}")
@@ -419,10 +277,10 @@ def _joints(given: Any, errors: list[str], urdf: _UrdfArm | None = None) -> list
     n = len(given)
     if urdf is None:
         damping = paper_limits(n).stop_damping
-        joints = [_table(f"robot.joints[{i}]", JOINT, j, n, {"node": i + 1, "stop_damping": float(damping[i])},
+        joints = [table(f"robot.joints[{i}]", JOINT, j, n, {"node": i + 1, "stop_damping": float(damping[i])},
                          errors) for i, j in enumerate(given)]
     else:
-        joints = _urdf_joints(given, urdf, errors)
+        joints = urdf_joints(given, urdf, JOINT, errors)
     for i, j in enumerate(joints):
         rated = j["rated_torque"]
         peak = JointScale(rated, 1).peak_torque if isinstance(rated, int | float) and rated > 0 else None
@@ -435,36 +293,6 @@ def _joints(given: Any, errors: list[str], urdf: _UrdfArm | None = None) -> list
     return joints
 
 
-def _urdf_joints(given: list[dict[str, Any]], urdf: _UrdfArm, errors: list[str]) -> list[dict[str, Any]]:
-    """An SE(3) arm's joint tables: one per URDF joint; no mass or length; the limits the URDF's unless narrowed."""
-    n, arm = len(given), urdf.arm
-    if n != arm.n_joints:
-        errors.append(f"robot.joints: {n} [[robot.joints]] tables for the {arm.n_joints} joints of {arm.name} "
-                      f"({', '.join(urdf.names)}): one per joint, from the base out")
-    keys = {k: replace(v, required=False) for k, v in JOINT.items()}
-    lim = arm.limits
-    joints = []
-    for i, j in enumerate(given):
-        where = f"robot.joints[{i}]"
-        defaults: dict[str, Any] = {"node": i + 1, "stop_damping": spatial_build.STOP_DAMPING}
-        if i < arm.n_joints:
-            defaults |= {"name": urdf.names[i], "tau_max": float(lim.tau_max[i]), "qd_max": float(lim.qd_max[i]),
-                         "q_min": float(lim.q_min[i]), "q_max": float(lim.q_max[i])}
-        values = _table(where, keys, j, n, defaults, errors)
-        for k in _PLANAR_JOINT:
-            if k in j:
-                errors.append(f"{where}.{k}: the planar arm's link; {arm.name}'s links are its URDF's: drop it")
-        for k, what, sign in _NARROWED:
-            v = j.get(k)
-            if i < arm.n_joints and k in j and _check(f"{where}.{k}", JOINT[k], v, n) is None \
-                    and sign * float(j[k]) > sign * defaults[k]:
-                errors.append(f"{where}.{k} = {v!r} is {'below' if sign < 0 else 'above'} the URDF's {what} limit "
-                              f"{defaults[k]:g} of {urdf.names[i]!r} ({arm.name}): a config may narrow the URDF's "
-                              f"limits, never widen them")
-        joints.append(values)
-    return joints
-
-
 def parse(data: dict[str, Any], source: str = "<config>") -> RunConfig:
     """Check a TOML document's tables; a RunConfig, or ConfigError with every problem found."""
     errors: list[str] = []
@@ -472,12 +300,12 @@ def parse(data: dict[str, Any], source: str = "<config>") -> RunConfig:
         if section not in SCHEMA:
             errors.append(f"[{section}]: unknown table (allowed: {', '.join(SCHEMA)})")
         elif not isinstance(data[section], dict):
-            errors.append(f"{section}: expected a table [{section}], got {_show(data[section])}")
+            errors.append(f"{section}: expected a table [{section}], got {show(data[section])}")
     robot = data.get("robot", {})
     robot = dict(robot) if isinstance(robot, dict) else {}
     given_joints = robot.pop("joints", None)
-    robot_values = _table("robot", SCHEMA["robot"], robot, 0, {}, errors)  # (no per-joint key in [robot])
-    urdf = _urdf_arm(robot_values, robot, errors)
+    robot_values = table("robot", SCHEMA["robot"], robot, 0, {}, errors)  # (no per-joint key in [robot])
+    urdf = urdf_arm(robot_values, robot, errors)
     spatial = robot_values["arm"] != "paper"
     joints = _joints(given_joints, errors, urdf)
     n = len(joints)
@@ -489,7 +317,7 @@ def parse(data: dict[str, Any], source: str = "<config>") -> RunConfig:
             given = data.get(section, {})
             # an SE(3) arm: the start pose its own (arm = urdf: the file's, required), no planar direction
             defaults = {"q0": urdf.q0 if urdf else None, "direction": None} if spatial and section == "task" else {}
-            values[section] = _table(section, keys, given if isinstance(given, dict) else {}, n, defaults, errors)
+            values[section] = table(section, keys, given if isinstance(given, dict) else {}, n, defaults, errors)
     values["robot"]["joints"] = joints
     bad = {e.split(":")[0].split("[")[0] for e in errors}  # keys already wrong: no cross-checks on them
 
@@ -563,7 +391,7 @@ def _build_errors(values: dict[str, dict[str, Any]]) -> list[str]:
     except ConfigError as exc:
         return [*errors, f"robot/sensor: {exc}"]
     if spec.robot.spatial:
-        errors += _spatial_errors(spec)
+        errors += spatial_errors(spec)
     else:
         errors += _planar_errors(spec)
     for i, (q, j) in enumerate(zip(values["task"]["q0"], values["robot"]["joints"], strict=True)):
@@ -607,32 +435,6 @@ def _planar_errors(spec: RunSpec) -> list[str]:
             problem = spec.limits.safety_limits(spec.robot.n_joints).reference_problem(scenario.f_ref)
             if problem:
                 errors.append(f"task.force: {problem}")
-    return errors
-
-
-def _spatial_errors(spec: RunSpec) -> list[str]:
-    """What the SE(3) arm's run would refuse (nldamp.app.build.open_spatial_session's checks, devices aside)."""
-    try:
-        spatial_build.check(spec)
-    except ConfigError as exc:
-        return [f"robot.arm: {exc}"]
-    try:
-        scenario = spatial_build.arm_scenario(spec)
-    except NldampError as exc:
-        return [f"task: {exc}"]
-    errors = []
-    try:
-        period, _ = spatial_periods(scenario, spec.loop.rate or 0.0)
-        spatial_build.kalman(spec.sensor, period)
-    except ConfigError as exc:
-        errors.append(f"loop.rate/sensor: {exc}")
-    try:
-        problem = spatial_build.limits(spec, scenario).reference_problem(scenario.f_ref)
-    except ConfigError as exc:
-        errors.append(f"robot.joints: {exc}")
-    else:
-        if problem:
-            errors.append(f"task.force: {problem}")
     return errors
 
 
