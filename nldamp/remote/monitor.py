@@ -138,7 +138,8 @@ class Monitor:
         from rich.table import Table  # extra monitor
 
         t = Table(title="nldamp telemetry", expand=True)
-        for col in ("robot", "state", "t [s]", "F_s (x, y, τ)", "F_r (x, y, τ)", "ρ (x, y, φ)", "F/T",
+        # the task axes: (x, y, τ_z) of a planar arm, (x, y, z, rx, ry, rz) of an SE(3) arm (the telemetry says which)
+        for col in ("robot", "state", "t [s]", "F_s [N, N m]", "F_r [N, N m]", "ρ", "F/T",
                     "period err p50/p99 [µs]", "compute p50/p99 [µs]", "samples (lost)", "last fault"):
             t.add_column(col, overflow="fold")
         now = time.monotonic()
