@@ -13,13 +13,16 @@ from typing import Any
 
 import numpy as np
 
-from nldamp.app import spatial_study, study
+from nldamp.app import spatial_build, spatial_study, study
+from nldamp.app.config import load
+from nldamp.app.spec import RunSpec
 from nldamp.cli.common import Subparsers, add_scenario_args, controller_spec, defaults, number, study_spec, table
 from nldamp.control.controller import PRESETS
 from nldamp.errors import NldampError
 from nldamp.model.robots import ROBOTS as ROBOT_NAMES
+from nldamp.model.spatial import JointLimits
 from nldamp.sim.scenario import SimResult
-from nldamp.sim.spatial_scenario import MODES, SpatialResult
+from nldamp.sim.spatial_scenario import MODES, SpatialResult, SpatialScenario
 
 
 def add_parser(subparsers: Subparsers[argparse.ArgumentParser], summary: str) -> argparse.ArgumentParser:
@@ -40,7 +43,8 @@ def add_parser(subparsers: Subparsers[argparse.ArgumentParser], summary: str) ->
                    help="with --robot ur5|panda: A, the tool face parallel to the table; B, tilted by --tilt "
                         "[rad] to it, k_τ = 50 N m/rad and the in-plane moments controlled to 0 (default A)")
     p.add_argument("--config", default=None, metavar="FILE.toml",
-                   help="the arm ([robot]) and task ([task] force, gap, tilt, stiffness) of a service config")
+                   help="the arm ([robot]) and task ([task] force, gap, tilt, stiffness) of a service config; an "
+                        "SE(3) arm's file ([robot] arm, any URDF) runs its table scenario under the file's limits")
     p.add_argument("--out", metavar="DIR", default=None,
                    help="output directory (default ./nldamp-out; with --json, files are written only "
                         "if --out is given)")
@@ -61,6 +65,9 @@ def main(args: argparse.Namespace) -> int:
     names = list(PRESETS) if args.controller == "all" else [args.controller]
     if args.robot != "paper":
         return _robot(args, names)
+    config = None if args.config is None else load(args.config)
+    if config is not None and config.spec.robot.arm != "paper":
+        return _config_arm(args, names, config.spec)
     task, _ = study_spec(args, defaults(add_parser))
     specs = {name: replace(task, controller=controller_spec(args, name)) for name in names}
     results: dict[str, SimResult] = {}
@@ -84,11 +91,31 @@ def _robot(args: argparse.Namespace, names: list[str]) -> int:
     tilt = {} if args.tilt == given["tilt"] else {"tilt": args.tilt}
     sc = spatial_study.scenario(args.robot, args.variant, gap=args.gap, force=args.force, k_f=args.stiffness,
                                 duration=args.duration, **tilt)
-    rate = 1000.0 if args.rate is None else args.rate
+    return _spatial(args, names, sc)
+
+
+def _config_arm(args: argparse.Namespace, names: list[str], spec: RunSpec) -> int:
+    """``--config FILE`` of an SE(3) arm (``[robot] arm``): its table scenario (variant A) at the file's task, under
+    the file's limits (the URDF's unless narrowed); the duration and --rate of the flags, as for the planar arm."""
+    given = defaults(add_parser)
+    bad = [k for k in ("force", "gap", "tilt", "stiffness", "ka", "kv", "alpha", "sigma", "horizon")
+           if getattr(args, k) != given[k]] + (["variant"] if args.variant != given["variant"] else [])
+    if bad:
+        raise NldampError(f"with --config the file's [task] gives the task and the presets the gains; drop "
+                          f"{', '.join('--' + k for k in bad)}")
+    sc = replace(spatial_build.arm_scenario(spec), duration=args.duration)
+    lim = spatial_build.limits(spec, sc)
+    sc.arm.limits = JointLimits(lim.q_min, lim.q_max, lim.qd_max, lim.tau_max)  # the file's arm: loaded for this run
+    return _spatial(args, names, sc, spec.loop.rate)
+
+
+def _spatial(args: argparse.Namespace, names: list[str], sc: SpatialScenario, rate_default: float | None = None) -> int:
+    """The SE(3) study of ``sc`` under each controller of ``names``, at --rate (else ``rate_default``, else 1 kHz)."""
+    rate = args.rate if args.rate is not None else rate_default or 1000.0
     results: dict[str, SpatialResult] = {}
     for name in names:
         if not args.json:
-            print(f"simulating {name} on the {args.robot} …", file=sys.stderr, flush=True)
+            print(f"simulating {name} on the {sc.name} …", file=sys.stderr, flush=True)
         t0 = time.perf_counter()
         results.update(spatial_study.run(sc, [name], rate))
         if not args.json:

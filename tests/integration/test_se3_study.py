@@ -135,3 +135,25 @@ def test_nldamp_simulate_robot_writes_the_table_json_csv_and_pictures(tmp_path: 
                          "high_damping", "--duration", "0.2", "--json", "--kv", "30"],
                         capture_output=True, text=True, cwd=REPO, timeout=300)
     assert js.returncode == 2 and "--kv" in js.stderr
+
+
+def test_nldamp_simulate_config_of_an_se3_arm_runs_its_table_under_the_files_limits(tmp_path: Path) -> None:
+    def run(*args: str) -> dict[str, object]:
+        out = subprocess.run([sys.executable, "-m", "nldamp.cli", "simulate", "--controller", "low_damping",
+                              "--duration", "0.3", "--json", *args], capture_output=True, text=True, cwd=REPO,
+                             timeout=300)
+        assert out.returncode == 0, out.stderr
+        return json.loads(out.stdout)["controllers"]["low_damping"]  # type: ignore[no-any-return]
+
+    plain = tmp_path / "ur5.toml"
+    plain.write_text('[robot]\narm = "ur5"\n')
+    assert run("--config", str(plain)) == run("--robot", "ur5")  # the file's arm is the named robot's study
+    # the file narrows the elbow's effort to 40 N m: the impact clips it for longer than 20 ms
+    narrow = tmp_path / "ur5-narrow.toml"
+    narrow.write_text('[robot]\narm = "ur5"\n' + "[[robot.joints]]\n" * 2 + "[[robot.joints]]\ntau_max = 40.0\n"
+                      + "[[robot.joints]]\n" * 3)
+    m = run("--config", str(narrow))
+    assert isinstance(m["fault"], str) and m["fault"].startswith("torque_limit"), m["fault"]
+    bad = subprocess.run([sys.executable, "-m", "nldamp.cli", "simulate", "--config", str(plain), "--gap", "0.1"],
+                         capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert bad.returncode == 2 and "--gap" in bad.stderr
