@@ -20,7 +20,6 @@ import numpy as np
 from nldamp.app import spatial_build
 from nldamp.app.devices import sensor_model
 from nldamp.app.session import MeasuredTrace, Session
-from nldamp.app.spatial_study import preset_law
 from nldamp.app.spec import RunSpec
 from nldamp.clock import Clock, LockstepClock, RealTimeClock
 from nldamp.control.controller import ForceController
@@ -150,7 +149,7 @@ def spatial_backend_session(spec: RunSpec, scenario: SpatialScenario, robot: Rob
     rate = spec.loop.rate
     assert rate is not None  # open_spatial_session's
     period, _ = spatial_periods(scenario, rate)
-    law, chain = preset_law(spec.controller.preset), spatial_build.chain_params(spec)
+    law, chain = spec.controller.law(6), spatial_build.chain_params(spec)
     trace = MeasuredTrace()
     loop = spatial_build.spatial_loop(scenario, law, robot, sensor, clock, rate, spec.backend.ideal, chain,
                                       spatial_build.kalman(spec.sensor, period), limits, observer=trace)
@@ -166,7 +165,7 @@ def open_spatial_session(spec: RunSpec) -> Session:
         raise ConfigError("a run needs a control rate (loop.rate), e.g. 1000 Hz")
     scenario = spatial_build.arm_scenario(spec)
     period, _ = spatial_periods(scenario, rate)
-    law, chain = preset_law(spec.controller.preset), spatial_build.chain_params(spec)
+    law, chain = spec.controller.law(6), spatial_build.chain_params(spec)
     kalman, limits = spatial_build.kalman(spec.sensor, period), spatial_build.limits(spec, scenario)
     problem = limits.reference_problem(scenario.f_ref)
     if problem:

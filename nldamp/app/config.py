@@ -60,6 +60,10 @@ MAX_FILE = 1 << 20  #: the largest config file read [bytes]
 TURN = 2.0 * math.pi
 
 
+#: a gain override: one value, or one per task axis — x, y, φ of the planar arm, x, y, z, rx, ry, rz of an SE(3) arm's
+#: task frame (which one the arm takes is checked with the rest of its run)
+_GAIN_SIZES, _GAIN_AXES = (1, 3, 6), "x, y, φ of the planar arm; x, y, z, rx, ry, rz of an SE(3) arm"
+
 #: the paper's study: its arm (Section IV), start pose and F_r direction (docs/study.md)
 _PAPER = Scenario()
 _PAPER_JOINTS = [{"name": name, "mass": m, "length": ln} for name, m, ln in zip(
@@ -138,12 +142,16 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
     "controller": {
         "preset": Key("str", "nonlinear_damping", "force law", choices=tuple(PRESETS)),
-        "ka": Key("floats", None, "K_Ap override, x, y, φ (> 0)", low=0, above=True, high=1e6, sizes=(1, 3)),
-        "kv": Key("floats", None, "K_Vp override, x, y, φ (≥ 0)", low=0, high=1e6, sizes=(1, 3)),
-        "alpha": Key("floats", None, "α override, x, y, φ (≥ 0)", low=0, high=1e6, sizes=(1, 3)),
-        "sigma": Key("floats", None, "σ override, x, y, φ (> 0)", low=0, above=True, high=100.0, sizes=(1, 3)),
-        "horizon": Key("floats", None, "h override of the improved law [s], x, y, φ (≥ 0)", low=0, high=1.0,
-                       sizes=(1, 3)),
+        "ka": Key("floats", None, "K_Ap override, one value or one per task axis (> 0)", low=0, above=True,
+                  high=1e6, sizes=_GAIN_SIZES, axes=_GAIN_AXES),
+        "kv": Key("floats", None, "K_Vp override, one value or one per task axis (≥ 0)", low=0, high=1e6,
+                  sizes=_GAIN_SIZES, axes=_GAIN_AXES),
+        "alpha": Key("floats", None, "α override, one value or one per task axis (≥ 0)", low=0, high=1e6,
+                     sizes=_GAIN_SIZES, axes=_GAIN_AXES),
+        "sigma": Key("floats", None, "σ override, one value or one per task axis (> 0)", low=0, above=True,
+                     high=100.0, sizes=_GAIN_SIZES, axes=_GAIN_AXES),
+        "horizon": Key("floats", None, "h override of the improved law [s], one value or one per task axis (≥ 0)",
+                       low=0, high=1.0, sizes=_GAIN_SIZES, axes=_GAIN_AXES),
     },
     "sensor": {
         "rotation": Key("floats", [0.0, 0.0, 0.0], "the sensor frame in the tool frame: roll, pitch, yaw [rad] about "
@@ -422,6 +430,10 @@ def _build_errors(values: dict[str, dict[str, Any]]) -> list[str]:
 def _planar_errors(spec: RunSpec) -> list[str]:
     """What the planar arm's run would refuse: its scenario, rate and force against its limits."""
     errors: list[str] = []
+    try:
+        spec.controller.law()
+    except ConfigError as exc:
+        errors.append(f"controller: {exc}")
     try:
         scenario = spec.scenario()
     except ConfigError as exc:

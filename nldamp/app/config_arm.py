@@ -104,6 +104,10 @@ def urdf_joints(given: list[dict[str, Any]], urdf: UrdfArm, joint_keys: dict[str
 def spatial_errors(spec: RunSpec) -> list[str]:
     """What the SE(3) arm's run would refuse (nldamp.app.build.open_spatial_session's checks, devices aside)."""
     try:
+        spec.controller.law(6)
+    except ConfigError as exc:
+        return [f"controller: {exc}"]
+    try:
         spatial_build.check(spec)
     except ConfigError as exc:
         return [f"robot.arm: {exc}"]

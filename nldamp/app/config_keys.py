@@ -54,7 +54,9 @@ def check(where: str, k: Key, v: Any, n: int) -> str | None:
         if k.per_joint and len(v) != n:
             return f"{where}: expected {n} values (one per joint), got {len(v)}: {show(v)}"
         if k.sizes and len(v) not in k.sizes:
-            sizes = f"{k.sizes[0]} to {k.sizes[-1]}" if len(k.sizes) > 2 else " or ".join(map(str, k.sizes))
+            run = k.sizes == tuple(range(k.sizes[0], k.sizes[-1] + 1))
+            sizes = f"{k.sizes[0]} to {k.sizes[-1]}" if len(k.sizes) > 2 and run else \
+                ", ".join(map(str, k.sizes[:-1])) + f" or {k.sizes[-1]}" if len(k.sizes) > 1 else str(k.sizes[0])
             return f"{where}: expected {sizes} values ({k.axes}), got {len(v)}: {show(v)}"
         items = v
     if k.choices and v not in k.choices:

@@ -6,8 +6,8 @@ The same :class:`~nldamp.runtime.loop.ControlLoop` as the planar arm's (:mod:`nl
 - the table scenario of :func:`nldamp.sim.spatial_scenario.table_scenario` (variant A: the tool face parallel to
   the table, F_r = |F| along the inward normal, the other axes held) at the spec's gap, force, stiffness and
   duration, and its controller (:func:`nldamp.sim.spatial_scenario.controller`: the paper's inner gains on six
-  axes, the Panda's null-space posture) under the spec's preset on six axes
-  (:func:`nldamp.app.spatial_study.preset_law`);
+  axes, the Panda's null-space posture) under the spec's law on six axes (a preset and its overrides, one value or
+  six: :meth:`nldamp.app.spec.ControllerSpec.law`);
 - the F/T chain on all six components of the wrench, through the Kalman filter with six axes (or, ideal, none);
 - the limits of the URDF (joint range, speed, effort; :attr:`nldamp.model.spatial.SpatialArm.limits`) with the
   paper's force and moment limits on |F| and |τ|;
@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nldamp.app.spec import ControllerSpec, LimitsSpec, RunSpec, SensorSpec, TaskSpec
+from nldamp.app.spec import LimitsSpec, RunSpec, SensorSpec, TaskSpec
 from nldamp.clock import Clock
 from nldamp.control.force_loop import ForceLaw
 from nldamp.errors import ConfigError
@@ -71,15 +71,14 @@ def check(spec: RunSpec) -> None:
     if spec.backend.kind == "can" and spec.can.scales is None:
         raise ConfigError(f"arm {arm} on the CAN backend: each joint's drive (node, bus, scale) comes from a config "
                           f"file's [[robot.joints]] (docs/can.md): nldamp run --config FILE")
-    if spec.controller != ControllerSpec(spec.controller.preset):
-        given.append("gains (--ka, --kv, --alpha, --sigma, --horizon; controller.ka, …)")
+    spec.controller.law(6)  # gains of one value or six (the task frame's axes)
     t, default = spec.task, TaskSpec()
     if t.direction is not None or t.tilt != default.tilt:
         given.append("a planar task's direction or tilt (--tilt; task.direction)")
     if spec.robot.model != "planar":
         given.append("a URDF model for the planar arm (robot.model)")
     if given:
-        raise ConfigError(f"arm {arm} runs a preset on the fixed table scenario of docs/se3.md: drop "
+        raise ConfigError(f"arm {arm} runs the fixed table scenario of docs/se3.md: drop "
                           + "; ".join(given))
 
 

@@ -13,10 +13,9 @@ from typing import Any
 import numpy as np
 
 from nldamp.app import spatial_plots
+from nldamp.app.spec import ControllerSpec
 from nldamp.app.study import gains_dict, writing
-from nldamp.control.controller import PRESETS
 from nldamp.control.force_loop import ForceLaw
-from nldamp.errors import ConfigError
 from nldamp.model.robots import load_robot
 from nldamp.sim.spatial_scenario import SpatialResult, SpatialScenario, simulate_spatial, table_scenario
 
@@ -25,14 +24,8 @@ AXES = ("x", "y", "z", "rx", "ry", "rz")  #: of the wrench in CSV headers
 
 def preset_law(name: str, n: int = 6) -> ForceLaw:
     """The paper's controller ``name`` (nldamp.control.controller.PRESETS) on ``n`` axes: its gains are the
-    same on every axis, so the planar preset's first axis is every axis's."""
-    try:
-        law = PRESETS[name]
-    except KeyError:
-        raise ConfigError(f"unknown controller {name!r}; choose one of {', '.join(PRESETS)}") from None
-    d = law.damping
-    return ForceLaw.make(law.ka[0], law.kv[0], d.alpha[0], d.sigma[0], n=n,
-                         horizon=None if d.horizon is None else d.horizon[0])
+    same on every axis (nldamp.app.spec.ControllerSpec.law)."""
+    return ControllerSpec(name).law(n)
 
 
 def scenario(robot: str, variant: str = "A", **overrides: Any) -> SpatialScenario:

@@ -216,17 +216,25 @@ class ControllerSpec:
             raise ConfigError(f"the horizon is a gain of the improved law, not of {self.preset}: choose the "
                               "improved preset, or no horizon")
 
-    def law(self) -> ForceLaw:
-        """The preset with the gains given instead of its own."""
+    def law(self, n: int = 3) -> ForceLaw:
+        """The preset with the gains given instead of its own, on ``n`` task axes: 3 (x, y, φ) for the planar arm,
+        6 (x, y, z, rx, ry, rz of the task frame) for an SE(3) arm. A preset has one value on every axis; an
+        override gives one value or ``n``."""
         base = PRESETS[self.preset]
 
-        def pick(override: tuple[float, ...] | None, default: np.ndarray) -> np.ndarray:
-            return default if override is None else np.broadcast_to(np.array(override), default.shape)
+        def pick(name: str, override: tuple[float, ...] | None, default: np.ndarray) -> np.ndarray:
+            if override is None:
+                return default if n == default.shape[0] else np.full(n, default[0])
+            if len(override) not in (1, n):
+                axes = "x, y, φ" if n == 3 else "x, y, z, rx, ry, rz"
+                raise ConfigError(f"controller {name}: one value or {n} ({axes}) for this arm's task, got "
+                                  f"{len(override)}: {list(override)}")
+            return np.broadcast_to(np.array(override), (n,))
 
-        horizon = base.damping.horizon
-        return ForceLaw.make(pick(self.ka, base.ka), pick(self.kv, base.kv), pick(self.alpha, base.damping.alpha),
-                             pick(self.sigma, base.damping.sigma),
-                             horizon=None if horizon is None else pick(self.horizon, horizon))
+        d = base.damping
+        return ForceLaw.make(pick("ka", self.ka, base.ka), pick("kv", self.kv, base.kv),
+                             pick("alpha", self.alpha, d.alpha), pick("sigma", self.sigma, d.sigma), n=n,
+                             horizon=None if d.horizon is None else pick("horizon", self.horizon, d.horizon))
 
 
 @dataclass(frozen=True)

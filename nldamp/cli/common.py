@@ -41,13 +41,15 @@ def number(kind: str, low: float | None = None, strict: bool = True) -> Callable
 
 
 def gains(kind: str, low: float, strict: bool) -> Callable[[str], list[float]]:
-    """argparse type: one number for every axis, or x,y,φ values."""
+    """argparse type: one number for every axis, x,y,φ values (the planar arm) or x,y,z,rx,ry,rz (an SE(3) arm's
+    task frame; which the arm takes is checked where the law is built)."""
     one = number(kind, low, strict)
 
     def parse(text: str) -> list[float]:
         parts = text.split(",")
-        if len(parts) not in (1, 3):
-            raise argparse.ArgumentTypeError(f"{kind} takes one value or three (x,y,φ), got {text!r}")
+        if len(parts) not in (1, 3, 6):
+            raise argparse.ArgumentTypeError(f"{kind} takes one value, three (x,y,φ) or six (x,y,z,rx,ry,rz), "
+                                             f"got {text!r}")
         return [one(p) for p in parts]
 
     return parse
@@ -120,14 +122,18 @@ def add_task_args(p: argparse.ArgumentParser) -> None:
 
 
 def add_gain_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--ka", type=gains("ka", 0.0, True), metavar="K", help="K_Ap override, one value or x,y,φ (> 0)")
-    p.add_argument("--kv", type=gains("kv", 0.0, False), metavar="K", help="K_Vp override, one value or x,y,φ (≥ 0)")
+    # one value for every task axis, or one per axis: x,y,φ of the planar arm, x,y,z,rx,ry,rz of an SE(3) arm
+    p.add_argument("--ka", type=gains("ka", 0.0, True), metavar="K",
+                   help="K_Ap override, one value, x,y,φ or x,y,z,rx,ry,rz (> 0)")
+    p.add_argument("--kv", type=gains("kv", 0.0, False), metavar="K",
+                   help="K_Vp override, one value, x,y,φ or x,y,z,rx,ry,rz (≥ 0)")
     p.add_argument("--alpha", type=gains("alpha", 0.0, False), metavar="A",
-                   help="α of the nonlinear damping (≥ 0; 0 = linear), one value or x,y,φ")
+                   help="α of the nonlinear damping (≥ 0; 0 = linear), one value, x,y,φ or x,y,z,rx,ry,rz")
     p.add_argument("--sigma", type=gains("sigma", 0.0, True), metavar="S",
-                   help="σ of the nonlinear damping (> 0), one value or x,y,φ")
+                   help="σ of the nonlinear damping (> 0), one value, x,y,φ or x,y,z,rx,ry,rz")
     p.add_argument("--horizon", type=gains("horizon [s]", 0.0, False), metavar="H",
-                   help="h of the improved law (damping on F_s + h Ḟ_s) [s] (≥ 0), one value or x,y,φ")
+                   help="h of the improved law (damping on F_s + h Ḟ_s) [s] (≥ 0), one value, x,y,φ or "
+                        "x,y,z,rx,ry,rz")
 
 
 def add_zenoh_args(p: argparse.ArgumentParser, endpoint: str, endpoint_help: str, robot: str = "arm") -> None:

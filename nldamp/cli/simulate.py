@@ -22,7 +22,7 @@ from nldamp.errors import NldampError
 from nldamp.model.robots import ROBOTS as ROBOT_NAMES
 from nldamp.model.spatial import JointLimits
 from nldamp.sim.scenario import SimResult
-from nldamp.sim.spatial_scenario import MODES, SpatialResult, SpatialScenario
+from nldamp.sim.spatial_scenario import MODES, SpatialResult, SpatialScenario, simulate_spatial
 
 
 def add_parser(subparsers: Subparsers[argparse.ArgumentParser], summary: str) -> argparse.ArgumentParser:
@@ -84,10 +84,9 @@ def main(args: argparse.Namespace) -> int:
 def _robot(args: argparse.Namespace, names: list[str]) -> int:
     """``--robot ur5|panda``: the SE(3) study (nldamp.sim.spatial_scenario) with the paper's controllers."""
     given = defaults(add_parser)
-    bad = [k for k in ("config", "ka", "kv", "alpha", "sigma", "horizon") if getattr(args, k) != given[k]]
-    if bad:
-        raise NldampError(f"--robot {args.robot} runs the paper's gains on the fixed scenario of docs/se3.md; drop "
-                          f"{', '.join('--' + k for k in bad)}")
+    if args.config is not None:
+        raise NldampError(f"--robot {args.robot} runs the fixed scenario of docs/se3.md; a config file's arm is its "
+                          "[robot] arm: drop --config or --robot")
     tilt = {} if args.tilt == given["tilt"] else {"tilt": args.tilt}
     sc = spatial_study.scenario(args.robot, args.variant, gap=args.gap, force=args.force, k_f=args.stiffness,
                                 duration=args.duration, **tilt)
@@ -96,12 +95,12 @@ def _robot(args: argparse.Namespace, names: list[str]) -> int:
 
 def _config_arm(args: argparse.Namespace, names: list[str], spec: RunSpec) -> int:
     """``--config FILE`` of an SE(3) arm (``[robot] arm``): its table scenario (variant A) at the file's task, under
-    the file's limits (the URDF's unless narrowed); the duration and --rate of the flags, as for the planar arm."""
+    the file's limits (the URDF's unless narrowed); the duration, --rate (else the file's) and the gains of the
+    flags, as for the planar arm."""
     given = defaults(add_parser)
-    bad = [k for k in ("force", "gap", "tilt", "stiffness", "ka", "kv", "alpha", "sigma", "horizon")
-           if getattr(args, k) != given[k]] + (["variant"] if args.variant != given["variant"] else [])
+    bad = [k for k in ("force", "gap", "tilt", "stiffness", "variant") if getattr(args, k) != given[k]]
     if bad:
-        raise NldampError(f"with --config the file's [task] gives the task and the presets the gains; drop "
+        raise NldampError(f"with --config the file's [task] gives the task; drop "
                           f"{', '.join('--' + k for k in bad)}")
     sc = replace(spatial_build.arm_scenario(spec), duration=args.duration)
     lim = spatial_build.limits(spec, sc)
@@ -117,7 +116,7 @@ def _spatial(args: argparse.Namespace, names: list[str], sc: SpatialScenario, ra
         if not args.json:
             print(f"simulating {name} on the {sc.name} …", file=sys.stderr, flush=True)
         t0 = time.perf_counter()
-        results.update(spatial_study.run(sc, [name], rate))
+        results[name] = simulate_spatial(sc, controller_spec(args, name).law(6), rate)
         if not args.json:
             print(f"  {results[name].t[-1]:g} s simulated in {time.perf_counter() - t0:.2f} s (control at "
                   f"{rate:g} Hz)", file=sys.stderr)

@@ -81,8 +81,10 @@ SE3_BAD = [  # an SE(3) arm's file: the planar arm's keys refused, the URDF's li
     (_UR5 + "[task]\ndirection = [1.0, 0.0]", "task.direction: the planar task's F_r direction; an SE(3) arm presses "
                                             "along the table's normal (docs/se3.md): drop it"),
     (_UR5 + "[task]\nq0 = [0.0, 0.0, 0.0]", "task.q0: expected 6 values (one per joint), got 3"),
-    (_UR5 + "[controller]\nkv = [30.0]", "robot.arm: arm ur5 runs a preset on the fixed table scenario of "
-                                        "docs/se3.md: drop gains"),
+    (_UR5 + "[controller]\nkv = [30.0, 30.0, 30.0]", "controller: controller kv: one value or 6 (x, y, z, rx, ry, "
+                                                     "rz) for this arm's task, got 3"),
+    ("[controller]\nkv = [30.0, 30.0, 30.0, 30.0, 30.0, 30.0]", "controller: controller kv: one value or 3 (x, y, φ) "
+                                                               "for this arm's task, got 6"),
     (_UR5 + "[task]\nforce = 80.0", "task.force: |F_r| = 80 N, |τ_r| = 0 N m with the law's overshoot"),
     (_UR5 + "[backend]\nkind = \"can\"\n[loop]\nrate = 1000.0\n[can]\nchannels = [\"vcan0\", \"vcan1\"]\n"
      + "".join(f"[[robot.joints]]\nbus = {j // 3}\n" for j in range(6)),  # 1 kHz: four buses (docs/can.md)
@@ -108,7 +110,8 @@ BAD = [  # (TOML, the message) — each fails with its key, its value and what i
     ("[robot]\nmodel = \"sdf\"", "robot.model: 'sdf' is not one of planar, urdf"),
     ("[backend]\nkind = \"ros\"", "backend.kind: 'ros' is not one of sim, zenoh, can"),
     ("[controller]\nkv = [-20.0]", "controller.kv: expected ≥ 0 and ≤ 1e+06, got [-20.0]"),
-    ("[controller]\nsigma = [0.3, 0.3]", "controller.sigma: expected 1 or 3 values (x, y, φ), got 2"),
+    ("[controller]\nsigma = [0.3, 0.3]", "controller.sigma: expected 1, 3 or 6 values (x, y, φ of the planar arm; "
+                                           "x, y, z, rx, ry, rz of an SE(3) arm), got 2"),
     ("[controller]\npreset = \"pid\"", "controller.preset: 'pid' is not one of high_damping"),
     ("[task]\nforce = 0", "task.force: expected > 0, got 0"),
     ("[task]\nstiffness = -1.0", "task.stiffness: expected > 0 and ≤ 1e+08, got -1.0"),

@@ -147,13 +147,31 @@ def test_lockstep_through_a_simulator_process_is_the_in_process_run() -> None:
 
 @pytest.mark.parametrize(("change", "message"), [
     (dict(backend=BackendSpec("can")), r"each joint's drive \(node, bus, scale\) comes from a config file's"),
-    (dict(controller=ControllerSpec("nonlinear_damping", kv=(30.0,))), "drop gains"),
+    (dict(controller=ControllerSpec("nonlinear_damping", kv=(30.0, 30.0, 30.0))),
+     r"controller kv: one value or 6 \(x, y, z, rx, ry, rz\) for this arm's task, got 3"),
     (dict(task=TaskSpec(tilt=0.3)), "tilt"),
 ])
 def test_what_is_not_supported_yet_is_refused_before_anything_opens(change: dict[str, object], message: str) -> None:
     spec = replace(_spec("ur5"), **change)  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match=message):
         open_session(spec)
+
+
+def test_gains_of_one_value_or_six_reach_the_se3_loop() -> None:
+    # K_Vp 40 on the force axis only, the preset's 20 elsewhere: the free approach runs at F_r / K_Vp, half as fast
+    kv = (20.0, 20.0, 40.0, 20.0, 20.0, 20.0)
+    law = ControllerSpec("low_damping", kv=kv).law(6)
+    assert law.kv.tolist() == list(kv) and law.ka.tolist() == [1.0] * 6
+    assert ControllerSpec("low_damping", kv=(40.0,)).law(6).kv.tolist() == [40.0] * 6
+    sc = scenario("ur5", "A", duration=DURATION)
+    expected = simulate_spatial(sc, law, 1000.0)
+    session = open_session(replace(_spec("ur5", "low_damping"), controller=ControllerSpec("low_damping", kv=kv)))
+    got = session.run()
+    assert got.contact_time_s == expected.metrics.force.contact_time_s
+    assert got.peak_force_n == pytest.approx(expected.metrics.force.peak_force_n, rel=1e-9)
+    preset = simulate_spatial(sc, preset_law("low_damping"), 1000.0).metrics
+    assert expected.metrics.impact_speed_m_s is not None and preset.impact_speed_m_s is not None
+    assert expected.metrics.impact_speed_m_s < 0.6 * preset.impact_speed_m_s
 
 
 def test_nldamp_run_arm_refuses_the_can_backend_with_its_reason() -> None:

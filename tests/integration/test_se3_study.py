@@ -132,9 +132,9 @@ def test_nldamp_simulate_robot_writes_the_table_json_csv_and_pictures(tmp_path: 
     header = (out / "high_damping.csv").read_text().splitlines()[0].split(",")
     assert header[:7] == ["t_s", *(f"q{i}_rad" for i in range(1, 7))] and "f_normal_n" in header
     js = subprocess.run([sys.executable, "-m", "nldamp.cli", "simulate", "--robot", "panda", "--controller",
-                         "high_damping", "--duration", "0.2", "--json", "--kv", "30"],
+                         "high_damping", "--duration", "0.2", "--json", "--kv", "30,30,30"],
                         capture_output=True, text=True, cwd=REPO, timeout=300)
-    assert js.returncode == 2 and "--kv" in js.stderr
+    assert js.returncode == 2 and "controller kv: one value or 6" in js.stderr  # x, y, φ is the planar arm's
 
 
 def test_nldamp_simulate_config_of_an_se3_arm_runs_its_table_under_the_files_limits(tmp_path: Path) -> None:
