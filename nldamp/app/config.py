@@ -29,6 +29,7 @@ from nldamp.app.spec import (
     LOG_LEVELS,
     MODELS,
     ROBOT_ARMS,
+    VARIANTS,
     BackendSpec,
     CanSpec,
     ControllerSpec,
@@ -179,6 +180,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
                          axes="x, y", low=-1e3, high=1e3),
         "q0": Key("floats", list(_PAPER.q0), "the simulators' start pose [rad] (default: the paper's; a named URDF "
                   "arm's own), within the joints' ranges", per_joint=True, low=-TURN, high=TURN),
+        "variant": Key("str", "A", "an SE(3) arm's table scenario (docs/se3.md): A, the tool face parallel to the "
+                       "table; B, tilted 0.1 rad to it, k_τ = 50 N m/rad, the in-plane moments controlled to 0",
+                       choices=VARIANTS),
         "gap": Key("float", 0.05, "tool tip to surface along F_r at the start pose [m] (the simulators' workpiece)",
                    low=0, above=True, high=2.0),
         "stiffness": Key("float", 10_000.0, "the workpiece's contact stiffness k_f [N/m]: the inner loop's speed rule "
@@ -258,7 +262,8 @@ def _spec(values: dict[str, dict[str, Any]]) -> RunSpec:
                           sen["accel_psd"]),
         # duration 0: until stopped; the scenario is then sized by `nldamp run`'s default duration
         task=TaskSpec(task["force"], task["gap"], stiffness=task["stiffness"], duration=duration or TaskSpec.duration,
-                      until_stopped=duration == 0, direction=task["direction"], q0=task["q0"]),
+                      until_stopped=duration == 0, direction=task["direction"], q0=task["q0"],
+                      variant=task["variant"]),
         limits=LimitsSpec(lim["max_force"], lim["max_moment"], each("tau_max"), each("qd_max"), each("q_min"),
                           each("q_max"), each("stop_damping"), lim["overshoot_margin"], lim["direction_cone"]),
         loop=LoopSpec(loop["rate"], loop["lockstep"], loop["rt"], loop["cpu"]),

@@ -17,7 +17,7 @@ The same :class:`~nldamp.runtime.loop.ControlLoop` as the planar arm's (:mod:`nl
 The arm is a named one (``ur5``, ``panda``) or, from a config file, any URDF (``arm = "urdf"``); the start pose
 the task's q0 if given, else the named arm's. A config file's limits narrow the URDF's (:func:`limits`), never widen
 them. On the CAN backend the drives are the config file's [[robot.joints]]. What is not there yet is refused before
-anything opens: gains other than a preset's, a planar task's direction or tilt.
+anything opens: a planar task's direction, a tilt without variant B.
 """
 
 from __future__ import annotations
@@ -73,8 +73,10 @@ def check(spec: RunSpec) -> None:
                           f"file's [[robot.joints]] (docs/can.md): nldamp run --config FILE")
     spec.controller.law(6)  # gains of one value or six (the task frame's axes)
     t, default = spec.task, TaskSpec()
-    if t.direction is not None or t.tilt != default.tilt:
-        given.append("a planar task's direction or tilt (--tilt; task.direction)")
+    if t.direction is not None:
+        given.append("a planar task's direction (task.direction)")
+    if t.tilt != default.tilt and t.variant == "A":
+        given.append("a tilt without variant B, whose tool face it tilts (--tilt; --variant B)")
     if spec.robot.model != "planar":
         given.append("a URDF model for the planar arm (robot.model)")
     if given:
@@ -101,10 +103,12 @@ def load_arm(spec: RunSpec) -> tuple[SpatialArm, Vec]:
 
 
 def arm_scenario(spec: RunSpec) -> SpatialScenario:
-    """The table scenario of the spec's arm at its task's start pose, gap, force, stiffness and duration (variant A)."""
+    """The table scenario of the spec's arm at its task's start pose, gap, force, stiffness, duration and variant (B:
+    the tool face tilted by the task's tilt)."""
     arm, q0 = load_arm(spec)
     t = spec.task
-    return table_scenario(arm.name, arm, q0, "A", gap=t.gap, force=t.force, k_f=t.stiffness, duration=t.duration)
+    return table_scenario(arm.name, arm, q0, t.variant, gap=t.gap, force=t.force, k_f=t.stiffness, tilt=t.tilt,
+                          duration=t.duration)
 
 
 def urdf_limits(scenario: SpatialScenario) -> SafetyLimits:

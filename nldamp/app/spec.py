@@ -34,6 +34,7 @@ from nldamp.model.pinocchio_arm import PinocchioArm
 from nldamp.model.planar import PAPER_ARM, PlanarArm
 from nldamp.runtime.safety import DIRECTION_CONE, OVERSHOOT_MARGIN, SafetyLimits
 from nldamp.sim.scenario import Scenario
+from nldamp.sim.spatial_scenario import MODES as SPATIAL_VARIANTS
 
 BACKENDS = ("sim", "zenoh", "can")  #: where the arm is: the in-process simulator, `nldamp sim`, SocketCAN
 MODELS = ("planar", "urdf")  #: the controller's arm model: closed form, or a URDF through Pinocchio
@@ -42,6 +43,7 @@ ARMS = ("paper", "ur5", "panda")
 #: what a config file's robot.arm may say: the arms of :data:`ARMS`, or "urdf" — an SE(3) arm from a URDF file
 ROBOT_ARMS = (*ARMS, "urdf")
 LOG_LEVELS = ("debug", "info", "warning", "error")
+VARIANTS = tuple(SPATIAL_VARIANTS)  #: of an SE(3) arm's table scenario (nldamp.sim.spatial_scenario.MODES)
 
 
 def _choice(what: str, value: str, allowed: Sequence[str]) -> None:
@@ -287,10 +289,14 @@ class TaskSpec:
     until_stopped: bool = False
     direction: tuple[float, ...] | None = None
     q0: tuple[float, ...] | None = None
+    #: an SE(3) arm's table scenario (docs/se3.md): A, the tool face parallel to the table; B, tilted by ``tilt``
+    #: to it, k_τ = 50 N m/rad and the in-plane moments controlled to 0. The planar arm's is A.
+    variant: str = "A"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "direction", _floats(self.direction))
         object.__setattr__(self, "q0", _floats(self.q0))
+        _choice("task variant", self.variant, VARIANTS)
 
 
 @dataclass(frozen=True)
@@ -379,6 +385,9 @@ class RunSpec:
     def scenario(self) -> Scenario:
         """The paper's approach-and-press task with this arm and task."""
         t = self.task
+        if t.variant != "A":
+            raise ConfigError(f"task variant {t.variant} is an SE(3) arm's table scenario (docs/se3.md); the planar "
+                              "arm's task has its own tilt: drop the variant")
         return Scenario(arm=self.robot.planar_arm(), q0=Scenario.q0 if t.q0 is None else t.q0, duration=t.duration,
                         force=t.force, gap=t.gap, tilt=t.tilt,
                         direction=None if t.direction is None else (t.direction[0], t.direction[1]), k_f=t.stiffness)

@@ -11,7 +11,7 @@ from dataclasses import replace
 from typing import Any
 
 from nldamp.app.config import RunConfig, load
-from nldamp.app.spec import ARMS, BACKENDS, BackendSpec, ControllerSpec, LoopSpec, RunSpec, TaskSpec
+from nldamp.app.spec import ARMS, BACKENDS, VARIANTS, BackendSpec, ControllerSpec, LoopSpec, RunSpec, TaskSpec
 from nldamp.control.controller import PRESETS
 from nldamp.control.metrics import METRIC_NAMES, ForceMetrics
 from nldamp.errors import NldampError
@@ -152,6 +152,9 @@ def add_arm_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--arm", choices=list(ARMS), default="paper",
                    help="the arm: the paper's planar one (default), or a UR5 or a Panda pressing on a table in SE(3) "
                         "(docs/se3.md; needs 'nldamp[robots]'; backends sim and zenoh)")
+    p.add_argument("--variant", choices=list(VARIANTS), default="A",
+                   help="with --arm ur5|panda: A, the tool face parallel to the table; B, tilted by --tilt [rad] "
+                        "to it, k_τ = 50 N m/rad and the in-plane moments controlled to 0 (default A)")
 
 
 def add_device_args(p: argparse.ArgumentParser) -> None:
@@ -167,8 +170,8 @@ def add_device_args(p: argparse.ArgumentParser) -> None:
 def device_spec(args: argparse.Namespace, **sections: Any) -> RunSpec:
     """The simulated arm of the device options (:func:`add_device_args`) — the paper's, its workpiece at
     --gap and --tilt, the sensor ideal or real — with the other ``sections`` of the spec given."""
-    return RunSpec(backend=BackendSpec(ideal=args.ideal, seed=args.seed), task=TaskSpec(gap=args.gap, tilt=args.tilt),
-                   **sections)
+    task = TaskSpec(gap=args.gap, tilt=args.tilt, variant=getattr(args, "variant", "A"))
+    return RunSpec(backend=BackendSpec(ideal=args.ideal, seed=args.seed), task=task, **sections)
 
 
 def add_can_args(p: Group) -> None:
@@ -215,7 +218,8 @@ def controller_spec(args: argparse.Namespace, preset: str) -> ControllerSpec:
 
 
 def task_spec(args: argparse.Namespace, until_stopped: bool = False) -> TaskSpec:
-    return TaskSpec(args.force, args.gap, args.tilt, args.stiffness, args.duration, until_stopped)
+    return TaskSpec(args.force, args.gap, args.tilt, args.stiffness, args.duration, until_stopped,
+                    variant=getattr(args, "variant", "A"))
 
 
 def study_spec(args: argparse.Namespace, given: dict[str, Any]) -> tuple[RunSpec, RunConfig | None]:

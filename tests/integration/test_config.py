@@ -113,6 +113,8 @@ BAD = [  # (TOML, the message) — each fails with its key, its value and what i
     ("[controller]\nsigma = [0.3, 0.3]", "controller.sigma: expected 1, 3 or 6 values (x, y, φ of the planar arm; "
                                            "x, y, z, rx, ry, rz of an SE(3) arm), got 2"),
     ("[controller]\npreset = \"pid\"", "controller.preset: 'pid' is not one of high_damping"),
+    ("[task]\nvariant = \"B\"", "task: task variant B is an SE(3) arm's table scenario (docs/se3.md)"),
+    ("[task]\nvariant = \"C\"", "task.variant: 'C' is not one of A, B"),
     ("[task]\nforce = 0", "task.force: expected > 0, got 0"),
     ("[task]\nstiffness = -1.0", "task.stiffness: expected > 0 and ≤ 1e+08, got -1.0"),
     ("[controller]\nhorizon = [0.01]", "controller.horizon: a gain of the improved law, not of preset "

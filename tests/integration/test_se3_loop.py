@@ -60,6 +60,29 @@ def test_lockstep_loop_reproduces_simulate_spatial(arm: str, name: str) -> None:
         assert getattr(got, key) == (None if value is None else pytest.approx(value, rel=1e-9, abs=1e-9)), key
 
 
+def test_variant_b_in_the_loop_is_simulate_spatials_and_turns_the_face_flat() -> None:
+    # the tool face tilted 0.3 rad, the in-plane moments force-controlled to 0 (docs/se3.md)
+    sc = scenario("ur5", "B", duration=DURATION, tilt=0.3)
+    expected = simulate_spatial(sc, preset_law("low_damping"), 1000.0)
+    spec = _spec("ur5", "low_damping")
+    session = open_session(replace(spec, task=replace(spec.task, variant="B", tilt=0.3)))
+    got = session.run()
+    assert session.loop.report.faults == [] and session.world is not None
+    t, q, w = session.world.trace()
+    np.testing.assert_array_equal(t, expected.t)
+    np.testing.assert_allclose(q, expected.q, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(w, expected.wrench, rtol=0, atol=1e-9)
+    assert got.peak_force_n == pytest.approx(expected.metrics.force.peak_force_n, rel=1e-9)
+    assert float(np.max(np.linalg.norm(w[:, 3:], axis=1))) > 0.9 * 50.0 * 0.3  # the couple k_τ·tilt was there
+
+
+def test_a_variant_is_an_se3_arms_and_a_tilt_needs_variant_b() -> None:
+    with pytest.raises(ConfigError, match="task variant B is an SE\\(3\\) arm's table scenario"):
+        open_session(RunSpec(task=TaskSpec(variant="B")))  # the planar arm
+    with pytest.raises(ConfigError, match="not one of A, B"):
+        TaskSpec(variant="C")
+
+
 def test_the_cycle_record_carries_six_task_axes() -> None:
     session = open_session(_spec("ur5", duration=0.15))
     rows: list[np.void] = []
