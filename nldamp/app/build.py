@@ -173,30 +173,35 @@ def open_spatial_session(spec: RunSpec) -> Session:
     b, lockstep = spec.backend, spec.loop.lockstep
     if b.kind == "sim":
         return spatial_sim_session(scenario, law, rate, lockstep, b.ideal, b.seed, chain, kalman, limits)
-    robot: Robot
-    sensor: ForceSensor
-    clock: Clock = LockstepClock() if lockstep else RealTimeClock()
-    if b.kind == "zenoh":
-        robot, sensor = registry.get("zenoh").open(
-            clock=clock if lockstep else None, realtime=not lockstep, connect=spec.zenoh.connect,
-            robot=spec.robot.id, n_joints=scenario.arm.n_joints, max_age=3.5 * period,
-            zenoh_config=spec.zenoh.config)
-        clock = robot.clock
-    else:
-        c, config = spec.can, spec.can_config(period)
-        if len(config.joints) != scenario.arm.n_joints:
-            raise ConfigError(f"the CAN backend has {len(config.joints)} drives for the {scenario.arm.n_joints} "
-                              f"joints of {scenario.arm.name}: one [[robot.joints]] (node, bus, scale) per joint")
+    robot, sensor, clock, config = _open_devices(spec, scenario.arm.n_joints, scenario.arm.name, period)
+    if config is not None:
         limits = within_drives(limits, config)
-        robot, sensor = registry.get("can").open(
-            config=config, clock=clock, interface=c.interface, channel=list(c.channels), bitrate=c.bitrate,
-            allow_overload=c.allow_overload)
     try:
         return spatial_backend_session(spec, scenario, robot, sensor, clock, limits)
     except BaseException:
         robot.close()
         sensor.close()
         raise
+
+
+def _open_devices(spec: RunSpec, n: int, arm: str, period: float) -> tuple[Robot, ForceSensor, Clock, CanConfig | None]:
+    """The spec's Zenoh or CAN devices for an arm of ``n`` joints, the clock its loop runs on, and the CAN config
+    (None on Zenoh); a drive count other than ``n`` is refused before the bus is opened."""
+    lockstep = spec.loop.lockstep
+    clock: Clock = LockstepClock() if lockstep else RealTimeClock()
+    if spec.backend.kind == "zenoh":  # in real time, on the simulator's ticks
+        robot, sensor = registry.get("zenoh").open(
+            clock=clock if lockstep else None, realtime=not lockstep, connect=spec.zenoh.connect,
+            robot=spec.robot.id, n_joints=n, max_age=3.5 * period, zenoh_config=spec.zenoh.config)
+        return robot, sensor, robot.clock, None
+    c, config = spec.can, spec.can_config(period)
+    if len(config.joints) != n:
+        raise ConfigError(f"the CAN backend has {len(config.joints)} drives for the {n} joints of {arm}: one "
+                          "[[robot.joints]] (node, bus, scale) per joint")
+    robot, sensor = registry.get("can").open(
+        config=config, clock=clock, interface=c.interface, channel=list(c.channels), bitrate=c.bitrate,
+        allow_overload=c.allow_overload)
+    return robot, sensor, clock, config
 
 
 def _carried(chain: ChainParams | None) -> tuple[SensorMounting | None, ToolLoad | None]:
@@ -231,21 +236,9 @@ def open_session(spec: RunSpec) -> Session:
     if b.kind == "sim":
         return sim_session(scenario, law, rate, lockstep=lockstep, ideal=b.ideal, seed=b.seed, limits=limits,
                            model=model, chain=chain, kalman=kalman)
-    robot: Robot
-    sensor: ForceSensor
-    clock: Clock = LockstepClock() if lockstep else RealTimeClock()
-    if b.kind == "zenoh":  # in real time, on the simulator's ticks
-        robot, sensor = registry.get("zenoh").open(
-            clock=clock if lockstep else None, realtime=not lockstep, connect=spec.zenoh.connect,
-            robot=spec.robot.id, n_joints=scenario.arm.n_joints, max_age=3.5 * period,
-            zenoh_config=spec.zenoh.config)
-        clock = robot.clock
-    else:
-        c, config = spec.can, spec.can_config(period)
+    robot, sensor, clock, config = _open_devices(spec, scenario.arm.n_joints, "the arm", period)
+    if config is not None:
         limits = within_drives(limits or paper_limits(scenario.arm.n_joints), config)
-        robot, sensor = registry.get("can").open(
-            config=config, clock=clock, interface=c.interface, channel=list(c.channels), bitrate=c.bitrate,
-            allow_overload=c.allow_overload)
     try:
         return backend_session(scenario, law, robot, sensor, clock, rate, ideal=b.ideal, limits=limits, model=model,
                                chain=chain, kalman=kalman)
