@@ -175,9 +175,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "task": {
         "force": Key("float", 20.0, "|F_r| [N]: × (1 + limits.overshoot_margin) at most limits.max_force", low=0,
                      above=True),
-        "direction": Key("floats", [float(x) for x in _PAPER.normal], "F_r's direction (x, y) in the base frame, "
-                         "into the workpiece (default: the paper's study, 0.1 rad off the tool at q0)", sizes=(2,),
-                         axes="x, y", low=-1e3, high=1e3),
+        "direction": Key("floats", [float(x) for x in _PAPER.normal], "F_r's direction in the base frame, into "
+                         "the workpiece: (x, y) for the planar arm (default: the paper's study, 0.1 rad off the tool "
+                         "at q0); (x, y, z) for an SE(3) arm, the table's inward normal and the task frame's z "
+                         "(default: straight down)", sizes=(2, 3),
+                         axes="x, y for the planar arm; x, y, z for an SE(3) arm", low=-1e3, high=1e3),
         "q0": Key("floats", list(_PAPER.q0), "the simulators' start pose [rad] (default: the paper's; a named URDF "
                   "arm's own), within the joints' ranges", per_joint=True, low=-TURN, high=TURN),
         "variant": Key("str", "A", "an SE(3) arm's table scenario (docs/se3.md): A, the tool face parallel to the "
@@ -339,13 +341,17 @@ def parse(data: dict[str, Any], source: str = "<config>") -> RunConfig:
 
     joints = values["robot"]["joints"]
     if spatial:
-        if "direction" in task:
-            errors.append("task.direction: the planar task's F_r direction; an SE(3) arm presses along the table's "
-                          "normal (docs/se3.md): drop it")
+        direction = values["task"]["direction"]
+        if ok("task.direction") and direction is not None and (len(direction) != 3 or not any(direction)):
+            errors.append(f"task.direction: an SE(3) arm's is the table's inward normal (x, y, z) in the base frame, "
+                          f"not all 0 (docs/se3.md), got {show(direction)}")
         if urdf is not None and urdf.q0 is None and "q0" not in task:
             errors.append(f"task.q0: missing: arm = \"urdf\" starts at the file's pose, one angle [rad] per joint "
                           f"({urdf.arm.n_joints})")
-    elif len(joints) != len(_PAPER.q0) and "q0" not in task:
+    elif ok("task.direction") and len(values["task"]["direction"]) != 2:
+        errors.append(f"task.direction: the planar arm's F_r direction is (x, y) in the base frame, got "
+                      f"{show(values['task']['direction'])}")
+    if not spatial and len(joints) != len(_PAPER.q0) and "q0" not in task:
         errors.append(f"task.q0: the paper's start pose is for 3 joints, the robot has {len(joints)}: give its start "
                       f"pose, one angle [rad] per joint")
     if ok("robot.joints"):

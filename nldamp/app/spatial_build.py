@@ -4,8 +4,9 @@
 The same :class:`~nldamp.runtime.loop.ControlLoop` as the planar arm's (:mod:`nldamp.app.build`), here with
 
 - the table scenario of :func:`nldamp.sim.spatial_scenario.table_scenario` (variant A: the tool face parallel to
-  the table, F_r = |F| along the inward normal, the other axes held) at the spec's gap, force, stiffness and
-  duration, and its controller (:func:`nldamp.sim.spatial_scenario.controller`: the paper's inner gains on six
+  the table, F_r = |F| along the inward normal, the other axes held) at the spec's gap, force, stiffness,
+  duration and direction (the table's inward normal and the task frame's z; straight down if not given), and its
+  controller (:func:`nldamp.sim.spatial_scenario.controller`: the paper's inner gains on six
   axes, the Panda's null-space posture) under the spec's law on six axes (a preset and its overrides, one value or
   six: :meth:`nldamp.app.spec.ControllerSpec.law`);
 - the F/T chain on all six components of the wrench, through the Kalman filter with six axes (or, ideal, none);
@@ -17,7 +18,7 @@ The same :class:`~nldamp.runtime.loop.ControlLoop` as the planar arm's (:mod:`nl
 The arm is a named one (``ur5``, ``panda``) or, from a config file, any URDF (``arm = "urdf"``); the start pose
 the task's q0 if given, else the named arm's. A config file's limits narrow the URDF's (:func:`limits`), never widen
 them. On the CAN backend the drives are the config file's [[robot.joints]]. What is not there yet is refused before
-anything opens: a planar task's direction, a tilt without variant B.
+anything opens: a tilt without variant B, a planar model.
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ from nldamp.runtime.safety import SafetyLimits
 from nldamp.runtime.tasks import SPATIAL_COMPONENTS
 from nldamp.sim.sensor import SensorModel
 from nldamp.sim.spatial_plant import SpatialPlant
-from nldamp.sim.spatial_scenario import SpatialScenario, controller, periods, table_scenario
+from nldamp.sim.spatial_scenario import DOWN, SpatialScenario, controller, periods, table_scenario
 from nldamp.sim.world import SimWorld
 
 #: the Kalman filter's noise on the 6-D wrench (F_x, F_y, F_z [N], τ_x, τ_y, τ_z [N m]) and the spectral density of
@@ -73,8 +74,8 @@ def check(spec: RunSpec) -> None:
                           f"file's [[robot.joints]] (docs/can.md): nldamp run --config FILE")
     spec.controller.law(6)  # gains of one value or six (the task frame's axes)
     t, default = spec.task, TaskSpec()
-    if t.direction is not None:
-        given.append("a planar task's direction (task.direction)")
+    if t.direction is not None and len(t.direction) != 3:
+        given.append("a planar task's direction (x, y): an SE(3) arm's is the table's inward normal (x, y, z)")
     if t.tilt != default.tilt and t.variant == "A":
         given.append("a tilt without variant B, whose tool face it tilts (--tilt; --variant B)")
     if spec.robot.model != "planar":
@@ -103,12 +104,12 @@ def load_arm(spec: RunSpec) -> tuple[SpatialArm, Vec]:
 
 
 def arm_scenario(spec: RunSpec) -> SpatialScenario:
-    """The table scenario of the spec's arm at its task's start pose, gap, force, stiffness, duration and variant (B:
-    the tool face tilted by the task's tilt)."""
+    """The table scenario of the spec's arm at its task's start pose, gap, force, stiffness, duration, variant (B:
+    the tool face tilted by the task's tilt) and direction (the table's inward normal; straight down if None)."""
     arm, q0 = load_arm(spec)
     t = spec.task
     return table_scenario(arm.name, arm, q0, t.variant, gap=t.gap, force=t.force, k_f=t.stiffness, tilt=t.tilt,
-                          duration=t.duration)
+                          duration=t.duration, normal=DOWN if t.direction is None else t.direction)
 
 
 def urdf_limits(scenario: SpatialScenario) -> SafetyLimits:

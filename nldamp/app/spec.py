@@ -276,7 +276,8 @@ class SensorSpec:
 class TaskSpec:
     """Approach and press: |F_r| along the surface normal [N]; the gap from tool tip to surface at the
     start pose [m]; F_r's direction — a vector (x, y) in the base frame, or (None) the tilt φ(q0) − φ_n
-    of the surface normal [rad] from the tool's angle at the start pose; the workpiece's contact
+    of the surface normal [rad] from the tool's angle at the start pose; for an SE(3) arm a vector (x, y, z),
+    the table's inward normal and the task frame's z (None: straight down); the workpiece's contact
     stiffness k_f [N/m] (the inner loop's speed rule ω_p = 5√(k_f / 1 kg), and the simulated
     workpiece); how long [s] — or until stopped (SIGTERM: the service; the duration then only sizes
     the scenario); the simulators' start pose q0 [rad] (None: the paper's)."""
@@ -385,6 +386,8 @@ class RunSpec:
     def scenario(self) -> Scenario:
         """The paper's approach-and-press task with this arm and task."""
         t = self.task
+        if t.direction is not None and len(t.direction) != 2:
+            raise ConfigError(f"task direction {t.direction}: the planar arm's is (x, y) in the base frame")
         if t.variant != "A":
             raise ConfigError(f"task variant {t.variant} is an SE(3) arm's table scenario (docs/se3.md); the planar "
                               "arm's task has its own tilt: drop the variant")

@@ -5,6 +5,8 @@ The scenario, fixed so that results can be compared (docs/se3.md writes it down)
 - start at rest at the robot's q0 (nldamp.model.robots), where the tool points straight down;
 - a horizontal table ``gap`` = 0.05 m below the tool point, inward normal n = −z (into the table),
   k_f = 10 000 N/m, no damping, no friction; the task frame has z along n and x along the base x;
+  a config's ``[task] direction`` gives another inward normal n (:func:`task_frame`: x is then the base x, or
+  where n is nearly along it the base y, made orthogonal to n), the table ``gap`` along n from the tool point;
 - variant "A": the tool face parallel to the table (k_τ plays no part); variant "B": the tool face tilted
   ``tilt`` = 0.1 rad (about the tool's x axis) to the table, k_τ = 50 N m/rad, and the two in-plane moments
   force-controlled to 0;
@@ -54,8 +56,25 @@ MODES = {"A": (P, P, F, P, P, P), "B": (P, P, F, F, F, P)}
 POSTURE_GAINS = (100.0, 20.0)
 #: how long a torque may stay clipped before it is a fault [s] (nldamp.runtime.safety.SafetyLimits)
 SATURATION_TIME = 0.02
-#: R_base_task of the table: z along the inward normal −z_base, x along x_base
+#: R_base_task of the table: z along the inward normal −z_base, x along x_base (:func:`task_frame` of (0, 0, −1))
 TABLE_FRAME = np.diag([1.0, -1.0, -1.0])
+#: the table's inward normal n of the fixed study (base frame): straight down
+DOWN = (0.0, 0.0, -1.0)
+
+
+def task_frame(normal: Sequence[float] | Vec) -> Mat:
+    """R_base_task of a plane whose inward normal is ``normal`` (base frame, any length): z along it, x the base x
+    made orthogonal to it — or the base y where the normal is within 0.1 rad of the base x — and y = z × x.
+    Of :data:`DOWN` it is :data:`TABLE_FRAME`, exactly."""
+    n = np.asarray(normal, dtype=float)
+    length = float(np.linalg.norm(n)) if n.shape == (3,) else math.nan
+    if not (math.isfinite(length) and length > 1e-9):
+        raise ConfigError(f"a table's normal must be 3 finite values, not all 0, got {np.asarray(normal).tolist()}")
+    z = n / length
+    ref = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < math.cos(0.1) else np.array([0.0, 1.0, 0.0])
+    x = ref - (ref @ z) * z
+    x /= np.linalg.norm(x)
+    return np.column_stack([x, np.cross(z, x), z])
 
 
 @dataclass(frozen=True)
@@ -108,21 +127,25 @@ class SpatialScenario:
 
 def table_scenario(name: str, arm: SpatialArm, q0: Sequence[float] | Vec, variant: str = "A", gap: float = 0.05,
                    force: float = 20.0, k_f: float = 10_000.0, k_tau: float = 50.0, tilt: float = 0.1,
-                   duration: float = 1.5) -> SpatialScenario:
-    """The fixed study (module docstring): a table ``gap`` [m] below the tool point at ``q0``."""
+                   duration: float = 1.5, normal: Sequence[float] = DOWN) -> SpatialScenario:
+    """The fixed study (module docstring): a table ``gap`` [m] from the tool point at ``q0`` along its inward
+    ``normal`` (base frame; the study's: straight down), the task frame :func:`task_frame` of it. The tool face is
+    the tool's z axis (variant B: tilted ``tilt`` about the tool's x), so it meets the table at that angle when the
+    tool's z points along the normal at ``q0``, as it does in the study."""
     if variant not in MODES:
         raise ConfigError(f"variant must be one of {', '.join(MODES)}, got {variant!r}")
     for key, value in (("gap", gap), ("force", force), ("k_f", k_f), ("k_tau", k_tau)):
         positive(key, value)
     if not (math.isfinite(tilt) and abs(tilt) < math.pi / 2):
         raise ConfigError(f"tilt must be within ±π/2 rad, got {tilt!r}")
+    rotation = task_frame(normal)
+    n = rotation[:, 2]
     q = tuple(float(x) for x in q0)
     _, p = arm.tool_pose(np.array(q))
     b = variant == "B"
     face = (0.0, math.sin(tilt), math.cos(tilt)) if b else (0.0, 0.0, 1.0)
-    contact = PlaneContact(point=tuple(p - [0.0, 0.0, gap]), normal=(0.0, 0.0, -1.0), k_f=k_f,
-                           k_tau=k_tau if b else 0.0, face=face)
-    return SpatialScenario(name, arm, q, contact, MODES[variant], TABLE_FRAME,
+    contact = PlaneContact(point=tuple(p + gap * n), normal=tuple(n), k_f=k_f, k_tau=k_tau if b else 0.0, face=face)
+    return SpatialScenario(name, arm, q, contact, MODES[variant], rotation,
                            np.array([0.0, 0.0, force, 0.0, 0.0, 0.0]), variant, duration)
 
 

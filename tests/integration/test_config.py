@@ -78,8 +78,9 @@ SE3_BAD = [  # an SE(3) arm's file: the planar arm's keys refused, the URDF's li
                                      "'elbow_joint'"),
     (_ur5_joints(2, "q_max = 1.0"), "task.q0[2] = 1.5707963267948966 is outside robot.joints[2]'s range"),
     (_ur5_joints(0, "tau_max = 2000.0"), "robot.joints[0].tau_max = 2000.0 is above the URDF's effort limit 150"),
-    (_UR5 + "[task]\ndirection = [1.0, 0.0]", "task.direction: the planar task's F_r direction; an SE(3) arm presses "
-                                            "along the table's normal (docs/se3.md): drop it"),
+    (_UR5 + "[task]\ndirection = [1.0, 0.0]", "task.direction: an SE(3) arm's is the table's inward normal (x, y, z) "
+                                            "in the base frame, not all 0 (docs/se3.md), got [1.0, 0.0]"),
+    (_UR5 + "[task]\ndirection = [0.0, 0.0, 0.0]", "task.direction: an SE(3) arm's is the table's inward normal"),
     (_UR5 + "[task]\nq0 = [0.0, 0.0, 0.0]", "task.q0: expected 6 values (one per joint), got 3"),
     (_UR5 + "[controller]\nkv = [30.0, 30.0, 30.0]", "controller: controller kv: one value or 6 (x, y, z, rx, ry, "
                                                      "rz) for this arm's task, got 3"),
@@ -146,7 +147,10 @@ BAD = [  # (TOML, the message) — each fails with its key, its value and what i
     ("[robot]\nid = \"a\\u0007b\"", "robot.id: expected printable text of at most 64 characters, got 'a\\x07b'"),
     ("[can]\nchannels = [" + ", ".join(['"vcan0"'] * 9) + "]",
      "can.channels: expected 1 to 8 values (bus names), got 9"),
-    ("[task]\ndirection = [1.0]", "task.direction: expected 2 values (x, y), got 1"),
+    ("[task]\ndirection = [1.0]", "task.direction: expected 2 or 3 values (x, y for the planar arm; x, y, z for an "
+                                   "SE(3) arm), got 1"),
+    ("[task]\ndirection = [0.0, -1.0, 0.0]", "task.direction: the planar arm's F_r direction is (x, y) in the base "
+                                           "frame, got [0.0, -1.0, 0.0]"),
     ("[task]\ndirection = [0.0, -1.0]", "task: the force direction (0.0, -1.0) is -2.912 rad from the tool's angle"),
     ("[task]\nq0 = [0.1, 0.2]", "task.q0: expected 3 values (one per joint), got 2"),
     ("[sensor]\nrotation = [0.0, 1.0]", "sensor.rotation: expected 3 values (roll, pitch, yaw), got 2"),

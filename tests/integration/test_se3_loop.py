@@ -23,7 +23,7 @@ from nldamp.errors import ConfigError
 from nldamp.model.robots import robot_spec
 from nldamp.runtime.record import LoopState
 from nldamp.runtime.safety import FaultCode
-from nldamp.sim.spatial_scenario import simulate_spatial
+from nldamp.sim.spatial_scenario import SpatialScenario, simulate_spatial
 from tests.integration._zenoh import REPO, sim_process
 
 pytest.importorskip("example_robot_data")
@@ -232,3 +232,28 @@ def test_a_config_file_narrows_the_urdfs_limits_and_they_stop_the_loop(tmp_path:
     session.run()
     fault = session.loop.report.faults[0]
     assert fault.code is FaultCode.TORQUE_LIMIT and fault.message.startswith("joint 2 torque saturated at the limit 40")
+
+
+def test_a_config_files_direction_tilts_the_table_and_the_task_frame_with_it(tmp_path: Path) -> None:
+    """`[task] direction` is the table's inward normal (base frame): the table 0.05 m along it from the tool point,
+    the task frame's z along it. The loop presses 20 N along that normal and holds the in-plane position; the
+    study's own normal, given explicitly, is the default run bit for bit."""
+    n = np.array([0.0, np.sin(0.3), -np.cos(0.3)])  # the table turned 0.3 rad about the base x
+    spec = _ur5_file(tmp_path, task=f"direction = [{', '.join(map(repr, map(float, n)))}]\n", duration=0.8)
+    session = open_session(spec)
+    sc = session.scenario
+    assert isinstance(sc, SpatialScenario)
+    np.testing.assert_allclose(sc.task_rotation[:, 2], n, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(sc.normal, n, rtol=0, atol=1e-15)
+    expected = simulate_spatial(sc, preset_law("nonlinear_damping"), 1000.0)
+    got = session.run()
+    assert session.loop.report.faults == [] and session.world is not None
+    _, q, w = session.world.trace()
+    np.testing.assert_allclose(q, expected.q, rtol=0, atol=1e-12)
+    assert got.peak_force_n == pytest.approx(expected.metrics.force.peak_force_n, rel=1e-9)
+    f = w[-1, :3]
+    assert f @ n == pytest.approx(20.0, abs=0.05)                 # pressing along the tilted normal
+    assert np.linalg.norm(f - (f @ n) * n) < 1e-6 * 20.0          # no tangential force: no friction, held in-plane
+    assert expected.metrics.max_drift_m < 1e-3
+    default = open_session(_ur5_file(tmp_path, duration=0.2)).run()
+    assert open_session(_ur5_file(tmp_path, task="direction = [0.0, 0.0, -1.0]\n", duration=0.2)).run() == default
