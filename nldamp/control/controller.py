@@ -17,12 +17,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nldamp._jit import jit
 from nldamp._validate import positive
 from nldamp.control.computed_torque import SingularityRobustInverse, inner_loops
-from nldamp.control.force_loop import ForceLaw, force_loop_step
+from nldamp.control.force_loop import ForceLaw, _step_kernel
 from nldamp.control.position import PositionGains
 from nldamp.errors import ConfigError
-from nldamp.model.base import ArmModel, DynamicsTerms, Vec
+from nldamp.model.base import ArmModel, DynamicsTerms, Mat, Vec
 
 #: The paper's three controllers (Section IV.A): K_Ap = I; K_Vp = 150 I or 20 I; α = 400, σ = 0.3;
 #: and ours with the same gains (``nldamp tune`` finds better ones for a task).
@@ -79,6 +80,10 @@ class ForceController:
         self._p_r: Vec | None = None
         self._v_r = np.zeros(n)
         self._f_prev: Vec | None = None  # F_s of the previous period: Ḟ_s by backward difference
+        # what the kernel takes every period, looked up once (the law, gains and inverse are frozen)
+        self._gains, self._predictive = law._packed, law.damping.predictive
+        self._kp, self._kd = self.inner.kp, self.inner.kd
+        self._threshold, self._lambda_max = self.inverse.threshold, self.inverse.lambda_max
 
     @property
     def active(self) -> bool:
@@ -102,24 +107,45 @@ class ForceController:
         It is passed through to the output for logging."""
         if self._p_r is None:
             raise ConfigError("ForceController.step before reset(q, qd): the reference is undefined")
-        f_meas, f_ref = _task_vector("f_meas", f_meas, self._n), _task_vector("f_ref", f_ref, self._n)
+        f_meas, f_ref = _task_array("f_meas", f_meas, self._n), _task_array("f_ref", f_ref, self._n)
         t = terms if terms is not None else self.model.terms(q, qd)
         rate = f_rate
         if self.law.damping.predictive and (rate is None or not np.all(np.isfinite(rate))):
             diff = np.zeros(self._n) if self._f_prev is None else (f_meas - self._f_prev) / self.period
             rate = diff if rate is None else np.where(np.isfinite(rate), rate, diff)
+        p_r, v_r = self._p_r, self._v_r
+        bad, tau, alpha, damped, fl = _control_kernel(
+            p_r, v_r, f_ref, f_meas, f_meas if rate is None else rate, self._gains, self._predictive, self.period,
+            t.pose, t.jacobian, t.jdot_qdot, t.mass, t.coriolis, t.gravity, np.asarray(qd, dtype=float), self._kp,
+            self._kd, self._threshold, self._lambda_max)
+        if bad:  # checked in the kernel (the kernels index without bounds checks: the shapes were checked above)
+            name, value = ("f_meas", f_meas) if bad == 1 else ("f_ref", f_ref)
+            raise ConfigError(f"{name} must be {self._n} finite values (F_x, F_y, τ_z), got {value!r}")
         self._f_prev = f_meas
-        fl = force_loop_step(self.law, self._p_r, self._v_r, f_ref, f_meas, self.period, rate)
-        tau, alpha, damped = inner_loops((t.pose, t.jacobian, t.jdot_qdot, t.mass, t.coriolis, t.gravity),
-                                     np.asarray(qd, dtype=float), fl.p_r, fl.v_r, fl.a_r, self.inner.kp,
-                                     self.inner.kd, f_meas, self.inverse.threshold, self.inverse.lambda_max)
-        self._p_r, self._v_r = fl.p_next, fl.v_next
-        return ControlOutput(tau, fl.p_r, fl.v_r, fl.a_r, fl.rho, t.pose, damped, alpha, f_rate)
+        a_r, rho, self._p_r, self._v_r = fl
+        return ControlOutput(tau, p_r, v_r, a_r, rho, t.pose, damped, alpha, f_rate)
 
 
-def _task_vector(name: str, value: Vec, n: int) -> Vec:
-    """The kernels index without bounds checks: refuse anything but n finite floats."""
+@jit
+def _control_kernel(p_r: Vec, v_r: Vec, f_ref: Vec, f_meas: Vec, f_rate: Vec, gains: Mat, predictive: bool, T: float,
+                    pose: Vec, J: Mat, jdqd: Vec, M: Mat, C: Vec, G: Vec, qd: Vec, kp: Vec, kd: Vec, threshold: float,
+                    lambda_max: float) -> tuple[int, Vec, Vec, bool, Mat]:
+    """One period in one compiled call: eq. 12 (:func:`~nldamp.control.force_loop.force_loop_step`'s kernel, rows
+    p̈_r, ρ, p_r and ṗ_r at the next sample), then eqs. 9, 7 and 5 (:func:`inner_loops`): (0, τ, α, damped, rows);
+    (1 or 2, …) and nothing computed if F_s or F_r is not finite (F·F not finite: an entry is, or it overflows)."""
+    n = f_meas.shape[0]
+    for code, v in ((1, f_meas), (2, f_ref)):
+        if not math.isfinite(np.dot(v, v)):
+            return code, np.empty(0), np.empty(0), False, np.empty((4, n))
+    fl = _step_kernel(p_r, v_r, f_ref, f_meas, f_rate, gains, predictive, T)
+    tau, alpha, damped = inner_loops((pose, J, jdqd, M, C, G), qd, p_r, v_r, fl[0], kp, kd, f_meas, threshold,
+                                     lambda_max)
+    return 0, tau, alpha, damped, fl
+
+
+def _task_array(name: str, value: Vec, n: int) -> Vec:
+    """The kernels index without bounds checks: refuse anything but n floats (their finiteness the kernel checks)."""
     v = np.asarray(value, dtype=float)
-    if v.shape != (n,) or not math.isfinite(v @ v):  # v·v is finite iff every entry is (or overflows)
+    if v.shape != (n,):
         raise ConfigError(f"{name} must be {n} finite values (F_x, F_y, τ_z), got {value!r}")
     return v

@@ -5,15 +5,17 @@ See :mod:`nldamp.ft.frames` for the sign convention and the frames.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
+from nldamp._jit import jit
 from nldamp._validate import axis_vector
 from nldamp.errors import ConfigError
-from nldamp.ft.filters import TaskFilter
+from nldamp.ft.filters import FilterStep, TaskFilter, WrenchKalman, _kalman_cycle
 from nldamp.ft.frames import PLANAR_COMPONENTS, SensorMounting, ToolLoad, _compensate, gravity_reading
 from nldamp.model.base import Mat, Vec
 from nldamp.types import Wrench
@@ -71,8 +73,14 @@ class WrenchChain:
                               f"{params.components} are selected: give the filter one axis per component")
         self.params = params
         self.filter = filt
+        #: the filter when it is the Kalman filter, whose usual step then runs in one call with the chain's
+        self._kalman = filt if type(filt) is WrenchKalman else None
         self._bias = axis_vector("bias", 0.0 if bias is None else bias, 6).copy()
         self._idx = np.array(params.components)
+        m, tool = params.mounting, params.tool
+        # the frozen parameters as the kernel takes them, converted once rather than every sample
+        self._constants = (np.ascontiguousarray(m.rotation), np.ascontiguousarray(m.offset), float(tool.mass),
+                           np.ascontiguousarray(tool.com), np.ascontiguousarray(tool.gravity))
 
     @property
     def bias(self) -> Vec:
@@ -102,11 +110,18 @@ class WrenchChain:
         if R.shape != (3, 3) or p.shape != (3,):
             raise ConfigError(f"tool pose must be R_base_tool (3, 3) and p_base_tool (3,), got shapes "
                               f"{R.shape} and {p.shape}")
-        if np.isfinite(values).all():
-            raw = self.compensate(values, R)[self._idx]
+        R = np.ascontiguousarray(R)
+        kf = self._kalman
+        if kf is not None and kf.initialised:
+            # the Kalman filter's usual step: steps 1-5 in one compiled call
+            raw, *result = _chain_kalman(values, self._bias, R, self._constants, self._idx, *kf.begin(),
+                                         kf.kernel_constants)
+            value, rate, d2, _, accepted, _ = result
+            out = FilterStep(value, rate, True, d2, False) if accepted else kf.finish(raw, *result)
         else:
-            raw = np.full(self._idx.shape[0], np.nan)
-        out = self.filter.step(raw)
+            # steps 1-4 in one compiled call (the same arithmetic as compensate(), then the selection)
+            raw = _task_raw(values, self._bias, R, self._constants, self._idx)
+            out = self.filter.step(raw)
         return TaskWrench(out.value, out.rate, raw, out.accepted, wrench.stamp, wrench.seq, out.d2,
                           out.reinit)
 
@@ -130,3 +145,31 @@ class WrenchChain:
         self._bias = bias
         self.filter.reset()
         return bias.copy()
+
+
+@jit
+def _task_raw(values: Vec, bias: Vec, R_base_tool: Mat, constants: tuple[Mat, Vec, float, Vec, Vec],
+              idx: NDArray[np.int64]) -> Vec:
+    """The selected components of the compensated sample, or NaN on every one if any value is not finite;
+    ``constants``: the mounting's R_tool_sensor and p_tool_sensor, the tool's mass, com and gravity."""
+    R_tool_sensor, p_tool_sensor, mass, com, g = constants
+    out = np.empty(idx.shape[0])
+    for v in values:
+        if not math.isfinite(v):
+            out[:] = math.nan
+            return out
+    w = _compensate(values, bias, R_base_tool, R_tool_sensor, p_tool_sensor, mass, com, g)
+    for k in range(idx.shape[0]):
+        out[k] = w[idx[k]]
+    return out
+
+
+@jit
+def _chain_kalman(values: Vec, bias: Vec, R_base_tool: Mat, constants: tuple[Mat, Vec, float, Vec, Vec],
+                  idx: NDArray[np.int64], x: Vec, P: Mat, run: NDArray[np.int64],
+                  kalman: tuple[float, Vec, Vec, float]) -> tuple[Vec, Vec, Vec, Vec, NDArray[np.bool_], bool, bool]:
+    """:func:`_task_raw` then the Kalman filter's :func:`~nldamp.ft.filters._kalman_cycle`: (raw, value, rate, d2,
+    ok, accepted, finite)."""
+    raw = _task_raw(values, bias, R_base_tool, constants, idx)
+    value, rate, d2, ok, accepted, finite = _kalman_cycle(x, P, run, raw, kalman)
+    return raw, value, rate, d2, ok, accepted, finite

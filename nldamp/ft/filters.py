@@ -175,6 +175,8 @@ class WrenchKalman:
         self._q = np.array(params.accel_psd, dtype=float)
         self._r = np.asarray(params.noise_std, dtype=float) ** 2
         self._gate = params.gate
+        #: what _kalman_cycle takes besides the state: (T, q, r, gate)
+        self.kernel_constants = (float(params.period), self._q, self._r, self._gate)
         self.reset()
 
     @property
@@ -238,29 +240,65 @@ class WrenchKalman:
             self._k += 1
             return FilterStep(self._x[:n].copy(), self._x[n:].copy(), True, np.zeros(n), False)
 
+        # predict, gate and update in one compiled call with its results in new arrays (no Python temporaries)
+        return self.finish(zv, *_kalman_cycle(*self.begin(), zv, self.kernel_constants))
+
+    @property
+    def initialised(self) -> bool:
+        """A finite sample has initialised the estimate: a step is :meth:`begin`, the kernel, :meth:`finish`."""
+        return self._initialised
+
+    def begin(self) -> tuple[Vec, Mat, NDArray[np.int64]]:
+        """Start a step of an initialised filter: the arrays :func:`_kalman_cycle` updates in place (x, P, the
+        rejection runs); its constants are :attr:`kernel_constants`. Then :meth:`finish` with its results."""
         self._k += 1
-        d2, ok = np.empty(n), np.empty(n, dtype=np.bool_)
-        finite = _kalman_step(self._x, self._P, zv, self.params.period, self._q, self._r, self._gate, d2, ok)
+        return self._x, self._P, self._run
+
+    def finish(self, zv: Vec, value: Vec, rate: Vec, d2: Vec, ok: NDArray[np.bool_], accepted: bool,
+               finite: bool) -> FilterStep:
+        """The step's result from :func:`_kalman_cycle`'s (for the measurement zv): the counters, and the rejected
+        axes' runs and re-initialisations."""
+        n = self._n
         if not finite:
             self.nonfinite += 1
-            return FilterStep(self._x[:n].copy(), self._x[n:].copy(), False, d2, False)
-        self._run[ok] = 0
+            return FilterStep(value, rate, False, d2, False)
+        if accepted:
+            return FilterStep(value, rate, True, d2, False)
         reinit = False
-        if not ok.all():
-            for a in np.flatnonzero(~ok).tolist():
-                run = int(self._run[a])
-                if run >= self.params.max_rejects:
-                    # the change persisted: follow it rather than lock it out (an impact)
-                    self._init_axis(a, float(zv[a]), run)
-                    self.reinits[a] += 1
-                    self._run[a] = 0
-                    ok[a] = reinit = True
-                else:
-                    self._run_z[run, a] = zv[a]
-                    self._run_k[run, a] = self._k
-                    self._run[a] = run + 1
-                    self.rejections[a] += 1
+        # some axis was rejected (rare: a spike, or an impact)
+        for a in np.flatnonzero(~ok).tolist():
+            run = int(self._run[a])
+            if run >= self.params.max_rejects:
+                # the change persisted: follow it rather than lock it out (an impact)
+                self._init_axis(a, float(zv[a]), run)
+                self.reinits[a] += 1
+                self._run[a] = 0
+                ok[a] = reinit = True
+            else:
+                self._run_z[run, a] = zv[a]
+                self._run_k[run, a] = self._k
+                self._run[a] = run + 1
+                self.rejections[a] += 1
         return FilterStep(self._x[:n].copy(), self._x[n:].copy(), bool(ok.all()), d2, reinit)
+
+
+@jit
+def _kalman_cycle(x: Vec, P: Mat, run: NDArray[np.int64], z: Vec,
+                  constants: tuple[float, Vec, Vec, float]) -> tuple[Vec, Vec, Vec, NDArray[np.bool_], bool, bool]:
+    """:func:`_kalman_step` into new arrays, the rejection runs of the accepted axes cleared: (value, rate, d2,
+    ok, every axis accepted, z finite) — the filter's whole step unless an axis was rejected."""
+    T, q, r, gate = constants
+    n = z.shape[0]
+    d2, ok = np.empty(n), np.empty(n, dtype=np.bool_)
+    finite = _kalman_step(x, P, z, T, q, r, gate, d2, ok)
+    accepted = finite
+    if finite:
+        for i in range(n):
+            if ok[i]:
+                run[i] = 0
+            else:
+                accepted = False
+    return x[:n].copy(), x[n:].copy(), d2, ok, accepted, finite
 
 
 @jit

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from nldamp._jit import jit
 from nldamp._validate import positive, whole
 from nldamp.clock import Clock
 from nldamp.control.controller import ForceController
@@ -35,8 +36,10 @@ from nldamp.errors import BackendError, ConfigError, DeviceFault, DeviceLost, Pe
 from nldamp.ft.chain import TaskWrench, WrenchChain
 from nldamp.hal.base import ForceSensor, Robot
 from nldamp.model.base import Vec
-from nldamp.runtime.record import FtStatus, LoopState, cycle_dtype
-from nldamp.runtime.safety import Fault, FaultCode, SafeStop, SafetyLimits, check_state, check_wrench, saturated
+from nldamp.runtime.record import FtStatus, LoopState
+from nldamp.runtime.ring import CycleRing, oldest_first
+from nldamp.runtime.safety import (Fault, FaultCode, SafeStop, SafetyLimits, check_state, check_wrench,
+                                   torque_problems)
 from nldamp.runtime.tasks import task_controller
 from nldamp.types import JointState, Wrench
 
@@ -48,6 +51,8 @@ log = logging.getLogger(__name__)
 #: spikes on every sample, 100 %.
 REJECT_WINDOW = 50
 REJECT_SHARE = 0.8
+#: the F/T statuses of a cycle that had a new sample (its task wrench is the row's f_raw)
+_NEW_SAMPLE = (FtStatus.FRESH, FtStatus.REJECTED)
 
 
 @dataclass(frozen=True)
@@ -94,19 +99,19 @@ class RateLimiter:
         if math.isinf(self.rate):
             self.value = np.array(target, dtype=float)
         else:
-            delta = np.asarray(target, dtype=float) - self.value
-            biggest = float(np.max(np.abs(delta)))
-            self.value = self.value + delta * min(1.0, self.rate * dt / biggest) if biggest > 0 else self.value
+            self.value = _ramp_step(self.value, np.asarray(target, dtype=float), self.rate, dt)
         return self.value
 
 
-def _oldest_first(ring: np.ndarray, written: int) -> np.ndarray:
-    """A copy of a ring buffer into which ``written`` items have been stored cyclically, oldest first."""
-    size = ring.shape[0]
-    if written <= size:
-        return ring[:written].copy()
-    start = written % size
-    return np.concatenate([ring[start:], ring[:start]])
+@jit
+def _ramp_step(value: Vec, target: Vec, rate: float, dt: float) -> Vec:
+    """RateLimiter's step in one compiled call: value + δ min(1, rate dt / max|δ|), δ = target − value (value
+    itself, the same array, when δ = 0)."""
+    delta = target - value
+    biggest = np.max(np.abs(delta))
+    if biggest > 0:
+        return value + delta * min(1.0, rate * dt / biggest)
+    return value
 
 
 class TimingWindow:
@@ -129,7 +134,7 @@ class TimingWindow:
 
     def values(self) -> np.ndarray:
         """The window's samples, oldest first (a copy)."""
-        return _oldest_first(self._buf, self._n)
+        return oldest_first(self._buf, self._n)
 
     def stats_us(self) -> dict[str, float | None]:
         """p50 and p99 of |value| over the window, max over the whole run, in µs."""
@@ -182,18 +187,14 @@ class ControlLoop:
         self.state = LoopState.IDLE
         self.report = LoopReport()
         n = robot.n_joints
-        self._ring = np.zeros(self.config.history, dtype=cycle_dtype(n, self.task_dim))
-        self._blank = np.zeros(1, dtype=self._ring.dtype)[0]
-        for name in self._ring.dtype.names or ():
-            if self._ring.dtype[name].base.kind == "f":
-                self._blank[name] = np.nan
-        self._ring_n = 0
+        self._ring = CycleRing(self.config.history, n, self.task_dim)
         self._last_js: JointState | None = None
         self._js_fresh = False
         self._ft_status = FtStatus.MISSING
         self._last_task: TaskWrench | None = None
         self._missing = 0
         self._rejects: deque[bool] = deque(maxlen=REJECT_WINDOW)
+        self._distrusted = 0  #: how many of _rejects are True (kept, not summed every cycle)
         self._streak = 0
         self._saturated = 0
         self._tau = np.zeros(n)
@@ -227,7 +228,8 @@ class ControlLoop:
         self.controller.step(q, np.zeros_like(q), zero, zero, terms)
         check_state(self.limits, q, np.zeros_like(q))
         check_wrench(self.limits, zero)
-        saturated(self.limits, terms.gravity)
+        torque_problems(self.limits, terms.gravity)
+        RateLimiter(zero, 1.0).step(zero, self.config.period)
 
     def start(self) -> None:
         """Tare the F/T chain if configured, enable the drives; the controller then activates
@@ -300,6 +302,7 @@ class ControlLoop:
         self._stop = None
         self._missing = self._streak = self._saturated = 0
         self._rejects.clear()
+        self._distrusted = 0
         if self._last_js is not None:
             self._enable_holding(self._last_js.q)
         else:
@@ -493,12 +496,16 @@ class ControlLoop:
         self._missing = 0
         task = self.chain.process(sample, terms.rotation, terms.position)
         self._ft_status = FtStatus.FRESH if task.accepted else FtStatus.REJECTED
-        self._rejects.append((not task.accepted) or task.reinit)
+        distrusted = (not task.accepted) or task.reinit
+        if len(self._rejects) == REJECT_WINDOW:
+            self._distrusted -= self._rejects[0]  # the oldest leaves the window
+        self._rejects.append(distrusted)
+        self._distrusted += distrusted
         if not task.accepted:
             self.report.ft_rejected += 1
             if self._last_task is not None and not np.all(np.isfinite(task.value)):
                 return self._last_task
-        recent = sum(self._rejects)
+        recent = self._distrusted
         if recent > REJECT_SHARE * REJECT_WINDOW:
             self._fault_once(FaultCode.FT_REJECTED, f"the filter distrusted {recent} of the last {REJECT_WINDOW} "
                              "F/T samples (gate rejections and re-initialisations)", distrusted=recent)
@@ -526,9 +533,8 @@ class ControlLoop:
             qd = qd + T * self._alpha
             terms = self.controller.evaluate(q, qd)
         out = self.controller.step(q, qd, task.value, f_ref, terms, f_rate=task.rate)
-        bad = np.flatnonzero(~np.isfinite(out.tau))
-        if bad.size:  # a law's bug: clipped, an inf would be written as the full torque limit
-            k = int(bad[0])
+        k, j = torque_problems(self.limits, out.tau)
+        if k is not None:  # a law's bug: clipped, an inf would be written as the full torque limit
             self.safe_stop(FaultCode.TORQUE_LIMIT, f"joint {k + 1}: the controller's torque {out.tau[k]} is not "
                            f"finite: never written, a safe stop from the last torque", k, tau=out.tau.tolist())
             return None
@@ -536,7 +542,6 @@ class ControlLoop:
             self._alpha = out.alpha
         if out.damped:
             self.report.damped_cycles += 1
-        j = saturated(self.limits, out.tau)
         if j is None:
             self._saturated = 0
             return out, out.tau
@@ -610,24 +615,16 @@ class ControlLoop:
         f_raw is the new sample's task wrench (NaN when none arrived: ``ft`` says why), f_meas and
         f_rate what the controller used (held over missing samples), q/qd the joint state used.
         """
-        i = self._ring_n % self._ring.shape[0]
-        self._ring[i] = self._blank
-        r = self._ring[i]
-        r["cycle"], r["t"], r["period_error"], r["compute"], r["state"], r["ft"] = (
-            self._cycle, t, period_error, compute, str(self.state), str(self._ft_status))
-        if js is not None:
-            r["q"], r["qd"] = js.q, js.qd
-        if task is not None:
-            r["f_meas"], r["f_rate"] = task.value, task.rate
-            if self._ft_status in (FtStatus.FRESH, FtStatus.REJECTED):
-                r["f_raw"] = task.raw
-        if out is not None:
-            r["f_ref"], r["rho"], r["p_r"] = self._ramp.value if self._ramp else 0.0, out.rho, out.p_r
-        r["tau"] = self._tau
-        self._ring_n += 1
+        ft = self._ft_status
+        i = self._ring.write(
+            self._cycle, t, period_error, compute, self.state, ft, None if js is None else js.q,
+            None if js is None else js.qd, task.raw if task is not None and ft in _NEW_SAMPLE else None,
+            None if task is None else task.value, None if task is None else task.rate,
+            (self._ramp.value if self._ramp else 0.0) if out is not None else None,
+            None if out is None else out.rho, None if out is None else out.p_r, self._tau)
         if self.observer is not None:
-            self.observer(r)
+            self.observer(self._ring[i])
 
     def _history(self) -> np.ndarray:
         """The ring buffer's cycles, oldest first (a copy)."""
-        return _oldest_first(self._ring, self._ring_n)
+        return self._ring.history()

@@ -172,31 +172,52 @@ def _cone(angle: float) -> float:
 
 
 @jit
-def _first_outside(x: Vec, lo: Vec, hi: Vec) -> int:
-    """Index of the first x_i outside [lo_i, hi_i], or −1 (one compiled call per check: the
-    supervisor runs every cycle)."""
-    for i in range(x.shape[0]):
-        if not lo[i] <= x[i] <= hi[i]:
-            return i
-    return -1
+def _state_outside(q: Vec, qd: Vec, q_min: Vec, q_max: Vec, qd_max: Vec) -> tuple[int, int]:
+    """(1, j) for the first joint outside its range, else (2, j) for the first one too fast, else (0, −1): both
+    checks of :func:`check_state` in one compiled call, with no −qd_max array made every cycle."""
+    for i in range(q.shape[0]):
+        if not q_min[i] <= q[i] <= q_max[i]:
+            return 1, i
+    for i in range(qd.shape[0]):
+        if not -qd_max[i] <= qd[i] <= qd_max[i]:
+            return 2, i
+    return 0, -1
 
 
 def check_state(limits: SafetyLimits, q: Vec, qd: Vec) -> tuple[FaultCode, int, str] | None:
     """Joint position and velocity limits."""
-    j = _first_outside(q, limits.q_min, limits.q_max)
-    if j >= 0:
+    which, j = _state_outside(q, qd, limits.q_min, limits.q_max, limits.qd_max)
+    if which == 1:
         return (FaultCode.JOINT_RANGE, j, f"joint {j + 1} at {q[j]:.4f} rad, outside "
                 f"[{limits.q_min[j]:.4f}, {limits.q_max[j]:.4f}]")
-    j = _first_outside(qd, -limits.qd_max, limits.qd_max)
-    if j >= 0:
+    if which == 2:
         return (FaultCode.VELOCITY_LIMIT, j, f"joint {j + 1} at {qd[j]:.3f} rad/s, limit {limits.qd_max[j]:.3f}")
     return None
 
 
+@jit
+def _torque_outside(tau: Vec, tau_max: Vec) -> tuple[int, int]:
+    """(first joint whose torque is not finite, first joint above its limit), −1 for none: the loop's two checks
+    of a commanded torque in one compiled call."""
+    bad = sat = -1
+    for i in range(tau.shape[0]):
+        if bad < 0 and not math.isfinite(tau[i]):
+            bad = i
+        if sat < 0 and not -tau_max[i] <= tau[i] <= tau_max[i]:
+            sat = i
+    return bad, sat
+
+
+def torque_problems(limits: SafetyLimits, tau: Vec) -> tuple[int | None, int | None]:
+    """(the first joint whose commanded torque is not finite, the first one whose torque exceeds the limit —
+    :func:`saturated`), None for none."""
+    bad, sat = _torque_outside(tau, limits.tau_max)
+    return (bad if bad >= 0 else None), (sat if sat >= 0 else None)
+
+
 def saturated(limits: SafetyLimits, tau: Vec) -> int | None:
     """The first joint whose commanded torque exceeds the limit, if any."""
-    j = _first_outside(tau, -limits.tau_max, limits.tau_max)
-    return j if j >= 0 else None
+    return torque_problems(limits, tau)[1]
 
 
 def _parts(f: Vec) -> tuple[Vec, float]:
@@ -209,11 +230,16 @@ def _parts(f: Vec) -> tuple[Vec, float]:
     raise ConfigError(f"a task wrench has 3 values (F_x, F_y, τ_z) or 6 (F; τ), got {len(f)}")
 
 
+@jit
+def _planar_size(w: Vec) -> tuple[float, float]:
+    """(|F_xy|, τ_z) of a planar task wrench, as numpy's hypot computes it."""
+    return np.hypot(w[0], w[1]), w[2]
+
+
 def check_wrench(limits: SafetyLimits, wrench: Vec) -> tuple[FaultCode, int | None, str] | None:
     """Task wrench (F_x, F_y, τ_z) in the base frame — or the 6-D (F; τ) about the tool point: |F| and |τ|."""
     if len(wrench) == 3:
-        f = float(np.hypot(wrench[0], wrench[1]))
-        moment = float(wrench[2])
+        f, moment = _planar_size(wrench)
     else:
         forces, moment = _parts(wrench)
         f = math.hypot(*(float(x) for x in forces))

@@ -13,13 +13,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nldamp._jit import jit
 from nldamp.control.controller import ControlOutput, ForceController
 from nldamp.control.se3 import log3
 from nldamp.control.spatial import AxisMode, SpatialForceController, SpatialOutput
 from nldamp.control.task import TaskController, TaskTerms
 from nldamp.errors import ConfigError
-from nldamp.ft.frames import PLANAR_COMPONENTS, planar_tool_pose
+from nldamp.ft.frames import PLANAR_COMPONENTS, _planar_tool_pose, planar_tool_pose
 from nldamp.model.base import DynamicsTerms, Mat, Vec
+from nldamp.model.planar import PlanarArm, planar_terms
 from nldamp.model.spatial import SpatialArm, SpatialTerms
 
 #: the 6-D wrench, every component (F_x, F_y, F_z, τ_x, τ_y, τ_z)
@@ -56,11 +58,22 @@ class PlanarTask:
         self.controller = controller
         self.period = controller.period
         self.model = controller.model
+        #: the closed-form arm's parameters, for the model and the tool pose in one compiled call (None: another model)
+        self._arm = None if type(self.model) is not PlanarArm else (
+            np.array(self.model.masses, dtype=float), np.array(self.model.lengths, dtype=float),
+            float(self.model.gravity_accel))
 
     def evaluate(self, q: Vec, qd: Vec) -> PlanarTerms:
-        terms = self.model.terms(q, qd)
-        R, p = planar_tool_pose(terms.pose)
-        return PlanarTerms(terms, R, p)
+        if self._arm is None:
+            terms = self.model.terms(q, qd)
+            R, p = planar_tool_pose(terms.pose)
+            return PlanarTerms(terms, R, p)
+        masses, lengths, g = self._arm
+        qv, qdv = np.ascontiguousarray(q, dtype=float), np.ascontiguousarray(qd, dtype=float)
+        if qv.shape != masses.shape or qdv.shape != masses.shape:
+            raise ConfigError(f"expected {masses.shape[0]} joint values, got shapes {qv.shape} and {qdv.shape}")
+        pose, J, jdqd, M, C, G, R, p = _planar_evaluate(qv, qdv, masses, lengths, g)
+        return PlanarTerms(DynamicsTerms(pose, J, jdqd, M, C, G), R, p)
 
     def tool_pose(self, q: Vec) -> tuple[Mat, Vec]:
         return planar_tool_pose(self.model.pose(q))
@@ -170,6 +183,16 @@ class SpatialTask:
         if not isinstance(terms, SpatialTerms6):
             raise ConfigError(f"the SE(3) controller steps on its own terms (evaluate()), got {type(terms).__name__}")
         return SpatialStep(self.controller.step(q, qd, f_meas, f_ref, terms.terms, f_rate=f_rate))
+
+
+@jit
+def _planar_evaluate(q: Vec, qd: Vec, masses: Vec, lengths: Vec,
+                     g: float) -> tuple[Vec, Mat, Vec, Mat, Vec, Vec, Mat, Vec]:
+    """The planar arm's terms (pose, J, J̇q̇, M, C, G) and its tool pose (R, p) in one compiled call: the same
+    kernels as ``PlanarArm.terms`` and :func:`~nldamp.ft.frames.planar_tool_pose`."""
+    pose, J, jdqd, M, C, G = planar_terms(q, qd, masses, lengths, g)
+    R, p = _planar_tool_pose(pose[0], pose[1], pose[2])
+    return pose, J, jdqd, M, C, G, R, p
 
 
 def task_controller(controller: ForceController | SpatialForceController | TaskController) -> TaskController:
