@@ -80,10 +80,11 @@ class ForceController:
         self._p_r: Vec | None = None
         self._v_r = np.zeros(n)
         self._f_prev: Vec | None = None  # F_s of the previous period: Ḟ_s by backward difference
-        # what the kernel takes every period, looked up once (the law, gains and inverse are frozen)
-        self._gains, self._predictive = law._packed, law.damping.predictive
-        self._kp, self._kd = self.inner.kp, self.inner.kd
-        self._threshold, self._lambda_max = self.inverse.threshold, self.inverse.lambda_max
+        # what the kernel takes every period, packed once (the law, gains and inverse are frozen): each argument
+        # of a compiled call costs its dispatch time. Rows: K_Ap, K_Vp, α, σ, h (the law's), K_p, K_d.
+        self._gains = np.vstack([law._packed, self.inner.kp, self.inner.kd])
+        self._scalars = np.array([self.period, self.inverse.threshold, self.inverse.lambda_max,
+                                  float(law.damping.predictive)])
 
     @property
     def active(self) -> bool:
@@ -115,9 +116,8 @@ class ForceController:
             rate = diff if rate is None else np.where(np.isfinite(rate), rate, diff)
         p_r, v_r = self._p_r, self._v_r
         bad, tau, alpha, damped, fl = _control_kernel(
-            p_r, v_r, f_ref, f_meas, f_meas if rate is None else rate, self._gains, self._predictive, self.period,
-            t.pose, t.jacobian, t.jdot_qdot, t.mass, t.coriolis, t.gravity, np.asarray(qd, dtype=float), self._kp,
-            self._kd, self._threshold, self._lambda_max)
+            p_r, v_r, f_ref, f_meas, f_meas if rate is None else rate, self._gains, self._scalars, t.pose,
+            t.jacobian, t.jdot_qdot, t.mass, t.coriolis, t.gravity, np.asarray(qd, dtype=float))
         if bad:  # checked in the kernel (the kernels index without bounds checks: the shapes were checked above)
             name, value = ("f_meas", f_meas) if bad == 1 else ("f_ref", f_ref)
             raise ConfigError(f"{name} must be {self._n} finite values (F_x, F_y, τ_z), got {value!r}")
@@ -127,19 +127,20 @@ class ForceController:
 
 
 @jit
-def _control_kernel(p_r: Vec, v_r: Vec, f_ref: Vec, f_meas: Vec, f_rate: Vec, gains: Mat, predictive: bool, T: float,
-                    pose: Vec, J: Mat, jdqd: Vec, M: Mat, C: Vec, G: Vec, qd: Vec, kp: Vec, kd: Vec, threshold: float,
-                    lambda_max: float) -> tuple[int, Vec, Vec, bool, Mat]:
+def _control_kernel(p_r: Vec, v_r: Vec, f_ref: Vec, f_meas: Vec, f_rate: Vec, gains: Mat, scalars: Vec, pose: Vec,
+                    J: Mat, jdqd: Vec, M: Mat, C: Vec, G: Vec, qd: Vec) -> tuple[int, Vec, Vec, bool, Mat]:
     """One period in one compiled call: eq. 12 (:func:`~nldamp.control.force_loop.force_loop_step`'s kernel, rows
     p̈_r, ρ, p_r and ṗ_r at the next sample), then eqs. 9, 7 and 5 (:func:`inner_loops`): (0, τ, α, damped, rows);
-    (1 or 2, …) and nothing computed if F_s or F_r is not finite (F·F not finite: an entry is, or it overflows)."""
+    (1 or 2, …) and nothing computed if F_s or F_r is not finite (F·F not finite: an entry is, or it overflows).
+    ``gains``: ForceController's rows; ``scalars``: T, the inverse's threshold and λ_max, the law predictive (1)."""
     n = f_meas.shape[0]
     for code, v in ((1, f_meas), (2, f_ref)):
         if not math.isfinite(np.dot(v, v)):
             return code, np.empty(0), np.empty(0), False, np.empty((4, n))
-    fl = _step_kernel(p_r, v_r, f_ref, f_meas, f_rate, gains, predictive, T)
-    tau, alpha, damped = inner_loops((pose, J, jdqd, M, C, G), qd, p_r, v_r, fl[0], kp, kd, f_meas, threshold,
-                                     lambda_max)
+    T, threshold, lambda_max, predictive = scalars[0], scalars[1], scalars[2], scalars[3] != 0.0
+    fl = _step_kernel(p_r, v_r, f_ref, f_meas, f_rate, gains[:5], predictive, T)
+    tau, alpha, damped = inner_loops((pose, J, jdqd, M, C, G), qd, p_r, v_r, fl[0], gains[5], gains[6], f_meas,
+                                     threshold, lambda_max)
     return 0, tau, alpha, damped, fl
 
 
