@@ -114,10 +114,10 @@ class WrenchChain:
         kf = self._kalman
         if kf is not None and kf.initialised:
             # the Kalman filter's usual step: steps 1-5 in one compiled call
-            raw, *result = _chain_kalman(values, self._bias, R, self._constants, self._idx, *kf.begin(),
-                                         kf.kernel_constants)
-            value, rate, d2, _, accepted, _ = result
-            out = FilterStep(value, rate, True, d2, False) if accepted else kf.finish(raw, *result)
+            raw, value, rate, d2, ok, accepted, finite = _chain_kalman(
+                values, self._bias, R, self._constants, self._idx, *kf.begin(), kf.kernel_constants)
+            out = FilterStep(value, rate, True, d2, False) if accepted else kf.finish(raw, value, rate, d2, ok,
+                                                                                      accepted, finite)
         else:
             # steps 1-4 in one compiled call (the same arithmetic as compensate(), then the selection)
             raw = _task_raw(values, self._bias, R, self._constants, self._idx)

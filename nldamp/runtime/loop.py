@@ -38,8 +38,7 @@ from nldamp.hal.base import ForceSensor, Robot
 from nldamp.model.base import Vec
 from nldamp.runtime.record import FtStatus, LoopState
 from nldamp.runtime.ring import CycleRing, oldest_first
-from nldamp.runtime.safety import (Fault, FaultCode, SafeStop, SafetyLimits, check_state, check_wrench,
-                                   torque_problems)
+from nldamp.runtime.safety import Fault, FaultCode, SafeStop, SafetyLimits, check_state, check_wrench, torque_problems
 from nldamp.runtime.tasks import task_controller
 from nldamp.types import JointState, Wrench
 
@@ -110,7 +109,8 @@ def _ramp_step(value: Vec, target: Vec, rate: float, dt: float) -> Vec:
     delta = target - value
     biggest = np.max(np.abs(delta))
     if biggest > 0:
-        return value + delta * min(1.0, rate * dt / biggest)
+        moved: Vec = value + delta * min(1.0, rate * dt / biggest)
+        return moved
     return value
 
 

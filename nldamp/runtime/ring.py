@@ -37,11 +37,13 @@ class CycleRing:
         self.rows = np.zeros(size, dtype=cycle_dtype(n, axes))
         self.written = 0
         dtype = self.rows.dtype
-        base = dtype.fields["t"][1]  # type: ignore[index]
+        fields = dtype.fields
+        assert fields is not None  # a structured dtype
+        base = fields["t"][1]
         self.slices: dict[str, slice] = {}
         at = base
         for name in FLOAT_FIELDS:
-            field, offset = dtype.fields[name][:2]  # type: ignore[index]
+            field, offset = fields[name][:2]
             if offset != at or field.base != np.float64:
                 raise AssertionError(f"cycle_dtype's float fields are not laid out one after the other at {name}")
             width = int(np.prod(field.shape, dtype=int))
@@ -60,7 +62,7 @@ class CycleRing:
               q: Vec | None, qd: Vec | None, f_raw: Vec | None, f_meas: Vec | None, f_rate: Vec | None,
               f_ref: Vec | float | None, rho: Vec | None, p_r: Vec | None, tau: Vec) -> int:
         """Store one cycle (what it did not have as None: NaN in the row) and return its index in :attr:`rows`."""
-        i = self.written % self.rows.shape[0]
+        i: int = self.written % self.rows.shape[0]
         row = self._floats[i]
         row.fill(np.nan)
         self._cycle[i], self._state[i], self._ft[i] = cycle, state, ft

@@ -240,6 +240,9 @@ def check_wrench(limits: SafetyLimits, wrench: Vec) -> tuple[FaultCode, int | No
     """Task wrench (F_x, F_y, τ_z) in the base frame — or the 6-D (F; τ) about the tool point: |F| and |τ|."""
     if len(wrench) == 3:
         f, moment = _planar_size(wrench)
+    elif len(wrench) == 6:  # what _parts computes, without its generators (every cycle)
+        fx, fy, fz, tx, ty, tz = np.asarray(wrench, dtype=float).tolist()
+        f, moment = math.hypot(fx, fy, fz), math.hypot(tx, ty, tz)
     else:
         forces, moment = _parts(wrench)
         f = math.hypot(*(float(x) for x in forces))
