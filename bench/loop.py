@@ -21,11 +21,11 @@ that they see the same spells of load from the shared host as the runs do.
 Per run: period error (wake − deadline) and compute time (F/T chain + controller + supervisor, not
 device I/O, as LoopReport measures it) at p50/p99/max, overruns, missed deadlines, faults, and
 drift (cycles + missed slots against D·rate; the last cycle's time against start + slot·T; period
-error in the last second against the first). Printed as markdown beside the goals (compute p99
-≤ 200 µs, period error p99 ≤ 100 µs, no drift); writes loop.md, loop.json and loop.png (CDFs of
-period error and compute time, and their p99 per second over the run) to bench/out/ unless --out
-is given. Progress goes to stderr; while a loop is measured the parent only wakes once a second
-to advance the progress bar.
+error in the last second against the first). Printed as markdown beside the goals (compute p50
+≤ 40 µs and p99 ≤ 120 µs, period error p99 ≤ 100 µs, overruns ≤ 1 per 10 000 cycles, no drift); writes
+loop.md, loop.json and loop.png (CDFs of period error and compute time, and their p99 per second over the
+run) to bench/out/ unless --out is given. Progress goes to stderr; while a loop is measured the parent only
+wakes once a second to advance the progress bar.
 """
 
 from __future__ import annotations
@@ -52,8 +52,11 @@ from tqdm import tqdm
 DEFAULT_OUT = Path(__file__).resolve().parent / "out"
 RATE_HZ = 1000.0
 LAW = "nonlinear_damping"
-COMPUTE_GOAL_US = 200.0
+#: issue 16's goals at 1 kHz in process (paper arm, real sensor)
+COMPUTE_P50_GOAL_US = 40.0
+COMPUTE_GOAL_US = 120.0
 PERIOD_GOAL_US = 100.0
+OVERRUNS_PER_10K_GOAL = 1.0
 #: "no drift": the last cycle is within this of start + slot·T (+ its own period error) [µs], and
 #: the median period error of the last second within DRIFT_P50_US of the first second's
 DRIFT_BOOKKEEPING_US = 1.0
@@ -269,12 +272,17 @@ def drift(s: dict[str, Any]) -> dict[str, Any]:
 def goals(s: dict[str, Any]) -> list[dict[str, Any]]:
     if "error" in s:
         return []
-    c99, p99 = s["compute_us"]["p99"], s["period_error_us"]["p99"]
+    c50, c99, p99 = s["compute_us"]["p50"], s["compute_us"]["p99"], s["period_error_us"]["p99"]
+    per_10k = 1e4 * s["overruns"] / s["cycles"] if s.get("cycles") else None
     return [
+        {"goal": f"compute p50 ≤ {COMPUTE_P50_GOAL_US:g} µs", "value": c50,
+         "met": c50 is not None and c50 <= COMPUTE_P50_GOAL_US},
         {"goal": f"compute p99 ≤ {COMPUTE_GOAL_US:g} µs", "value": c99,
          "met": c99 is not None and c99 <= COMPUTE_GOAL_US},
         {"goal": f"period error p99 ≤ {PERIOD_GOAL_US:g} µs", "value": p99,
          "met": p99 is not None and p99 <= PERIOD_GOAL_US},
+        {"goal": f"overruns ≤ {OVERRUNS_PER_10K_GOAL:g} per 10 000 cycles", "value": per_10k,
+         "met": per_10k is not None and per_10k <= OVERRUNS_PER_10K_GOAL},
         {"goal": "no drift", "value": s["drift"]["p50_last_minus_first_us"], "met": s["drift"]["met"]},
     ]
 
