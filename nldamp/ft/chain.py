@@ -15,7 +15,7 @@ from numpy.typing import ArrayLike, NDArray
 from nldamp._jit import jit
 from nldamp._validate import axis_vector
 from nldamp.errors import ConfigError
-from nldamp.ft.filters import FilterStep, TaskFilter, WrenchKalman, _kalman_cycle
+from nldamp.ft.filters import TaskFilter, WrenchKalman, _kalman_cycle
 from nldamp.ft.frames import PLANAR_COMPONENTS, SensorMounting, ToolLoad, _compensate, gravity_reading
 from nldamp.model.base import Mat, Vec
 from nldamp.types import Wrench
@@ -116,8 +116,9 @@ class WrenchChain:
             # the Kalman filter's usual step: steps 1-5 in one compiled call
             raw, value, rate, d2, ok, accepted, finite = _chain_kalman(
                 values, self._bias, R, self._constants, self._idx, *kf.begin(), kf.kernel_constants)
-            out = FilterStep(value, rate, True, d2, False) if accepted else kf.finish(raw, value, rate, d2, ok,
-                                                                                      accepted, finite)
+            if accepted:  # no FilterStep in between
+                return TaskWrench(value, rate, raw, True, wrench.stamp, wrench.seq, d2, False)
+            out = kf.finish(raw, value, rate, d2, ok, accepted, finite)
         else:
             # steps 1-4 in one compiled call (the same arithmetic as compensate(), then the selection)
             raw = _task_raw(values, self._bias, R, self._constants, self._idx)

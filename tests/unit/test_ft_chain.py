@@ -289,6 +289,35 @@ def test_chain_reports_a_non_finite_sample_as_rejected_raw_nan() -> None:
     assert (bad.stamp, bad.seq) == (0.001, 8)
 
 
+def test_the_chain_and_its_kalman_filter_in_one_call_are_the_chain_then_the_filter_bit_for_bit() -> None:
+    """The chain runs the Kalman filter's usual step in its own compiled call: over noise, spikes (rejections), an
+    impact (re-initialisations) and non-finite samples it gives exactly what compensate, select and the filter's own
+    step give, counters included."""
+    rng = np.random.default_rng(5)
+    chain = _chain()
+    kf = _kf()
+    idx = list(chain.params.components)
+    for k in range(400):
+        R, p = planar_tool_pose((1.0 + 1e-4 * k, 0.5, 0.3 + 1e-3 * k))
+        f = np.array([1.0, 2.0 + (30.0 if k >= 200 else 0.0), 0.1]) + rng.normal(0.0, SIGMA)
+        if k % 37 == 5:
+            f[k % 3] += 50.0                               # a spike on one axis
+        values = sensor_reading(f, R, p, MOUNTINGS["planar"], TOOL)
+        if k % 53 == 9:
+            values[k % 6] = np.nan if k % 2 else np.inf
+        got = chain.process(Wrench(values, k * T, k), R, p)
+        raw = chain.compensate(values, R)[idx] if np.isfinite(values).all() else np.full(3, np.nan)
+        want = kf.step(raw)
+        for a, b in ((got.raw, raw), (got.value, want.value), (got.rate, want.rate), (got.d2, want.d2)):
+            assert a.tobytes() == b.tobytes(), k
+        assert (got.accepted, got.reinit) == (want.accepted, want.reinit), k
+    filt = chain.filter
+    assert isinstance(filt, WrenchKalman)
+    assert filt.rejections.tolist() == kf.rejections.tolist() and filt.rejections.sum() > 0
+    assert filt.reinits.tolist() == kf.reinits.tolist() and filt.reinits.sum() > 0
+    assert filt.nonfinite == kf.nonfinite > 0
+
+
 def test_kalman_noise_gain_matches_a_long_run() -> None:
     params = KalmanParams(period=T, noise_std=(1.0,), accel_psd=(300.0,), gate_probability=1.0)
     kf = WrenchKalman(params)
