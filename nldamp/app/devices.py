@@ -86,9 +86,10 @@ class CanDevices:
     clock: Clock  #: device time: moved by SYNC in lockstep, else the wall's
 
     @classmethod
-    def open(cls, spec: RunSpec, period: float) -> CanDevices:
+    def open(cls, spec: RunSpec, period: float, record: bool = False) -> CanDevices:
         """The buses opened and the robot's devices on them (its drives with their scales, its sensor
-        with the tool), SYNC every ``period`` [s] until the master writes its own."""
+        with the tool), SYNC every ``period`` [s] until the master writes its own; ``record``: the planar
+        arm's world keeps its trace (a test's comparison; a served robot keeps none, its memory stays flat)."""
         c = spec.can
         robot = spec.can_config(period)  # checked before any bus is opened
         sensor = sensor_model(spec.backend.ideal, spec.backend.seed)
@@ -111,7 +112,7 @@ class CanDevices:
             else:
                 chain = spec.chain()
                 peers = config_devices(buses, robot, spec.scenario(), mounting=chain.mounting, tool=chain.tool,
-                                       sensor_model=sensor, clock=clock).peers
+                                       sensor_model=sensor, clock=clock, record=record).peers
         except NldampError:
             for b in buses:
                 b.shutdown()

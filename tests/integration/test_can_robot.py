@@ -28,13 +28,15 @@ from nldamp.errors import ConfigError
 from nldamp.hal import registry
 from nldamp.hal.can.config import CanConfig, CanJoint
 from nldamp.hal.can.scaling import counts_to_rad, rad_to_counts
+from nldamp.runtime.loop import ControlLoop
+from nldamp.runtime.safety import SafetyLimits
 from nldamp.sim.can.devices import config_devices
 from nldamp.sim.plant import Plant
 from nldamp.sim.scenario import Scenario, trace_metrics
 from nldamp.sim.sensor import SensorModel
 from nldamp.sim.world import SimWorld
 from tests.integration._can import Rig, SteppedBus
-from tests.integration.three_drives import CHAIN, JOINTS, MOUNTING, RATE, TOOL, robot_config
+from tests.integration.three_drives import CHAIN, JOINTS, MOUNTING, RATE, SPEC, TOOL, robot_config
 
 LAW = PRESETS["nonlinear_damping"]
 
@@ -54,14 +56,48 @@ def robot_rig(config: CanConfig, scenario: Scenario, loaded: bool = True, record
     return Rig(clock, config, first.arm.world, first.peers, buses)
 
 
-def _reference(scenario: Scenario, loaded: bool) -> tuple[Session, SimWorld]:
-    """The same arm (mounting, tool) in-process, with the drives' one period of actuation delay."""
+#: max |ΔF_n| [N] the quantisation can make, per case (the test's docstring)
+TOLERANCE = {False: 0.2, True: 0.8}
+
+
+def _reference(scenario: Scenario, loaded: bool, limits: SafetyLimits | None = None) -> tuple[Session, SimWorld]:
+    """The same arm (mounting, tool) in-process, with the drives' one period of actuation delay
+    (``limits``: the CAN run's; default the paper's)."""
     clock = LockstepClock()
     world = SimWorld(Plant(scenario.arm, scenario.workpiece, scenario.q0, dt=scenario.plant_dt),
                      MOUNTING if loaded else None, TOOL if loaded else None, SensorModel())
     robot, sensor = registry.get("sim").open(world=world, clock=clock, max_age=3.5 / RATE, actuation_delay=1)
-    loop = paper_loop(scenario, LAW, robot, sensor, clock, RATE, ideal=True, chain=CHAIN if loaded else None)
+    loop = paper_loop(scenario, LAW, robot, sensor, clock, RATE, ideal=True, chain=CHAIN if loaded else None,
+                      limits=limits)
     return Session(scenario, loop, clock, world=world), world
+
+
+def assert_same_run(sc: Scenario, loop: ControlLoop, can_world: SimWorld, loaded: bool) -> None:
+    """The CAN run of ``loop`` (its devices' recorded world ``can_world``) is the in-process run of the same arm,
+    scenario and limits, to the quantisation (:func:`test_three_different_drives_over_can_are_the_in_process_arm`)."""
+    assert not loop.report.faults
+    ref, ref_world = _reference(sc, loaded, loop.limits)
+    expected = ref.run()
+    T = 1.0 / RATE  # the devices' world is one period ahead of the master's clock (test_can_backend)
+    t, q, w = can_world.trace()
+    keep = t >= loop.t_active + T - 1e-12
+    t_can, q_can, w_can = t[keep] - loop.t_active - T, q[keep], w[keep]
+    t_ref, q_ref, w_ref = ref_world.trace()
+    n = min(len(t_can), len(t_ref))
+    assert n > 0.9 * sc.duration / sc.plant_dt
+    assert np.allclose(t_can[:n], t_ref[:n], atol=1e-9)
+    t_can, q_can, w_can, q_ref, w_ref = t_can[:n], q_can[:n], w_can[:n], q_ref[:n], w_ref[:n]
+    plant = trace_metrics(sc, t_can, w_can)
+    tol = TOLERANCE[loaded]
+    assert np.max(np.abs(w_can[:, :2] @ sc.normal - w_ref[:, :2] @ sc.normal)) < tol, \
+        "CAN run differs by more than quantisation"
+    assert expected.contact_time_s is not None
+    assert plant.contact_time_s == pytest.approx(expected.contact_time_s, abs=(sc.plant_dt if loaded else 0) + 1e-9)
+    assert plant.overshoot_pct == pytest.approx(expected.overshoot_pct, abs=100.0 * tol / sc.force)  # peaks: ≤ tol
+    assert plant.settling_time_s == pytest.approx(expected.settling_time_s, abs=2e-3)
+    assert plant.final_force_n == pytest.approx(expected.final_force_n, abs=0.01)
+    # direction and offset cancel: a sign or an offset wrong on either side would be radians
+    assert np.max(np.abs(q_can - q_ref)) < 1e-4
 
 
 def test_each_simulated_drive_has_its_joints_scale() -> None:
@@ -78,10 +114,6 @@ def test_each_simulated_drive_has_its_joints_scale() -> None:
         assert arm.drives[1].position_counts < 0  # reversed: a positive angle is negative on the drive
     finally:
         r.close()
-
-
-#: max |ΔF_n| [N] the quantisation can make, per case (the test's docstring)
-TOLERANCE = {False: 0.2, True: 0.8}
 
 
 @pytest.mark.parametrize("loaded", [False, True], ids=["bare-sensor", "mounted-sensor-with-tool"])
@@ -101,40 +133,18 @@ def test_three_different_drives_over_can_are_the_in_process_arm(loaded: bool) ->
     equivalence test's, and far below the 13-24 N a missing delay makes. Contact time: exact bare,
     within one plant step with the tool (the largest of the 200 draws); settling within 1 ms of
     200 draws (2 ms, the equivalence test's)."""
-    sc = Scenario(duration=0.6)
+    sc = replace(SPEC.scenario(), duration=0.6)  # the file's task, longer
     r = robot_rig(robot_config(), sc, loaded, record=True)
     try:
         robot, sensor = r.open()
         assert [d.rated_torque_mnm for d in robot.drives] == [3000, 3000, 312]
         session = backend_session(sc, LAW, robot, sensor, r.clock, RATE, ideal=True, chain=CHAIN if loaded else None)
         session.run()
-        assert not session.loop.report.faults
         stats = robot.master.stats
         assert stats.missing_tpdo == stats.missing_ft == stats.malformed == stats.late == 0
     finally:
         r.close()
-    ref, ref_world = _reference(sc, loaded)
-    expected = ref.run()
-    T = 1.0 / RATE  # the devices' world is one period ahead of the master's clock (test_can_backend)
-    t, q, w = r.world.trace()
-    keep = t >= session.loop.t_active + T - 1e-12
-    t_can, q_can, w_can = t[keep] - session.loop.t_active - T, q[keep], w[keep]
-    t_ref, q_ref, w_ref = ref_world.trace()
-    n = min(len(t_can), len(t_ref))
-    assert n > 0.9 * sc.duration / sc.plant_dt
-    assert np.allclose(t_can[:n], t_ref[:n], atol=1e-9)
-    t_can, q_can, w_can, q_ref, w_ref = t_can[:n], q_can[:n], w_can[:n], q_ref[:n], w_ref[:n]
-    plant = trace_metrics(sc, t_can, w_can)
-    tol = TOLERANCE[loaded]
-    assert np.max(np.abs(w_can[:, :2] @ sc.normal - w_ref[:, :2] @ sc.normal)) < tol, \
-        "CAN run differs by more than quantisation"
-    assert expected.contact_time_s is not None
-    assert plant.contact_time_s == pytest.approx(expected.contact_time_s, abs=(sc.plant_dt if loaded else 0) + 1e-9)
-    assert plant.overshoot_pct == pytest.approx(expected.overshoot_pct, abs=100.0 * tol / sc.force)  # peaks: ≤ tol
-    assert plant.settling_time_s == pytest.approx(expected.settling_time_s, abs=2e-3)
-    assert plant.final_force_n == pytest.approx(expected.final_force_n, abs=0.01)
-    # direction and offset cancel: a sign or an offset wrong on either side would be radians
-    assert np.max(np.abs(q_can - q_ref)) < 1e-4
+    assert_same_run(sc, session.loop, r.world, loaded)
 
 
 def test_a_drive_with_another_rated_torque_is_refused_naming_the_joint() -> None:

@@ -14,13 +14,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nldamp.app.build import backend_session, open_session
+from nldamp.app.build import open_session
 from nldamp.app.devices import CanDevices
 from nldamp.app.spec import BackendSpec, SensorSpec
 from nldamp.cli import main
-from nldamp.control import PRESETS
-from tests.integration.test_can_robot import robot_rig
-from tests.integration.three_drives import CHAIN, FILE, RATE, SPEC
+from tests.integration.test_can_robot import assert_same_run
+from tests.integration.three_drives import FILE, RATE, SPEC
 
 SIM_FILE = Path(__file__).resolve().parents[2] / "deploy" / "nldamp-sim.toml"
 
@@ -54,11 +53,13 @@ def test_the_files_sensor_and_tool_are_on_the_simulated_arm_and_removed_by_the_c
 def test_can_sim_serves_the_robot_the_file_describes_to_the_backend_the_file_sets_up() -> None:
     """The file's devices (each drive its node, scale and 0x6076; the sensor mounted, with the tool) and the
     master the file sets up, in lockstep: set-up passes only if every drive reports the rated torque of its
-    joint's scale, and the force response is the one of the stepped in-process rig built from the same file
-    (the HIL test's comparison and tolerances)."""
+    joint's scale, and the plant's force is the in-process run's of the same file — its task, mounting, tool
+    and limits — with the drives' period of delay, to the quantisation (test_can_robot.py's comparison and
+    tolerance, 0.8 N with the tool)."""
     # no limits given (as with the flags): the paper's, each joint's torque within what its drive can give
     spec = replace(SPEC, can=replace(SPEC.can, interface="virtual", channels=(uuid.uuid4().hex,)), limits=None)
-    devices = CanDevices.open(spec, 1.0 / RATE)
+    devices = CanDevices.open(spec, 1.0 / RATE, record=True)
+    worlds = [p.arm.world for p in devices.peers if p.arm is not None]
     stop, ready = threading.Event(), threading.Event()
     server = threading.Thread(target=devices.serve, args=(stop, None, ready.set), daemon=True)
     server.start()
@@ -69,24 +70,16 @@ def test_can_sim_serves_the_robot_the_file_describes_to_the_backend_the_file_set
             robot = session.loop.robot
             assert [d.rated_torque_mnm for d in robot.drives] == [3000, 3000, 312]  # type: ignore[attr-defined]
             assert session.loop.limits.tau_max.tolist() == [9830.1, 4915.05, 1638.35]  # 32 767 ‰ of 300, 150, 50
-            got = session.run().to_dict()
+            session.run()
+            stats = robot.master.stats  # type: ignore[attr-defined]
+            assert stats.missing_tpdo == stats.missing_ft == stats.malformed == stats.late == 0
         finally:
             session.close()
-        assert not session.loop.report.faults
     finally:
         stop.set()
         server.join(10.0)
-    sc = SPEC.scenario()
-    r = robot_rig(SPEC.can_config(1.0 / RATE), sc)
-    try:
-        robot, sensor = r.open()
-        expected = backend_session(sc, PRESETS["nonlinear_damping"], robot, sensor, r.clock, RATE, ideal=True,
-                                   chain=CHAIN).run().to_dict()
-    finally:
-        r.close()
-    assert got["contact_time_s"] == pytest.approx(expected["contact_time_s"], abs=1e-9)
-    assert got["overshoot_pct"] == pytest.approx(expected["overshoot_pct"], abs=0.5)
-    assert got["final_force_n"] == pytest.approx(expected["final_force_n"], abs=0.03)
+    assert len(worlds) == 1
+    assert_same_run(SPEC.scenario(), session.loop, worlds[0], loaded=True)
 
 
 @pytest.mark.parametrize(("argv", "message"), [
