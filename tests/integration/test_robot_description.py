@@ -50,6 +50,40 @@ def test_the_files_sensor_and_tool_are_on_the_simulated_arm_and_removed_by_the_c
     assert m_loaded["contact_time_s"] == m_bare["contact_time_s"]
 
 
+def test_the_files_sensor_and_tool_are_what_the_simulated_sensor_reads_at_rest() -> None:
+    """Before any tare, at rest in the start pose off the workpiece, the simulated sensor reads the 1.2 kg tool's
+    weight (11.8 N, the sensor holding it up) in the sensor frame, turned by the file's 90° about z, and the
+    moment of its centre of mass (2.5 cm off the sensor) — worked out here from the file's numbers, not from the
+    simulator's mounting; and the loop's chain removes the same tool and mounting. Dropped anywhere between the
+    file and the simulated arm (e.g. no chain given to the simulator) the sample is zero, while the comparison
+    above still holds (nothing added, nothing removed)."""
+    spec = replace(SPEC, backend=BackendSpec("sim", ideal=True))
+    session = open_session(spec)
+    try:
+        world = session.world
+        assert world is not None
+        sample, _, _ = world.sensor_sample()
+        assert sample is not None
+        arm = session.scenario.arm
+        phi = float(arm.pose(session.scenario.q0)[2])  # the tool's angle in the base
+        turn = phi + SPEC.sensor.rotation[2]  # the sensor's x axis in the base: the tool's, turned by the mounting
+        c, s_ = np.cos(turn), np.sin(turn)
+        weight = np.array([0.0, -9.81 * 1.2, 0.0])  # in the base, as ToolLoad's default gravity
+        f = np.array([[c, s_, 0.0], [-s_, c, 0.0], [0.0, 0.0, 1.0]]) @ weight  # into the sensor frame
+        com = np.array([0.0, -0.025, 0.0])  # the file's tool_com, in the sensor frame
+        assert np.linalg.norm(sample[:3]) == pytest.approx(11.772)
+        # the sensor holds the tool up: it reads −(W, c × W) (nldamp.ft.frames.gravity_reading)
+        assert sample[:3] == pytest.approx(-f, abs=1e-12)
+        assert sample[3:] == pytest.approx(-np.cross(com, f), abs=1e-12)
+        params = session.loop.chain.params
+        assert params.tool.mass == 1.2 and params.tool.com.tolist() == com.tolist()
+        assert params.mounting.p_tool_sensor.tolist() == [-0.05, 0.0, 0.0]
+        turned = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
+        assert np.allclose(params.mounting.R_tool_sensor, turned, atol=1e-15)
+    finally:
+        session.close()
+
+
 def test_can_sim_serves_the_robot_the_file_describes_to_the_backend_the_file_sets_up() -> None:
     """The file's devices (each drive its node, scale and 0x6076; the sensor mounted, with the tool) and the
     master the file sets up, in lockstep: set-up passes only if every drive reports the rated torque of its
