@@ -5,6 +5,7 @@ flags' run; its limits apply; SIGHUP reloads what may change live and says what 
 from __future__ import annotations
 
 import json
+import math
 import signal
 import subprocess
 import sys
@@ -12,8 +13,10 @@ import time
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from nldamp.app.build import open_session
 from nldamp.app.config import example, load, parse
 from nldamp.cli import main
 from nldamp.errors import ConfigError
@@ -240,6 +243,32 @@ def test_the_configs_limits_apply(tmp_path: Path) -> None:
     got = _nldamp("run", "--config", str(path), "--json")
     assert got.returncode == 1
     assert [f["code"] for f in json.loads(got.stdout)["faults"]] == ["force_limit"]
+
+
+def test_the_files_force_direction_turns_the_workpiece_and_the_run_presses_along_it(tmp_path: Path) -> None:
+    """[task] direction of the planar arm: the workpiece's inward normal and F_r's direction in the base frame.
+    The default is the study's normal (1.7 rad): a file turned 0.2 rad from it (1.5 rad, 0.3 rad from the tool's
+    angle at the start pose) must move the surface and F_r with it, and the arm must press 20 N along it — 4 N
+    across the study's normal, which a run that ignored the key would show."""
+    angle = 1.5
+    d = (math.cos(angle), math.sin(angle))
+    path = _config(tmp_path, f"[backend]\nideal = true\n[task]\nduration = 0.5\ndirection = [{d[0]!r}, {d[1]!r}]\n"
+                             "[loop]\nlockstep = true\nrt = false\n")
+    spec = load(path).spec
+    sc = spec.scenario()
+    assert sc.workpiece.normal_angle == math.atan2(d[1], d[0])
+    assert sc.normal.tolist() == pytest.approx(list(d), abs=1e-15)
+    assert sc.tilt == pytest.approx(float(np.sum(sc.q0)) - angle, abs=1e-12)
+    assert sc.f_ref.tolist() == pytest.approx([20.0 * d[0], 20.0 * d[1], 0.0], abs=1e-12)
+    session = open_session(spec)
+    try:
+        metrics = session.run()
+    finally:
+        session.close()
+    assert not session.loop.report.faults and metrics.contact_time_s is not None
+    assert session.world is not None
+    _, _, w = session.world.trace()
+    assert w[-1, :2].tolist() == pytest.approx([20.0 * d[0], 20.0 * d[1]], abs=0.05)  # pressed along the file's
 
 
 def test_sighup_reloads_the_telemetry_rate_and_log_level_and_says_what_needs_a_restart(tmp_path: Path) -> None:
