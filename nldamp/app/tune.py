@@ -8,7 +8,7 @@ point of every family, so a sweep costs one simulated run of the batch.
 - The bound: within a damping range [c_min, c_max], the bang-bang schedule (c_min, then one switch
   to c_max) taken as the fastest response without overshoot; the switch time is found by sweeping
   it. ``nldamp tune`` draws it for the paper's range [K_Vp, K_Vp + α] = [20, 420] (``--bound-range``).
-  Measured, it limits that range's controllers, but not every range (README, "The paper's claim").
+  Measured, it limits that range's controllers, but not every range (docs/tuning.md#the-papers-claim-measured).
 - Auto-tune: the best grid points of a family seed scipy's differential evolution, whose every
   generation is one batch; the objective is the settling time, with a penalty above the overshoot
   the user allows or outside the robot's limits (joint torque and speed, contact force and moment).

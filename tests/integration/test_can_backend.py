@@ -16,7 +16,7 @@ make the largest |ΔF_n| of the run 0.033 ± 0.021 N, 0.12 N at most — the gau
 on F_n) dominates, amplified at the impact; this run's own rounding gives 0.020 N. The tolerance is
 0.2 N: 8 σ above that mean, far below the 13-24 N that a missing delay makes. Against
 ``nldamp simulate`` itself the contact comes exactly one period later and the settled force is
-the same; the overshoot is larger (the price of the delay, written down in the README).
+the same; the overshoot is larger (the price of the delay: docs/can.md#the-drives-transport-delay).
 """
 
 from __future__ import annotations
