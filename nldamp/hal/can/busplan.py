@@ -231,6 +231,33 @@ def plan_buses(buses: Sequence[Bus], joints: Mapping[int, str] | Sequence[int], 
     """
     rate = positive("rate_hz", rate_hz)
     hb_rate = 1.0 / positive("heartbeat_period [s]", heartbeat_period)
+    placement, sensor_bus = _placement(buses, joints, ati_base, ati_bus, ati_fd_tolerant, master_node)
+    loads: list[BusLoad] = []
+    warnings: list[str] = []
+    for bus in buses:
+        nodes = sorted(n for n, name in placement.items() if name == bus.name)
+        sensor = sensor_bus == bus.name
+        _check_ids(bus, nodes, ati_base if sensor else None, master_node)
+        frames = _bus_frames(bus.fd, nodes, ati_base if sensor else None, master_node, rate, hb_rate)
+        load = BusLoad(bus, rate, frames, tuple(nodes), sensor)
+        loads.append(load)
+        if load.load > MAX_LOAD:
+            msg = (f"bus {bus.name}: worst-case load {100 * load.load:.1f} % at {rate:g} Hz is above "
+                   f"{100 * MAX_LOAD:.0f} %: {_fix_hint(load)}")
+            if not allow_overload:
+                raise ConfigError(msg)
+            warnings.append(msg + " (allowed by allow_overload)")
+        elif load.load > WARN_LOAD:
+            warnings.append(f"bus {bus.name}: worst-case load {100 * load.load:.1f} % at {rate:g} Hz is above "
+                            f"{100 * WARN_LOAD:.0f} %, little margin for EMCY/SDO or retransmissions: "
+                            f"{_fix_hint(load)}")
+    return BusPlan(rate, tuple(loads), tuple(warnings))
+
+
+def _placement(buses: Sequence[Bus], joints: Mapping[int, str] | Sequence[int], ati_base: int | None,
+               ati_bus: str | None, ati_fd_tolerant: bool, master_node: int) -> tuple[dict[int, str], str | None]:
+    """Each joint's bus (node id → bus name) and the sensor's (None: no sensor), checked as :func:`plan_buses`
+    says."""
     if not buses:
         raise ConfigError("plan_buses needs at least one bus")
     by_name = {b.name: b for b in buses}
@@ -262,42 +289,29 @@ def plan_buses(buses: Sequence[Bus], joints: Mapping[int, str] | Sequence[int], 
             raise ConfigError(f"bus {sensor_bus} is CAN FD, but the ATI Net CAN OEM is a classic CAN device (a "
                               f"classic controller flags every FD frame as an error): put the sensor on its own "
                               f"classic bus, or pass ati_fd_tolerant=True if yours tolerates CAN FD")
+    return placement, sensor_bus
 
-    loads: list[BusLoad] = []
-    warnings: list[str] = []
-    for bus in buses:
-        nodes = sorted(n for n, name in placement.items() if name == bus.name)
-        sensor = sensor_bus == bus.name
-        _check_ids(bus, nodes, ati_base if sensor else None, master_node)
-        fd = bus.fd
-        frames: list[PlannedFrame] = []
-        if nodes:
-            frames.append(_frame(SYNC_ID, 0, FrameKind.SYNC, None, fd, rate))
-            for n in nodes:
-                frames.append(_frame(TPDO1_BASE + n, TPDO1_DLC, FrameKind.TPDO1, n, fd, rate))
-                frames.append(_frame(TPDO2_BASE + n, TPDO2_DLC, FrameKind.TPDO2, n, fd, rate))
-        if sensor and ati_base is not None:
-            frames.append(_frame(ati_id(ati_base, AtiOp.READ_SG), 0, FrameKind.ATI_SG_REQUEST, None, False, rate))
-            frames.append(_frame(ati_id(ati_base, AtiOp.READ_SG), 8, FrameKind.ATI_SG_EVEN, None, False, rate))
-            frames.append(_frame(ati_id(ati_base, AtiOp.SG_ODD), 6, FrameKind.ATI_SG_ODD, None, False, rate))
+
+def _bus_frames(fd: bool, nodes: Sequence[int], ati_base: int | None, master_node: int, rate: float,
+                hb_rate: float) -> tuple[PlannedFrame, ...]:
+    """One bus's frames in the order of a cycle: SYNC, the drives' TPDOs, the sensor's request and answers, the
+    RPDOs; then the heartbeats (the drives' and ours), at ``hb_rate``. ``ati_base``: the sensor's, if on this bus."""
+    frames: list[PlannedFrame] = []
+    if nodes:
+        frames.append(_frame(SYNC_ID, 0, FrameKind.SYNC, None, fd, rate))
         for n in nodes:
-            frames.append(_frame(RPDO1_BASE + n, RPDO1_DLC, FrameKind.RPDO1, n, fd, rate))
-        if nodes:
-            for n in [*nodes, master_node]:
-                frames.append(_frame(HEARTBEAT_BASE + n, 1, FrameKind.HEARTBEAT, n, fd, hb_rate))
-        load = BusLoad(bus, rate, tuple(frames), tuple(nodes), sensor)
-        loads.append(load)
-        if load.load > MAX_LOAD:
-            msg = (f"bus {bus.name}: worst-case load {100 * load.load:.1f} % at {rate:g} Hz is above "
-                   f"{100 * MAX_LOAD:.0f} %: {_fix_hint(load)}")
-            if not allow_overload:
-                raise ConfigError(msg)
-            warnings.append(msg + " (allowed by allow_overload)")
-        elif load.load > WARN_LOAD:
-            warnings.append(f"bus {bus.name}: worst-case load {100 * load.load:.1f} % at {rate:g} Hz is above "
-                            f"{100 * WARN_LOAD:.0f} %, little margin for EMCY/SDO or retransmissions: "
-                            f"{_fix_hint(load)}")
-    return BusPlan(rate, tuple(loads), tuple(warnings))
+            frames.append(_frame(TPDO1_BASE + n, TPDO1_DLC, FrameKind.TPDO1, n, fd, rate))
+            frames.append(_frame(TPDO2_BASE + n, TPDO2_DLC, FrameKind.TPDO2, n, fd, rate))
+    if ati_base is not None:  # a classic CAN device, also on an FD bus that tolerates it
+        frames.append(_frame(ati_id(ati_base, AtiOp.READ_SG), 0, FrameKind.ATI_SG_REQUEST, None, False, rate))
+        frames.append(_frame(ati_id(ati_base, AtiOp.READ_SG), 8, FrameKind.ATI_SG_EVEN, None, False, rate))
+        frames.append(_frame(ati_id(ati_base, AtiOp.SG_ODD), 6, FrameKind.ATI_SG_ODD, None, False, rate))
+    for n in nodes:
+        frames.append(_frame(RPDO1_BASE + n, RPDO1_DLC, FrameKind.RPDO1, n, fd, rate))
+    if nodes:
+        for n in [*nodes, master_node]:
+            frames.append(_frame(HEARTBEAT_BASE + n, 1, FrameKind.HEARTBEAT, n, fd, hb_rate))
+    return tuple(frames)
 
 
 def _check_ids(bus: Bus, nodes: Sequence[int], ati_base: int | None, master_node: int) -> None:
