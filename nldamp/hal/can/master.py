@@ -96,8 +96,8 @@ class BusStats:
 class _Drive:
     """What the master knows of one drive."""
 
-    __slots__ = ("bus", "controlword", "heartbeat", "joint", "label", "limit", "nmt", "node", "position", "scale",
-                 "seq", "seq1", "seq2", "stamp", "statusword", "torque", "velocity")
+    __slots__ = ("before", "bus", "controlword", "heartbeat", "joint", "label", "limit", "nmt", "node", "position",
+                 "scale", "seq", "seq1", "seq2", "stamp", "statusword", "torque", "velocity")
 
     def __init__(self, node: int, joint: int, config: CanConfig) -> None:
         j = config.joints[joint]
@@ -110,6 +110,7 @@ class _Drive:
         self.seq1 = self.seq2 = -1  #: exchange whose TPDO1 / TPDO2 was received last
         self.stamp = -math.inf      #: time of the SYNC of the last complete sample
         self.seq = -1
+        self.before = -1  #: exchange of the complete sample before the one of ``seq``
         self.heartbeat: float | None = None
         self.nmt: NmtState | None = None
         self.controlword: int = Command.DISABLE_VOLTAGE
@@ -241,6 +242,8 @@ class CanMaster:
         cid = msg.arbitration_id
         try:
             if (d := self._tpdo1.get(cid)) is not None:
+                if self._second_drive(d, msg, d.seq1):
+                    return
                 if current:
                     p1 = decode_tpdo1(from_message(msg))
                     drive_state(p1.statusword)  # a pattern that is no state is malformed
@@ -250,6 +253,8 @@ class CanMaster:
                     self.stats.late += 1
                 return
             if (d := self._tpdo2.get(cid)) is not None:
+                if self._second_drive(d, msg, d.seq2):
+                    return
                 if current:
                     p2 = decode_tpdo2(from_message(msg))
                     d.position, d.velocity, d.seq2 = p2.position, p2.velocity, self.seq
@@ -288,8 +293,26 @@ class CanMaster:
             log.debug("dropped: %s", exc)
 
     def _complete(self, d: _Drive) -> None:
-        if d.seq1 == self.seq and d.seq2 == self.seq:
-            d.stamp, d.seq = self.stamp, self.seq
+        if d.seq1 == self.seq and d.seq2 == self.seq and d.seq != self.seq:
+            d.before, d.stamp, d.seq = d.seq, self.stamp, self.seq
+
+    def _second_drive(self, d: _Drive, msg: can.Message, got: int) -> bool:
+        """Whether ``msg``, a TPDO of drive ``d`` whose last one came in exchange ``got``, is a second answer to
+        our last SYNC — a second device with ``d``'s node id, whose values would silently overwrite our drive's —
+        and then latch ``duplicate_node`` (the frame dropped). Taken as that only from a drive that answered the
+        SYNC before in time too (or when there was none): one that missed it may be sending its late answer
+        now, which is counted as late as before (the limitation in the module docstring)."""
+        if got != self.seq:
+            return False
+        before = d.before if d.seq == self.seq else d.seq
+        if before != self.seq - 1 and self.seq != 1:
+            return False
+        data = bytes(msg.data)
+        self._latch(f"drive {d.node} ({d.label}): a second {msg.arbitration_id:#05x}#{data.hex()} for SYNC "
+                    f"{self.seq}: another device answers with node id {d.node} (a second drive set on the bus): "
+                    f"each drive needs its own node id", "duplicate_node", d.joint, node=d.node,
+                    can_id=msg.arbitration_id, data=data.hex())
+        return True
 
     def _foreign_master(self, msg: can.Message, what: str) -> None:
         """A frame only a master sends, not sent by us: another master is at the controls of our drives

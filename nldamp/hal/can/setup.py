@@ -5,7 +5,8 @@
   with cyclic synchronous torque and the rated torque the joint scale assumes, selects CST,
   writes the SYNC and interpolation period, maps the PDOs of :mod:`.cia402` (synchronous, every
   SYNC) and switches every other PDO off, sets heartbeat producer, consumer of our heartbeat and
-  the reaction to losing it; then NMT start.
+  the reaction to losing it; then NMT start. A node that answers more SDO requests than it was sent is two
+  devices with one node id: the start is refused, naming it (docs/can.md, one drive set per controller).
 * :func:`read_ati` — the ATI sensor's serial number, firmware, active calibration, counts per
   unit, units and calibration matrix: the conversion from gauges to SI of every later sample.
 """
@@ -51,6 +52,8 @@ from nldamp.hal.can.canopen301 import (
     PDO_INVALID,
     PDO_NO_RTR,
     PDO_TRANSMISSION_SYNC,
+    SDO_REQUEST_BASE,
+    SDO_RESPONSE_BASE,
     NmtCommand,
     encode_nmt,
     map_value,
@@ -86,11 +89,45 @@ class DriveInfo:
     rated_torque_mnm: int
 
 
-class _Sdo:
-    """Typed SDO access to one node with errors that name the drive and the object."""
+class _Network(canopen.Network):
+    """canopen's network (``send_message`` is its documented hook), counting each drive's SDO requests and answers:
+    one server answers each request once, so more answers than requests are a second device with that node id —
+    a second drive set on the bus (another robot, a spare left at the id) whose TPDOs would overwrite our drive's
+    in the cyclic path, and which our RPDOs would move along with it."""
 
-    def __init__(self, node: canopen.RemoteNode, timeout: float) -> None:
-        self.node = node
+    def __init__(self, bus: can.BusABC, nodes: dict[int, str]) -> None:
+        super().__init__(bus)
+        self.labels = nodes  #: node id → the joint's label, for the message
+        self.requests = dict.fromkeys(nodes, 0)
+        self.answers = dict.fromkeys(nodes, 0)
+        for n in nodes:
+            self.subscribe(SDO_RESPONSE_BASE + n, self._answered)
+
+    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        node = can_id - SDO_REQUEST_BASE
+        if node in self.requests:  # counted before it goes out: its answer cannot come first
+            self.requests[node] += 1
+        super().send_message(can_id, data, remote)
+
+    def _answered(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        self.answers[can_id - SDO_RESPONSE_BASE] += 1  # in canopen's receive thread, the only writer
+
+    def one_server(self, node: int) -> None:
+        """Refuse the start (BackendError naming the joint and node) if node ``node`` has answered more SDO
+        requests than it was sent."""
+        answers, requests = self.answers[node], self.requests[node]
+        if answers > requests:
+            raise BackendError(f"{self.labels[node]}: {answers} SDO answers from node {node} to {requests} "
+                               f"request(s): a second device answers with node id {node} (a second drive set on "
+                               f"this bus?); refusing to start: each drive needs its own node id")
+
+
+class _Sdo:
+    """Typed SDO access to one node with errors that name the drive and the object; every transfer first checks
+    that one device answers as the node (:meth:`_Network.one_server`)."""
+
+    def __init__(self, node: canopen.RemoteNode, timeout: float, network: _Network, node_id: int) -> None:
+        self.node, self.network, self.node_id = node, network, node_id
         node.sdo.RESPONSE_TIMEOUT = timeout
         node.sdo.MAX_RETRIES = 1  # canopen counts attempts: 1 = no retry (0 would retry forever)
 
@@ -98,13 +135,16 @@ class _Sdo:
               optional: bool = False) -> tuple[bool, bytes | None]:
         """(present, answer) of one transfer; an object the drive lacks is (False, None) when
         ``optional``, every other abort or silence a BackendError naming the drive and object."""
+        self.network.one_server(self.node_id)
         try:
             return True, fn()
         except SdoAbortedError as exc:
+            self.network.one_server(self.node_id)  # a second device's answer, taken for this one's, says why
             if optional and exc.code == ABORT_NO_OBJECT:
                 return False, None
             raise BackendError(f"drive {self.node.id}: {what} {index:#06x}:{sub} refused: {exc}") from exc
         except SdoCommunicationError as exc:
+            self.network.one_server(self.node_id)
             raise BackendError(f"drive {self.node.id}: no SDO answer to {what} {index:#06x}:{sub} ({exc}): is the "
                                f"drive powered, on this bus, with node id {self.node.id} and the same bit "
                                f"rate?") from exc
@@ -220,7 +260,7 @@ def _configure_bus(bus: can.BusABC, joints: list[int], config: CanConfig) -> lis
     (they may still be operational from an earlier run). canopen's notifier thread reads ``bus``
     during the set-up only; afterwards the bus belongs to the cyclic path alone."""
     nodes = [config.joints[k].node for k in joints]
-    network = canopen.Network(bus)
+    network = _Network(bus, {config.joints[k].node: config.joint_label(k) for k in joints})
     network.NOTIFIER_CYCLE = 0.02  # its receive thread stops within 20 ms
     network.connect()
     try:
@@ -229,10 +269,12 @@ def _configure_bus(bus: can.BusABC, joints: list[int], config: CanConfig) -> lis
         infos = []
         for k, n in zip(joints, nodes, strict=True):
             remote = network.add_node(n, canopen.ObjectDictionary())  # type: ignore[no-untyped-call]
-            infos.append(_configure_one(_Sdo(remote, config.sdo_timeout), k, config))
+            infos.append(_configure_one(_Sdo(remote, config.sdo_timeout, network, n), k, config))
             log.info("%s, drive %d: vendor %#010x product %#010x revision %#010x serial %#010x, rated %d mN m",
                      config.joint_label(k), *(getattr(infos[-1], f) for f in (
                          "node", "vendor_id", "product_code", "revision", "serial", "rated_torque_mnm")))
+        for n in nodes:  # a second device's answers to the last transfers have come by now for all but the last
+            network.one_server(n)
         for n in nodes:
             network.send_message(*_nmt(NmtCommand.START, n))
         return infos
