@@ -112,9 +112,14 @@ class _Network(canopen.Network):
     def _answered(self, can_id: int, data: bytearray, timestamp: float) -> None:
         self.answers[can_id - SDO_RESPONSE_BASE] += 1  # in canopen's receive thread, the only writer
 
-    def one_server(self, node: int) -> None:
+    def one_server(self, node: int, wait: float = 0.0) -> None:
         """Refuse the start (BackendError naming the joint and node) if node ``node`` has answered more SDO
-        requests than it was sent."""
+        requests than it was sent. ``wait`` [s]: after a failed transfer that got as many answers as requests,
+        how long to wait for one more — a second device's late answer to the transfer before, taken by canopen
+        for this one's (refused as an answer to another object), leaves this one's still to come."""
+        deadline = time.monotonic() + wait
+        while self.answers[node] == self.requests[node] and time.monotonic() < deadline:
+            time.sleep(1e-3)
         answers, requests = self.answers[node], self.requests[node]
         if answers > requests:
             raise BackendError(f"{self.labels[node]}: {answers} SDO answers from node {node} to {requests} "
@@ -144,7 +149,7 @@ class _Sdo:
                 return False, None
             raise BackendError(f"drive {self.node.id}: {what} {index:#06x}:{sub} refused: {exc}") from exc
         except SdoCommunicationError as exc:
-            self.network.one_server(self.node_id)
+            self.network.one_server(self.node_id, wait=self.node.sdo.RESPONSE_TIMEOUT)
             raise BackendError(f"drive {self.node.id}: no SDO answer to {what} {index:#06x}:{sub} ({exc}): is the "
                                f"drive powered, on this bus, with node id {self.node.id} and the same bit "
                                f"rate?") from exc
