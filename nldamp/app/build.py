@@ -192,7 +192,8 @@ def _open_devices(spec: RunSpec, n: int, arm: str, period: float) -> tuple[Robot
     if spec.backend.kind == "zenoh":  # in real time, on the simulator's ticks
         robot, sensor = registry.get("zenoh").open(
             clock=clock if lockstep else None, realtime=not lockstep, connect=spec.zenoh.connect,
-            robot=spec.robot.id, n_joints=n, max_age=3.5 * period, zenoh_config=spec.zenoh.config)
+            robot=spec.robot.id, n_joints=n, max_age=3.5 * period, zenoh_config=spec.zenoh.config,
+            **({} if lockstep else {"period": period}))
         return robot, sensor, robot.clock, None
     c, config = spec.can, spec.can_config(period)
     if len(config.joints) != n:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from collections import OrderedDict
 from types import TracebackType
 from typing import Self
 
@@ -78,15 +79,83 @@ class _Device:
         self.close()
 
 
+#: the longest delay [periods] a measurement is taken for: a command older than that is no delay but a loss
+MAX_DELAY = 4
+#: commands remembered for matching a device's report to what was sent (a few periods of delay are plenty)
+SENT_KEPT = 16
+
+
+class CommandTiming:
+    """Which command acts when, from a device that says so: the delay of each, and the commands that missed their tick.
+
+    A backend whose device reports the command acting over a period (a state stamped with it, a drive's torque
+    feedback) keeps one: :meth:`sent` for each command — its write number, the tick of the state it answers and the
+    device's tag for it —, :meth:`report` for each tick the device tells of. A command is due ``nominal`` ticks after
+    the state it answers; one that is not acting by then (an older one still is) missed its tick: counted in
+    ``late``, and ``streak`` counts such commands in a row. ``delay`` is the measured delay of the latest command to
+    start acting (ticks from its state to its first period): the loop predicts that far.
+    """
+
+    def __init__(self, nominal: int) -> None:
+        self.nominal = nominal
+        self.delay = nominal  #: [periods] measured: of the latest command to start acting
+        self.late = 0  #: commands that missed their tick
+        self.streak = 0  #: of which in a row, up to the latest due
+        self.tick = -1  #: the latest tick reported
+        self.acting = 0  #: the write number acting from that tick (0: none of ours, the holding torque)
+        self.current = False  #: that tick is the latest state's (the device tells of the period now beginning)
+        self._newest = 0  #: the newest write seen acting
+        self._sent: OrderedDict[int, tuple[int, int]] = OrderedDict()  #: tag → (write number, tick answered)
+        self._due: dict[int, int] = {}  #: tick answered → write number
+
+    def sent(self, write: int, tick: int, tag: int) -> None:
+        self._sent[tag] = (write, tick)
+        self._due[tick] = write
+        while len(self._sent) > SENT_KEPT:
+            _, (_, old) = self._sent.popitem(last=False)
+            self._due.pop(old, None)
+
+    def write_of(self, tag: int) -> int | None:
+        """The write number of the command the device knows as ``tag`` (None: not one of the commands kept)."""
+        got = self._sent.get(tag)
+        return None if got is None else got[0]
+
+    def report(self, tick: int, tag: int | None, current: bool = True) -> None:
+        """The device says command ``tag`` acts over the period from ``tick`` on (a tag not sent, e.g. 0: none of
+        ours, the holding torque; None: it cannot tell, nothing is learnt). ``current``: the tick is the latest
+        state's (else an earlier one's: a drive's feedback tells of the period that just ended)."""
+        if tag is None or tick <= self.tick:
+            return  # nothing known, or told already (a second read of the same state)
+        self.tick, self.current = tick, current
+        got = self._sent.get(tag)
+        write = 0 if got is None else got[0]
+        if got is not None and write > self._newest:
+            self._newest = write
+            if 0 < tick - got[1] <= MAX_DELAY:
+                self.delay = tick - got[1]  # a command starts acting: its delay
+        self.acting = write
+        due = self._due.get(tick - self.nominal)
+        if due is None:
+            return  # no command answered that state (the loop held, or skipped the cycle): nothing was late
+        if write < due:
+            self.late += 1
+            self.streak += 1
+        else:
+            self.streak = 0
+
+
 class Robot(_Device, ABC):
     """An arm of ``n_joints`` torque-controlled joints.
 
     ``actuation_delay``: whole control periods between a :meth:`write` and the period over which
     that torque acts, beyond the zero-order hold (0: it acts from the write on; 1: a CiA 402 CST
-    drive, which applies an RPDO at the next SYNC). The loop predicts the state that far ahead.
+    drive, which applies an RPDO at the next SYNC). The loop predicts the state that far ahead —
+    as far as :meth:`actuation` says, with the acceleration of the writes that act on the way.
+    ``timing``: the device's account of which write acts when, where it gives one (:class:`CommandTiming`).
     """
 
     actuation_delay: int = 0
+    timing: CommandTiming | None = None
 
     def __init__(self, n_joints: int, clock: Clock, max_age: float = math.inf) -> None:
         super().__init__(clock, max_age)
@@ -94,6 +163,7 @@ class Robot(_Device, ABC):
             raise ConfigError(f"n_joints must be ≥ 1, got {n_joints}")
         self._n = int(n_joints)
         self._enabled = False
+        self.writes = 0  #: torques written so far: the write number of the latest
 
     @property
     def n_joints(self) -> int:
@@ -124,7 +194,22 @@ class Robot(_Device, ABC):
         t = np.asarray(tau, dtype=float)
         if t.shape != (self._n,) or not np.all(np.isfinite(t)):
             raise ConfigError(f"torque must be {self._n} finite values [N m], got {tau!r}")
+        self.writes += 1  # before the hook: a backend tags the command with its number
         self._write(t)
+
+    def actuation(self) -> tuple[int, int]:
+        """(d, w): the periods from the latest state read to the one at which the next write acts, and the write
+        whose torque acts over the period from that state on (0: none, the holding torque; writes w, w + 1, …
+        then act in turn). Where the device says it (``timing``), measured; else ``actuation_delay`` and the write
+        that many writes back."""
+        timing = self.timing
+        if timing is None:
+            d = self.actuation_delay
+            return d, self.writes - d + 1
+        d = timing.delay
+        if timing.current:
+            return d, timing.acting
+        return d, self.writes - d + 1  # told of an earlier period only: the writes are taken to act as measured
 
     def enable(self, hold: ArrayLike | None = None) -> None:
         """Power the joints (drives to operation enabled) holding the torques ``hold`` [N m]

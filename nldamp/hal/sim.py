@@ -16,7 +16,7 @@ from typing import Any, Protocol
 from nldamp._validate import whole
 from nldamp.clock import Clock
 from nldamp.errors import ConfigError
-from nldamp.hal.base import ForceSensor, Robot
+from nldamp.hal.base import CommandTiming, ForceSensor, Robot
 from nldamp.model.base import Vec
 from nldamp.types import JointState, Wrench
 
@@ -75,6 +75,56 @@ class SimRobot(Robot):
         self.world.brake(True)
 
 
+class LateSimRobot(SimRobot):
+    """A :class:`SimRobot` whose device delivers the writes numbered in ``late`` one period late (a command that
+    missed its tick), and says which write acts over each period, as a stamped device does (``timing``).
+
+    A write answers the state of its cycle and is due ``actuation_delay`` (≥ 1) periods on; a late one arrives a
+    period after that. At each read (a tick) the world takes, for the period beginning there, the newest write that
+    has arrived: a late write is overtaken by the next one when that one comes in time, and acts a period late
+    when it does not. Without late writes it is :class:`SimRobot`'s delay, torque for torque.
+    """
+
+    def __init__(self, world: SimulatedWorld, clock: Clock, max_age: float = math.inf, actuation_delay: int = 1,
+                 late: frozenset[int] = frozenset()) -> None:
+        super().__init__(world, clock, max_age, actuation_delay)
+        if self.actuation_delay < 1:
+            raise ConfigError(f"a late command needs an actuation delay of ≥ 1 period, got {actuation_delay}")
+        self.late = frozenset(late)  #: the write numbers delivered a period late
+        self._timing = self.timing = CommandTiming(self.actuation_delay)
+        self._ticks = 0  #: states read at distinct times: the tick of the latest
+        self._read_at = -math.inf
+        self._hold: Vec | None = None
+        self._pending: list[tuple[int, int, Vec]] = []  #: (tick it arrives at, write number, torque)
+        self._acting = 0
+
+    def _read(self) -> JointState:
+        now = self.clock.now()
+        self.world.advance_to(now)  # the period that ended, under the torque that acted over it
+        if now > self._read_at:  # a tick: a new time (a second read at the same time is the same state)
+            self._ticks, self._read_at = self._ticks + 1, now
+        tick = self._ticks
+        arrived = [p for p in self._pending if p[0] <= tick]
+        if arrived:
+            _, self._acting, tau = max(arrived, key=lambda p: p[1])
+            self._pending = [p for p in self._pending if p[1] > self._acting]
+            self.world.set_torque(tau)
+        self._timing.report(tick, self._acting)
+        q, qd, t, seq = self.world.joint_state()
+        return JointState(q, qd, t, seq)
+
+    def _write(self, tau: Vec) -> None:
+        w = self.writes
+        self._timing.sent(w, self._ticks, w)
+        self._pending.append((self._ticks + self.actuation_delay + (w in self.late), w, tau.copy()))
+
+    def _enable(self, hold: Vec) -> None:
+        self.world.advance_to(self.clock.now())
+        self.world.set_torque(hold)
+        self._pending, self._acting = [], 0
+        self.world.brake(False)
+
+
 class SimForceSensor(ForceSensor):
     def __init__(self, world: SimulatedWorld, clock: Clock, max_age: float = math.inf) -> None:
         super().__init__(clock, max_age)
@@ -90,8 +140,8 @@ class SimForceSensor(ForceSensor):
 
 
 class SimBackend:
-    """``open(world=…, clock=…, max_age=…, actuation_delay=0)`` → (SimRobot, SimForceSensor)
-    sharing the world."""
+    """``open(world=…, clock=…, max_age=…, actuation_delay=0, late=None)`` → (SimRobot, SimForceSensor)
+    sharing the world; ``late``: write numbers delivered a period late (a :class:`LateSimRobot`)."""
 
     @classmethod
     def open(cls, **options: Any) -> tuple[SimRobot, SimForceSensor]:
@@ -102,4 +152,7 @@ class SimBackend:
         world, clock = options["world"], options["clock"]
         max_age = options.get("max_age", math.inf)
         delay = options.get("actuation_delay", 0)
-        return SimRobot(world, clock, max_age, delay), SimForceSensor(world, clock, max_age)
+        late = options.get("late")
+        robot = SimRobot(world, clock, max_age, delay) if late is None else \
+            LateSimRobot(world, clock, max_age, delay, frozenset(late))
+        return robot, SimForceSensor(world, clock, max_age)

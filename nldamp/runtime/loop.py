@@ -48,6 +48,8 @@ log = logging.getLogger(__name__)
 #: spikes on every sample, 100 %.
 REJECT_WINDOW = 50
 REJECT_SHARE = 0.8
+#: the α of the latest writes kept for the prediction over the delay (a delay of up to 4 periods, and spare)
+ALPHAS_KEPT = 8
 
 
 @dataclass(frozen=True)
@@ -57,13 +59,15 @@ class LoopConfig:
     drive applies a torque one period late; without the prediction the inner loop at its gain cap
     goes unstable, bench/canbus.py); ft_max_missing: periods without a usable F/T sample (missing,
     NaN/Inf) before a fault — they are held, never read as zero; overrun_streak: deadlines missed in a row before
-    a fault; history: cycles kept for fault records; tare_samples: F/T samples averaged into the
-    chain's bias at start, with the drives still off and the tool out of contact (0: no tare)."""
+    a fault; late_streak: commands in a row that missed the tick they were due at, as the device tells
+    (``Robot.timing``), before a fault; history: cycles kept for fault records; tare_samples: F/T samples averaged
+    into the chain's bias at start, with the drives still off and the tool out of contact (0: no tare)."""
 
     rate_hz: float = 1000.0
     force_ramp: float = 2000.0
     ft_max_missing: int = 3
     overrun_streak: int = 10
+    late_streak: int = 5
     history: int = 256
     tare_samples: int = 0
     predict_delay: bool = True
@@ -72,7 +76,7 @@ class LoopConfig:
         positive("rate_hz", self.rate_hz)
         if not self.force_ramp > 0:
             raise ConfigError(f"force_ramp must be > 0 N/s (inf for a step), got {self.force_ramp!r}")
-        for name in ("ft_max_missing", "overrun_streak", "history"):
+        for name in ("ft_max_missing", "overrun_streak", "late_streak", "history"):
             whole(name, getattr(self, name), 1)
         whole("tare_samples", self.tare_samples)
 
@@ -199,6 +203,10 @@ class ControlLoop:
         self._tau = np.zeros(n)
         self._no_alpha = np.zeros(n)
         self._alpha = self._no_alpha  #: α commanded last cycle, for the state prediction over an actuation delay
+        #: the α that went with each of the latest writes (row: write number mod ALPHAS_KEPT, tagged with it): the
+        #: prediction integrates the ones that act over the delay, not the latest commanded
+        self._alphas = np.zeros((ALPHAS_KEPT, n))
+        self._alpha_write = np.full(ALPHAS_KEPT, -1)
         self._stop: SafeStop | None = None
         #: the fault of a device or peer lost: no reset clears it, and run() returns once the drives are disabled
         self.fatal: Fault | None = None
@@ -518,12 +526,17 @@ class ControlLoop:
             self._alpha = np.zeros_like(js.q)
         f_ref = self._ramp.step(f_target, self.config.period)
         q, qd = js.q, js.qd
+        timing = self.robot.timing
+        if timing is not None and timing.streak >= self.config.late_streak:
+            self.safe_stop(FaultCode.COMMAND_LATE_STREAK, f"{timing.streak} torque commands in a row missed the tick "
+                           f"they were due at ({timing.late} late in all; measured delay {timing.delay} periods)",
+                           streak=timing.streak, late=timing.late, delay=timing.delay)
+            return None
         if self.robot.actuation_delay and self.config.predict_delay:
-            # the torque written now acts one period later: control the state it will meet there,
-            # predicted under the acceleration commanded last period (q̈ = α on the model)
-            T = self.config.period * self.robot.actuation_delay
-            q = q + T * qd + 0.5 * T * T * self._alpha
-            qd = qd + T * self._alpha
+            # the torque written now acts d periods later: control the state it will meet there, predicted
+            # under the acceleration of the writes that act on the way (q̈ = α on the model) — the ones the
+            # device applies, not the latest commanded: after a late command the one before it still acts
+            q, qd = self._predicted(q, qd)
             terms = self.controller.evaluate(q, qd)
         out = self.controller.step(q, qd, task.value, f_ref, terms, f_rate=task.rate)
         bad = np.flatnonzero(~np.isfinite(out.tau))
@@ -551,6 +564,20 @@ class ControlLoop:
         if self.robot.actuation_delay:  # the acceleration the clipped torque gives, for the prediction
             self._alpha = self._alpha + np.linalg.solve(terms.mass, clipped - out.tau)
         return out, clipped
+
+    def _predicted(self, q: Vec, qd: Vec) -> tuple[Vec, Vec]:
+        """The joint state at the tick the next write acts at (``Robot.actuation``), one period at a time under
+        the α of the write acting over each (zero for the holding torque, or a write no longer kept)."""
+        delay, acting = self.robot.actuation()
+        T = self.config.period
+        last = self.robot.writes
+        for ahead in range(acting, acting + delay):
+            w = min(ahead, last)  # the writes not yet acting are taken to act in turn; none beyond the latest
+            i = w % ALPHAS_KEPT
+            alpha = self._alphas[i] if w > 0 and self._alpha_write[i] == w else self._no_alpha
+            q = q + T * qd + 0.5 * T * T * alpha
+            qd = qd + T * alpha
+        return q, qd
 
     def _stopping(self, js: JointState | None, terms: TaskTerms | None) -> Vec | None:
         """The safe-stop torque; disables the drives once the arm is at rest — or at once when the
@@ -580,6 +607,9 @@ class ControlLoop:
             return
         try:
             self.robot.write(self._tau)
+            w = self.robot.writes  # the α that goes with this write, for the prediction of the cycles to come
+            self._alphas[w % ALPHAS_KEPT] = self._alpha
+            self._alpha_write[w % ALPHAS_KEPT] = w
         except BackendError as exc:
             self._backend_fault("torque write", exc)
             self._disable()

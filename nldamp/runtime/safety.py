@@ -38,6 +38,7 @@ class FaultCode(enum.StrEnum):
     TORQUE_LIMIT = "torque_limit"        #: the torque command stayed saturated too long
     FORCE_LIMIT = "force_limit"          #: contact force or moment above the limit
     OVERRUN_STREAK = "overrun_streak"    #: the loop missed its deadline too many times in a row
+    COMMAND_LATE_STREAK = "command_late_streak"  #: the device applied too many commands in a row a tick late
     BACKEND = "backend"                  #: a device reported a failure (EMCY, bus-off, heartbeat…)
     PEER_LOST = "peer_lost"              #: the simulator or another peer process disappeared
     COMMAND = "command"                  #: a stop was commanded (disable over Zenoh, …)

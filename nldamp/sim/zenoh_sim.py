@@ -10,8 +10,9 @@ sample for sample.
 
 Real time (``rate=``). The world advances with the wall clock and is the clock master, as a
 robot's controller box or a SYNC producer is: a thread ticks every period — advance the world to
-the tick's time k·T, publish the State there on ``sim/state``, then apply the latest torque command
-(Step, op STEP, on ``sim/torque``) for the coming period. A command answers the state it was
+the tick's time k·T, take the latest torque command (Step, op STEP, on ``sim/torque``) for the coming
+period, then publish the State at k·T on ``sim/state``, its seq that command's (0: none, the holding torque):
+the controller learns from it which of its commands acts from each tick. A command answers the state it was
 computed from (its time is the controller's, which :class:`~nldamp.clock.DeviceClock`
 keeps on the simulator's ticks), so it acts one period after that state, like a CiA 402 drive in
 cyclic synchronous torque; one that came too late for its tick is counted (``missed``). If no
@@ -148,7 +149,7 @@ class ZenohSim:
             self._command: Step | None = None  #: the latest torque command, applied at the next tick
             self._seq = 0  #: the holder's latest sequence number taken (its ENABLE's, then its commands')
             self._tick = self._tick_of(world.t)  #: the latest tick published
-            self._applied = 0  #: seq of the command applied over the current period (0: none yet)
+            self._applied = 0  #: seq of the command acting from the latest tick on (0: none, the holding torque)
             self._last_command = -math.inf  #: wall (self.clock) time it arrived
             self._published: dict[int, float] = {}  #: tick → when its state went out, for the response time
         self._queryable = session.declare_queryable(step_key(robot), self._on_query)
@@ -201,6 +202,7 @@ class ZenohSim:
             if self.realtime:  # the holding torque until the first command
                 self._enabled, self.holding = True, False
                 self._command, self._last_command, self._seq = None, self.clock.now(), step.seq
+                self._applied = 0  # the holding torque acts until the first command
             self._holder = step.lease
         elif step.op is Op.DISABLE:
             try:
@@ -369,16 +371,11 @@ class ZenohSim:
             with self._lock:
                 self._tick_advance(k * self.period)  # under the torque taken at the previous tick
                 self._expire()
-                payload = self._state(self._applied).encode()
-                self.stats.published += 1
-                self._tick = k
-                self._published[k] = self.clock.now()
-                for old in [j for j in self._published if j < k - 100]:  # unanswered ticks
-                    del self._published[old]
                 if self._enabled and not self.holding:
                     if now - self._last_command > self.hold_after:
                         self.holding = True
                         self.stats.holds += 1
+                        self._applied = 0
                         log.warning("no torque command for %.1f ms: holding the safe torque until the next "
                                     "enable", (now - self._last_command) * 1e3)
                     elif self._command is not None:
@@ -389,6 +386,14 @@ class ZenohSim:
                 if self.holding:
                     q, qd, _, _ = self.world.joint_state()
                     self.world.set_torque(np.clip(arm.gravity(q) - self.damping * qd, -self.tau_max, self.tau_max))
+                # the state at k·T (the torque set above acts from k·T on) says which command acts from this tick:
+                # the backend measures each command's delay from it (docs/zenoh.md, late commands)
+                payload = self._state(self._applied).encode()
+                self.stats.published += 1
+                self._tick = k
+                self._published[k] = self.clock.now()
+                for old in [j for j in self._published if j < k - 100]:  # unanswered ticks
+                    del self._published[old]
             self._state_pub.put(payload)
 
     def _tick_advance(self, t: float) -> None:

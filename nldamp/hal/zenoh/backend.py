@@ -19,8 +19,12 @@ than one reply, is a BackendError naming it.
 Real time (``realtime=True``, against ``nldamp sim --realtime``): the simulator is the clock
 master. Its published States tick a :class:`~nldamp.clock.DeviceClock` (``robot.clock``,
 which the loop must run on: ``clock=`` is not taken), reads return the latest one, each write puts
-one torque command, which the simulator applies at its next tick: ``actuation_delay`` is one
-period, as with CiA 402 drives on CAN. A simulator that stops publishing goes stale; the stale read
+one torque command stamped with the time of the state it answers, which the simulator applies at its
+next tick: ``actuation_delay`` is one period, as with CiA 402 drives on CAN. Each state says which
+command acts from its tick on: given ``period=`` (the tick), the robot measures the delay of each
+command and counts those that missed their tick (``robot.timing``), and the loop predicts over the
+delay measured, with the commands that do act (a late one is overtaken by the next, or acts a period late).
+A simulator that stops publishing goes stale; the stale read
 first gives its token ``GRACE`` to say whether it is gone (a killed process's token goes when its
 sockets close, after its states stopped). A state saying the lease has ended is a BackendError.
 
@@ -41,7 +45,7 @@ import zenoh
 
 from nldamp.clock import Clock, DeviceClock
 from nldamp.errors import BackendError, ConfigError, PeerLost, StaleData
-from nldamp.hal.base import ForceSensor, Robot
+from nldamp.hal.base import CommandTiming, ForceSensor, Robot
 from nldamp.hal.registry import check_options
 from nldamp.hal.zenoh.session import DEFAULT_ENDPOINT, open_session
 from nldamp.hal.zenoh.wire import (
@@ -93,6 +97,7 @@ class ZenohLink:
         self.users = 0  #: the robot and the sensor: closed when both are
         self.realtime = realtime
         self.latest: State | None = None  #: real time: the latest state published
+        self.answered: State | None = None  #: real time: the state the robot's latest read returned
         self.received = self.malformed = 0
         if realtime:
             self._states = session.declare_subscriber(state_key(robot), self._on_state)
@@ -126,12 +131,15 @@ class ZenohLink:
                                    f"within {timeout:g} s: is it running in real time (`nldamp sim --realtime`)?")
             time.sleep(0.005)
 
-    def put_torque(self, tau: Vec) -> None:
-        """One torque command, stamped with the time of the state it answers (the latest read)."""
+    def put_torque(self, tau: Vec) -> float:
+        """One torque command, stamped with the time of the state it answers — the one the robot's latest read
+        returned, not one that came since (the simulator applies it a period after its stamp); that time."""
         self._check_alive()
         self.seq = next_seq(self.seq)
-        answered = self.clock.now() if self.latest is None else self.latest.t
+        state = self.answered or self.latest
+        answered = self.clock.now() if state is None else state.t
         self._torque.put(Step(Op.STEP, self.seq, answered, tau, self.lease).encode())
+        return answered
 
     def latest_state(self) -> State:
         self._check_alive()
@@ -253,10 +261,20 @@ class ZenohLink:
 
 
 class ZenohRobot(Robot):
-    def __init__(self, link: ZenohLink, clock: Clock, max_age: float) -> None:
+    """``period`` [s] (real time): the simulator's tick, from which each command's delay is measured (``timing``:
+    every state says which command acts from its tick on); None: not measured, one period assumed."""
+
+    def __init__(self, link: ZenohLink, clock: Clock, max_age: float, period: float | None = None) -> None:
         super().__init__(link.n, clock, max_age)
         self.link = link
         self.actuation_delay = 1 if link.realtime else 0
+        self.period = period
+        if link.realtime and period is not None:
+            self.timing = CommandTiming(self.actuation_delay)
+
+    def _tick(self, t: float) -> int:
+        assert self.period is not None
+        return math.floor(t / self.period + 1e-6)  # as the simulator counts its ticks
 
     def read(self) -> JointState:
         """As :meth:`Robot.read`; a stale state names why (a dead simulator is PeerLost: see the module)."""
@@ -275,6 +293,9 @@ class ZenohRobot(Robot):
     def _read(self) -> JointState:
         if self.link.realtime:
             now = self.link.latest_state()
+            self.link.answered = now
+            if self.timing is not None:
+                self.timing.report(self._tick(now.t), now.seq)
             return JointState(now.q, now.qd, now.t, now.joint_seq)
         got = self.link.request(Op.STEP) or self.link.state
         if got is None:
@@ -283,7 +304,9 @@ class ZenohRobot(Robot):
 
     def _write(self, tau: Vec) -> None:
         if self.link.realtime:
-            self.link.put_torque(tau)
+            answered = self.link.put_torque(tau)
+            if self.timing is not None:
+                self.timing.sent(self.writes, self._tick(answered), self.link.seq)
         else:
             self.link.pending = tau.copy()  # goes with the next request, applied from the world's time now
 
@@ -337,14 +360,15 @@ def _release(link: ZenohLink) -> None:
 
 class ZenohBackend:
     """``open(clock=…, connect=DEFAULT_ENDPOINT, robot="arm", n_joints=3, timeout=1.0, max_age=…,
-    zenoh_config=None, session=None, realtime=False)`` → (ZenohRobot, ZenohForceSensor); ``session`` hands in an
+    zenoh_config=None, session=None, realtime=False, period=None)`` → (ZenohRobot, ZenohForceSensor); ``period``:
+    the simulator's tick in real time, for the delay of each command (:class:`ZenohRobot`); ``session`` hands in an
     open Zenoh session the caller owns (tests), else one is opened (loopback only unless a Zenoh
     config file is given)."""
 
     @classmethod
     def open(cls, **options: Any) -> tuple[ZenohRobot, ZenohForceSensor]:
         known = {"clock", "connect", "robot", "n_joints", "timeout", "max_age", "zenoh_config", "session",
-                 "realtime"}
+                 "realtime", "period"}
         check_options("Zenoh", options, known)
         clock = options.get("clock")
         realtime = bool(options.get("realtime", False))
@@ -376,4 +400,8 @@ class ZenohBackend:
             raise
         link.users = 2
         max_age = float(options.get("max_age", math.inf))
-        return ZenohRobot(link, clock, max_age), ZenohForceSensor(link, clock, max_age)
+        period = options.get("period")
+        if period is not None and not float(period) > 0:
+            raise ConfigError(f"period must be > 0 s, got {period!r}")
+        return (ZenohRobot(link, clock, max_age, None if period is None else float(period)),
+                ZenohForceSensor(link, clock, max_age))

@@ -26,7 +26,7 @@ holding torque; brakes off; takes the arm's lease), ``DISABLE`` (brakes on; give
 to see who answers before it starts). Sequence numbers wrap after 2³² − 1 to 1 (:func:`next_seq`).
 
 State reply (``MAGIC_STATE``, version 2): u8 magic, u8 version, u8 flags, u8 n, u32 seq (the
-request's; in real time the latest torque command applied, 0 before the first),
+request's; in real time the torque command acting from the state's tick on, 0: none, the holding torque),
 u64 joint sample sequence, f64 t [s], f64 q[n] [rad], f64 q̇[n] [rad/s], u64 sensor sequence, f64 F/T
 in the sensor frame [6] (N, N m); flags bit 0: the F/T sample is valid (bit clear: lost, the six
 values are NaN); bit 1: the simulator holds its safe torque (commands stopped) and takes none; bit 2:
