@@ -23,6 +23,7 @@ import contextlib
 import logging
 import math
 import socket
+from collections import deque
 from typing import Any
 
 import can
@@ -30,7 +31,7 @@ import numpy as np
 
 from nldamp.clock import Clock
 from nldamp.errors import BackendError, ConfigError, SensorFault, StaleData
-from nldamp.hal.base import ForceSensor, Robot
+from nldamp.hal.base import CommandTiming, ForceSensor, Robot
 from nldamp.hal.can.ati import ati_gauges_saturated, ati_status_errors
 from nldamp.hal.can.busplan import Bus, BusPlan
 from nldamp.hal.can.canopen301 import NmtCommand
@@ -60,7 +61,18 @@ class _Buses:
                 bus.shutdown()
 
 
+#: RPDOs remembered for matching the drives' torque feedback (one a period; a few periods of delay are plenty)
+RPDOS_KEPT = 8
+
+
 class CanRobot(Robot):
+    """The drives as a robot. An RPDO that misses its SYNC is counted from the drives' feedback: the TPDO1 of
+    SYNC k carries the torque each drive applied over the period before it (0x6077), which is the RPDO sent after
+    SYNC k − 2 when that came in time; one older says it did not (``timing``, a period after the fact: PDOs carry
+    no cycle number, and the master, which sends the SYNC after its RPDOs, cannot see a drive take one late). This
+    needs a drive whose 0x6077 is the torque it was commanded (as the simulated drives'); a measured one never
+    matches what was sent, and nothing is counted."""
+
     actuation_delay = 1  #: an RPDO is applied at the SYNC after the one whose TPDOs it answers
 
     def __init__(self, master: CanMaster, clock: Clock, max_age: float, buses: _Buses,
@@ -70,10 +82,13 @@ class CanRobot(Robot):
         self.drives = drives  #: what each drive reported at set-up
         self.plan = plan
         self._buses = buses
+        self.timing = CommandTiming(self.actuation_delay)
+        self._rpdos: deque[tuple[int, list[int]]] = deque(maxlen=RPDOS_KEPT)  #: (write number, ‰ per drive)
 
     def _read(self) -> JointState:
         if self.master.due:
             self.master.exchange()
+            self._feedback()
         elif self.master.fault is not None:
             raise self.master.fault
         q, qd, tau, stamp, seq = self.master.joint_arrays()
@@ -85,7 +100,26 @@ class CanRobot(Robot):
     def _write(self, tau: Vec) -> None:
         if self.master.fault is not None:
             raise self.master.fault
-        self.master.send_torques(tau, Command.ENABLE_OPERATION)
+        sent = self.master.send_torques(tau, Command.ENABLE_OPERATION)
+        self._rpdos.append((self.writes, sent))
+        assert self.timing is not None
+        self.timing.sent(self.writes, self.master.seq, self.writes)  # answers this exchange's SYNC
+
+    def _feedback(self) -> None:
+        """Which write the drives applied over the period from the previous SYNC, for ``timing``: drive by drive
+        the newest write whose torque it reports (an equal torque of a newer one is the same torque), the oldest
+        of those (an RPDO late to one drive is late); nothing when a drive's TPDO1 is missing or matches no write
+        kept (the holding torque, a drive that reports a measured torque)."""
+        applied = self.master.torques_applied()
+        if applied is None or self.timing is None:
+            return
+        acting = []
+        for j, pm in enumerate(applied):
+            write = next((w for w, sent in reversed(self._rpdos) if sent[j] == pm), None)
+            if write is None:
+                return
+            acting.append(write)
+        self.timing.report(self.master.seq - 1, min(acting), current=False)
 
     def _enable(self, hold: Vec) -> None:
         """Walk every drive to operation enabled, one controlword per period, the holding torque

@@ -368,17 +368,27 @@ class CanMaster:
             d.controlword = cw
             self._send(self.buses[d.bus], to_message(encode_rpdo1(d.node, cw, pm)))
 
-    def send_torques(self, tau: np.ndarray, controlword: int) -> None:
-        """RPDO1 with ``controlword`` and the joint torques ``tau`` [N m] (clamped per joint);
-        raises the latched fault instead (also one latched by a failed send on the way)."""
+    def send_torques(self, tau: np.ndarray, controlword: int) -> list[int]:
+        """RPDO1 with ``controlword`` and the joint torques ``tau`` [N m] (clamped per joint); the torques sent [‰],
+        drive by drive; raises the latched fault instead (also one latched by a failed send on the way)."""
+        sent = []
         for d in self.drives:
             if self.fault is not None:
                 raise self.fault
             pm = torque_to_permille(float(tau[d.joint]), d.scale, limit=d.limit)
             d.controlword = controlword
             self._send(self.buses[d.bus], to_message(encode_rpdo1(d.node, controlword, pm)))
+            sent.append(pm)
         if self.fault is not None:
             raise self.fault
+        return sent
+
+    def torques_applied(self) -> list[int] | None:
+        """The torque [‰] each drive says it applied over the period that ended at this exchange's SYNC (its
+        TPDO1's 0x6077), drive by drive; None unless every drive's TPDO1 of this exchange came."""
+        if any(d.seq1 != self.seq for d in self.drives):
+            return None
+        return [d.torque for d in self.drives]
 
     def nmt(self, command: NmtCommand) -> None:
         for d in self.drives:

@@ -299,6 +299,14 @@ class SimCanDevices:
         if isinstance(self.clock, SyncClock):
             self.clock.advance(arm.period)
         arm.on_sync(self, self._seq)  # time passes for the world whatever the NMT states
+        if self.faults.late_rpdos:  # late RPDOs reach their drives once this SYNC has latched (on every bus)
+            arm.after_cycle(self._late_rpdos)
+
+    def _late_rpdos(self) -> None:
+        for node, frame in self.faults.take_late_rpdos():
+            for d in self.drives:
+                if d.node == node and (pdo := d.rpdo_ids().get(frame.can_id)) is not None:
+                    d.on_rpdo(pdo, frame)
 
     def _to_drives(self, frame: Frame) -> bool:
         """An SDO request or RPDO to a drive on this bus (False: none of theirs)."""
@@ -315,6 +323,8 @@ class SimCanDevices:
             elif cid in (rpdos := d.rpdo_ids()):
                 self.stats.rpdos += 1
                 taken = True
+                if self.faults.rpdo_late(d.node, frame, self._seq):
+                    continue  # injected: it reaches the drive after the next SYNC
                 if not d.on_rpdo(rpdos[cid], frame):
                     if d.nmt is NmtState.OPERATIONAL:
                         self.stats.malformed += 1

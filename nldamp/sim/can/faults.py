@@ -30,6 +30,8 @@ FAULT_KINDS: dict[str, str] = {
     "drop_tpdo": "node, count=1, pdo=None (1, 2 or None for both): the TPDOs of the next `count` SYNCs are not sent",
     "late_tpdo": "node, count=1, pdo=None, delay=None: the TPDOs of the next `count` SYNCs are held and sent "
                  "`delay` [s] later on the devices' clock, or (delay None) just before the next SYNC's TPDOs",
+    "late_rpdo": "node, count=1: the RPDOs to the drive in the next `count` cycles reach it just after the next "
+                 "SYNC has latched (a period late): the one after overtakes it if that comes in time",
     "bad_dlc": "node, count=1, pdo=1, dlc=None (default: one byte short): the TPDO of the next `count` SYNCs "
                "is sent with a wrong DLC",
     "unknown_id": "count=1, can_id=0x1FF (TPDO1 of node 127), dlc=8: frames with an ID no device of the arm uses",
@@ -46,7 +48,7 @@ _PARAMETERS = {"emcy": {"code", "fault", "persist"}, "drop_tpdo": {"pdo"}, "late
                "bad_dlc": {"pdo", "dlc"}, "unknown_id": {"can_id", "dlc"}, "bus_error": {"error"},
                "ati_status": {"bits"}}
 #: the kinds that act on one drive (they need its node)
-DRIVE_FAULTS = frozenset({"emcy", "heartbeat_stop", "drop_tpdo", "late_tpdo", "bad_dlc", "reboot"})
+DRIVE_FAULTS = frozenset({"emcy", "heartbeat_stop", "drop_tpdo", "late_tpdo", "late_rpdo", "bad_dlc", "reboot"})
 
 
 @dataclass(frozen=True)
@@ -179,6 +181,7 @@ class FaultInjector:
         self._scheduled: list[tuple[float, str, Callable[[], None]]] = []  #: (device time, name, action)
         self.active: list[_Active] = []
         self.late: list[tuple[float | None, Frame]] = []  #: (when due, or None: before the next TPDOs; frame)
+        self.late_rpdos: list[tuple[int, Frame]] = []  #: (node, RPDO) held until the next SYNC has latched
 
     # ---------------------------------------------------------------- queued from any thread
 
@@ -273,6 +276,19 @@ class FaultInjector:
                 return None
         return frame
 
+    def rpdo_late(self, node: int, frame: Frame, seq: int) -> bool:
+        """Whether the RPDO ``frame`` to ``node`` in the cycle of SYNC ``seq`` is held as late (then it waits in
+        :attr:`late_rpdos` for :meth:`take_late_rpdos` after the next SYNC's latch)."""
+        for f in self.active:
+            if f.kind == "late_rpdo" and f.hits(node, 1, seq):
+                self.late_rpdos.append((node, frame))
+                return True
+        return False
+
+    def take_late_rpdos(self) -> list[tuple[int, Frame]]:
+        held, self.late_rpdos = self.late_rpdos, []
+        return held
+
     def heartbeat_allowed(self, node: int) -> bool:
         for f in self.active:
             if f.kind == "heartbeat_stop" and f.node == node and (f.remaining is None or f.remaining > 0):
@@ -296,6 +312,8 @@ class FaultInjector:
             self._drive(f.node).on_nmt(NmtCommand.RESET_NODE)
         elif f.kind == "heartbeat_stop":
             self.active.append(_Active(f.kind, f.node, f.count))
+        elif f.kind == "late_rpdo":
+            self.active.append(_Active(f.kind, f.node, n))
         elif f.kind in ("drop_tpdo", "late_tpdo"):
             self.active.append(_Active(f.kind, f.node, n, pdo=f.pdo, delay=f.delay))
         elif f.kind == "bad_dlc":
