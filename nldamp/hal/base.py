@@ -106,14 +106,11 @@ class CommandTiming:
         self.current = False  #: that tick is the latest state's (the device tells of the period now beginning)
         self._newest = 0  #: the newest write seen acting
         self._sent: OrderedDict[int, tuple[int, int]] = OrderedDict()  #: tag → (write number, tick answered)
-        self._due: dict[int, int] = {}  #: tick answered → write number
 
     def sent(self, write: int, tick: int, tag: int) -> None:
         self._sent[tag] = (write, tick)
-        self._due[tick] = write
         while len(self._sent) > SENT_KEPT:
-            _, (_, old) = self._sent.popitem(last=False)
-            self._due.pop(old, None)
+            self._sent.popitem(last=False)
 
     def write_of(self, tag: int) -> int | None:
         """The write number of the command the device knows as ``tag`` (None: not one of the commands kept)."""
@@ -134,9 +131,11 @@ class CommandTiming:
             if 0 < tick - got[1] <= MAX_DELAY:
                 self.delay = tick - got[1]  # a command starts acting: its delay
         self.acting = write
-        due = self._due.get(tick - self.nominal)
+        # the newest command due by this tick: a cycle the loop skipped (no command answering its state) leaves
+        # the one before it due, which is no late command
+        due = next((w for w, answered in reversed(self._sent.values()) if answered <= tick - self.nominal), None)
         if due is None:
-            return  # no command answered that state (the loop held, or skipped the cycle): nothing was late
+            return  # no command due yet (the holding torque until the first)
         if write < due:
             self.late += 1
             self.streak += 1
