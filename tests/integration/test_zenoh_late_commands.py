@@ -16,6 +16,7 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import pytest
 
+from nldamp.errors import ConfigError
 from nldamp.hal import registry
 from nldamp.hal.zenoh.backend import ZenohRobot
 from nldamp.sim.scenario import Scenario
@@ -132,3 +133,9 @@ def test_each_command_acts_at_the_tick_both_sides_say(stepped: tuple[TickGate, S
         (10, 3, 0, 1), (11, 3, 0, 1),
     ]
     assert sim.stats.missed == timing.late == 3  # the simulator counted the same ticks
+
+
+@pytest.mark.parametrize("period", [0.0, -1e-3, float("nan"), "1ms"])
+def test_a_bad_tick_is_refused_before_anything_opens(period: object) -> None:
+    with pytest.raises(ConfigError, match="period must be > 0 s"):
+        registry.get("zenoh").open(realtime=True, connect="tcp/127.0.0.1:9", period=period)

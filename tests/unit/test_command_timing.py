@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+from nldamp.clock import LockstepClock
 from nldamp.hal.base import CommandTiming
+from nldamp.hal.sim import SimRobot
+from nldamp.sim.plant import Plant
+from nldamp.sim.scenario import Scenario
+from nldamp.sim.world import SimWorld
 
 
 def _timing(*sent: tuple[int, int]) -> CommandTiming:
@@ -57,3 +62,13 @@ def test_the_holding_torque_after_the_enable_is_no_command_of_ours() -> None:
     t = _timing((1, 1))
     t.report(2, 0)  # write 1 missed its tick: the hold still acts
     assert (t.acting, t.late, t.streak) == (0, 1, 1)
+
+
+def test_a_device_that_does_not_say_gets_the_nominal_delay_and_the_latest_writes() -> None:
+    sc = Scenario()
+    robot = SimRobot(SimWorld(Plant(sc.arm, sc.workpiece, sc.q0, dt=sc.plant_dt)), LockstepClock(), actuation_delay=1)
+    assert robot.timing is None and robot.actuation() == (1, 0)  # the holding torque acts
+    robot.enable()
+    for _ in range(3):
+        robot.write(sc.arm.gravity(sc.q0))
+    assert robot.writes == 3 and robot.actuation() == (1, 3)

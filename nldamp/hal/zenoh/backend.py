@@ -383,6 +383,10 @@ class ZenohBackend:
         timeout = float(options.get("timeout", 1.0))
         if not timeout > 0:
             raise ConfigError(f"timeout must be > 0 s, got {timeout!r}")
+        period = options.get("period")
+        if period is not None and not (isinstance(period, int | float) and math.isfinite(period) and period > 0):
+            raise ConfigError(f"period must be > 0 s (the simulator's tick), got {period!r}")
+        period = None if period is None else float(period)
         given = options.get("session")
         own = given is None
         config_file = options.get("zenoh_config")  # its own endpoints, unless connect= is given too
@@ -400,8 +404,5 @@ class ZenohBackend:
             raise
         link.users = 2
         max_age = float(options.get("max_age", math.inf))
-        period = options.get("period")
-        if period is not None and not float(period) > 0:
-            raise ConfigError(f"period must be > 0 s, got {period!r}")
-        return (ZenohRobot(link, clock, max_age, None if period is None else float(period)),
+        return (ZenohRobot(link, clock, max_age, period),
                 ZenohForceSensor(link, clock, max_age))
