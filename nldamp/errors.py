@@ -8,8 +8,13 @@ class NldampError(Exception):
 class ConfigError(NldampError, ValueError):
     """A parameter, gain or option is invalid; raised before anything moves.
 
-    The message names the parameter, the bad value and what is allowed.
+    The message names the parameter, the bad value and what is allowed; ``param``, when one parameter is at fault,
+    is its name as the raiser knows it (``"gap"``, ``"kv"``), which a config file maps to its own key.
     """
+
+    def __init__(self, message: str, param: str | None = None) -> None:
+        super().__init__(message)
+        self.param = param
 
 
 class ModelError(NldampError):

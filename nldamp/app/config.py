@@ -17,13 +17,16 @@ import json
 import math
 import os
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from nldamp.app.build import paper_limits
 from nldamp.app.config_arm import UrdfArm, spatial_errors, urdf_arm, urdf_joints
-from nldamp.app.config_keys import Key, show, table
+from nldamp.app.config_keys import Key, check, keyed, show, table
 from nldamp.app.spec import (
     BACKENDS,
     LOG_LEVELS,
@@ -51,8 +54,8 @@ from nldamp.hal.can.config import EXAMPLE_SCALE
 from nldamp.hal.can.frame import INT16_MAX
 from nldamp.hal.can.scaling import JointScale
 from nldamp.hal.zenoh.session import is_loopback
-from nldamp.hal.zenoh.wire import key
-from nldamp.runtime.safety import DIRECTION_CONE, OVERSHOOT_MARGIN
+from nldamp.hal.zenoh.wire import MAX_ROBOT_ID, check_robot_id
+from nldamp.runtime.safety import DIRECTION_CONE, OVERSHOOT_MARGIN, stop_problem
 from nldamp.sim.scenario import Scenario, periods
 
 MAX_JOINTS = 12
@@ -74,7 +77,8 @@ _PAPER_JOINTS = [{"name": name, "mass": m, "length": ln} for name, m, ln in zip(
 JOINT: dict[str, Key] = {
     "name": Key("str", None, "how errors and logs name the joint", max_len=64),
     "mass": Key("float", None, "arm = paper: point mass at the end of the link [kg] (the simulated arm; the "
-                "controller's with model = planar)", low=0, above=True, high=1e4, required=True),
+                "controller's with model = planar): at least 0.1 kg, a link that carries a drive", low=0.1, high=1e4,
+                required=True),
     "length": Key("float", None, "arm = paper: link length [m]", low=0, above=True, high=10.0, required=True),
     "node": Key("int", None, "CiA 402 node id of the joint's drive (default: the joint's number)", low=1, high=127),
     "bus": Key("int", 0, "bus index of the drive: an index into can.channels", low=0, high=MAX_BUSES - 1),
@@ -103,7 +107,7 @@ JOINT: dict[str, Key] = {
 
 SCHEMA: dict[str, dict[str, Key]] = {
     "robot": {
-        "id": Key("str", "arm", "robot id: one segment of the Zenoh key expressions", max_len=64),
+        "id": Key("str", "arm", "robot id: one segment of the Zenoh key expressions", max_len=MAX_ROBOT_ID),
         "arm": Key("str", "paper", "paper: the planar arm of the joints' masses and lengths (the paper's task); "
                    "ur5, panda: a named URDF arm in SE(3) on a table (docs/se3.md); urdf: the SE(3) arm of the file "
                    "urdf at tool_frame", choices=ROBOT_ARMS),
@@ -273,6 +277,42 @@ def _spec(values: dict[str, dict[str, Any]]) -> RunSpec:
         logging=LoggingSpec(values["logging"]["level"]))
 
 
+#: the config keys that flags set too, each held by a RunSpec as ``spec.<table>.<key>``: :func:`spec_problems` checks
+#: them against their Key
+_SPEC_KEYS = ("robot.id", "robot.gravity", "backend.seed", "can.channels", "can.bitrate", "can.sensor_bus",
+              "can.ati_base", "can.response_timeout", *(f"controller.{g}" for g in ("ka", "kv", "alpha", "sigma",
+              "horizon")), "task.force", "task.gap", "task.stiffness", "task.duration", "loop.rate", "loop.cpu",
+              "telemetry.every")
+
+
+def spec_problems(spec: RunSpec, names: Mapping[str, str] | None = None) -> list[str]:
+    """What of ``spec`` the config file's keys would refuse (:data:`SCHEMA`: their types and bounds), each named
+    ``names[key]`` (a flag) or by its key: a run from flags is bounded as a file is."""
+    names = names or {}
+    problems = []
+    for where in _SPEC_KEYS:
+        section, name = where.split(".")
+        value = getattr(getattr(spec, section), name)
+        if value is None:
+            continue  # optional, not given
+        k = SCHEMA[section][name]
+        if isinstance(value, tuple):
+            value = list(value)
+        if k.kind == "int" and isinstance(value, float) and value.is_integer():
+            value = int(value)  # (a flag's number of a whole quantity, e.g. a bit rate)
+        problem = check(f"{names[where]} ({where})" if where in names else where, k, value, spec.robot.n_joints)
+        if problem:
+            problems.append(problem)
+    if spec.backend.kind == "can":
+        for i, node in enumerate(spec.can.nodes):
+            where = f"robot.joints[{i}].node"
+            problem = check(f"{names['robot.joints.node']} ({where})" if "robot.joints.node" in names else where,
+                            JOINT["node"], node, spec.robot.n_joints)
+            if problem:
+                problems.append(problem)
+    return problems
+
+
 def _spec_can(values: dict[str, dict[str, Any]]) -> CanSpec:
     c = values["can"]
     return CanSpec(c["interface"], tuple(c["channels"]))
@@ -323,96 +363,102 @@ def parse(data: dict[str, Any], source: str = "<config>") -> RunConfig:
     urdf = urdf_arm(robot_values, robot, errors)
     spatial = robot_values["arm"] != "paper"
     joints = _joints(given_joints, errors, urdf)
-    n = len(joints)
     values: dict[str, dict[str, Any]] = {"robot": robot_values}
-    task = data.get("task")
-    task = task if isinstance(task, dict) else {}
     for section, keys in SCHEMA.items():
         if section != "robot":
             given = data.get(section, {})
             # an SE(3) arm: the start pose its own (arm = urdf: the file's, required), no planar direction
             defaults = {"q0": urdf.q0 if urdf else None, "direction": None} if spatial and section == "task" else {}
-            values[section] = table(section, keys, given if isinstance(given, dict) else {}, n, defaults, errors)
+            values[section] = table(section, keys, given if isinstance(given, dict) else {}, len(joints), defaults,
+                                    errors)
     values["robot"]["joints"] = joints
-    bad = {e.split(":")[0].split("[")[0] for e in errors}  # keys already wrong: no cross-checks on them
-
-    def ok(*keys: str) -> bool:
-        return not any(k in bad for k in keys)
-
-    joints = values["robot"]["joints"]
-    if spatial:
-        direction = values["task"]["direction"]
-        if ok("task.direction") and direction is not None and (len(direction) != 3 or not any(direction)):
-            errors.append(f"task.direction: an SE(3) arm's is the table's inward normal (x, y, z) in the base frame, "
-                          f"not all 0 (docs/se3.md), got {show(direction)}")
-        if urdf is not None and urdf.q0 is None and "q0" not in task:
-            errors.append(f"task.q0: missing: arm = \"urdf\" starts at the file's pose, one angle [rad] per joint "
-                          f"({urdf.arm.n_joints})")
-    elif ok("task.direction") and len(values["task"]["direction"]) != 2:
-        errors.append(f"task.direction: the planar arm's F_r direction is (x, y) in the base frame, got "
-                      f"{show(values['task']['direction'])}")
-    if not spatial and len(joints) != len(_PAPER.q0) and "q0" not in task:
-        errors.append(f"task.q0: the paper's start pose is for 3 joints, the robot has {len(joints)}: give its start "
-                      f"pose, one angle [rad] per joint")
-    if ok("robot.joints"):
-        for i, j in enumerate(joints):
-            if j["q_min"] >= j["q_max"]:
-                errors.append(f"robot.joints[{i}].q_min = {j['q_min']!r} is not below q_max = {j['q_max']!r}")
-        for what in ("name", "node"):
-            given = [j[what] for j in joints if j[what] is not None]
-            twice = sorted({x for x in given if given.count(x) > 1}, key=str)
-            if twice:
-                errors.append(f"robot.joints: two joints have the {what} {', '.join(map(repr, twice))}: each needs "
-                              f"its own")
-        channels = values["can"]["channels"]
-        if ok("can.channels") and values["backend"]["kind"] == "can":
-            for i, j in enumerate(joints):
-                if j["bus"] >= len(channels):
-                    errors.append(f"robot.joints[{i}].bus = {j['bus']}: can.channels has {len(channels)} bus(es), "
-                                  f"0..{len(channels) - 1}")
-    if ok("robot.model", "robot.urdf") and values["robot"]["model"] == "urdf" and not values["robot"]["urdf"]:
-        errors.append("robot.urdf: model = urdf needs the URDF file's path")
-    if ok("backend.kind", "loop.lockstep", "can.interface", "can.channels") and values["backend"]["kind"] == "can" \
-            and values["loop"]["lockstep"] is True and not _spec_can(values).virtual:
-        errors.append("loop.lockstep: a real CAN bus runs in real time; lockstep (time moved by the master) is for "
-                      "simulated devices on virtual buses (can.interface = \"virtual\", or socketcan vcan*): set it "
-                      "false")
-    tel = values["telemetry"]
-    if tel["enabled"] is True and not tel["listen"] and not values["zenoh"]["config"]:
-        errors.append("telemetry.enabled: needs telemetry.listen (a loopback endpoint) or zenoh.config (a router)")
-    if tel["enabled"] is True and isinstance(tel["listen"], str) and tel["listen"] and not is_loopback(tel["listen"]):
-        errors.append(f"telemetry.listen: {tel['listen']!r} is not a loopback endpoint (tcp/127.0.0.1:PORT); other "
-                      f"networks go through zenoh.config")
-    zc = values["zenoh"]["config"]
-    if ok("zenoh.config") and zc and not Path(zc).is_file():
-        errors.append(f"zenoh.config: no file {zc!r}")
+    # the keys the file set, by their dotted name (a cross-check's error is headed by the one it is about)
+    set_keys = {f"{t}.{k}" for t, table_ in data.items() if isinstance(table_, dict) for k in table_}
+    errors += _cross_errors(values, errors, urdf, set_keys)
     if not errors:
-        errors += _build_errors(values)
+        errors += _build_errors(values, set_keys)
     if errors:
         raise ConfigError(f"{source}: {len(errors)} problem{'s' if len(errors) > 1 else ''}:\n  " + "\n  ".join(errors))
     return RunConfig(values, source)
 
 
-def _build_errors(values: dict[str, dict[str, Any]]) -> list[str]:
-    """What the run would refuse although every key is well-formed: build what it builds, devices aside."""
+def _cross_errors(values: dict[str, dict[str, Any]], errors: list[str], urdf: UrdfArm | None,
+                  set_keys: set[str]) -> list[str]:
+    """What the keys say together, each problem under the key it is about; none on a key already wrong."""
+    bad = {e.split(":")[0].split("[")[0] for e in errors}
+    found: list[str] = []
+
+    def ok(*keys: str) -> bool:
+        return not any(k in bad for k in keys)
+
+    joints = values["robot"]["joints"]
+    direction = values["task"]["direction"]
+    if values["robot"]["arm"] != "paper":
+        if ok("task.direction") and direction is not None and (len(direction) != 3 or not any(direction)):
+            found.append(f"task.direction: an SE(3) arm's is the table's inward normal (x, y, z) in the base frame, "
+                         f"not all 0 (docs/se3.md), got {show(direction)}")
+        if urdf is not None and urdf.q0 is None and "task.q0" not in set_keys:
+            found.append(f"task.q0: missing: arm = \"urdf\" starts at the file's pose, one angle [rad] per joint "
+                         f"({urdf.arm.n_joints})")
+    else:
+        if ok("task.direction") and len(direction) != 2:
+            found.append(f"task.direction: the planar arm's F_r direction is (x, y) in the base frame, got "
+                         f"{show(direction)}")
+        if len(joints) != len(_PAPER.q0) and "task.q0" not in set_keys:
+            found.append(f"task.q0: the paper's start pose is for 3 joints, the robot has {len(joints)}: give its "
+                         f"start pose, one angle [rad] per joint")
+    if ok("robot.joints"):
+        for i, j in enumerate(joints):
+            if j["q_min"] >= j["q_max"]:
+                found.append(f"robot.joints[{i}].q_min = {j['q_min']!r} is not below q_max = {j['q_max']!r}")
+        for what in ("name", "node"):
+            given = [j[what] for j in joints if j[what] is not None]
+            twice = sorted({x for x in given if given.count(x) > 1}, key=str)
+            if twice:
+                found.append(f"robot.joints: two joints have the {what} {', '.join(map(repr, twice))}: each needs "
+                             f"its own")
+        channels = values["can"]["channels"]
+        if ok("can.channels") and values["backend"]["kind"] == "can":
+            for i, j in enumerate(joints):
+                if j["bus"] >= len(channels):
+                    found.append(f"robot.joints[{i}].bus = {j['bus']}: can.channels has {len(channels)} bus(es), "
+                                 f"0..{len(channels) - 1}")
+    if ok("robot.model", "robot.urdf") and values["robot"]["model"] == "urdf" and not values["robot"]["urdf"]:
+        found.append("robot.urdf: model = urdf needs the URDF file's path")
+    if ok("backend.kind", "loop.lockstep", "can.interface", "can.channels") and values["backend"]["kind"] == "can" \
+            and values["loop"]["lockstep"] is True and not _spec_can(values).virtual:
+        found.append("loop.lockstep: a real CAN bus runs in real time; lockstep (time moved by the master) is for "
+                     "simulated devices on virtual buses (can.interface = \"virtual\", or socketcan vcan*): set it "
+                     "false")
+    tel, zc = values["telemetry"], values["zenoh"]["config"]
+    if tel["enabled"] is True and not tel["listen"] and not zc:
+        found.append("telemetry.enabled: needs telemetry.listen (a loopback endpoint) or zenoh.config (a router)")
+    if tel["enabled"] is True and isinstance(tel["listen"], str) and tel["listen"] and not is_loopback(tel["listen"]):
+        found.append(f"telemetry.listen: {tel['listen']!r} is not a loopback endpoint (tcp/127.0.0.1:PORT); other "
+                     f"networks go through zenoh.config")
+    if ok("zenoh.config") and zc and not Path(zc).is_file():
+        found.append(f"zenoh.config: no file {zc!r}")
+    return found
+
+
+def _build_errors(values: dict[str, dict[str, Any]], set_keys: set[str]) -> list[str]:
+    """What the run would refuse although every key is well-formed: build what it builds, devices aside; each
+    problem under the key of the parameter it names (:func:`~nldamp.app.config_keys.keyed`)."""
     errors: list[str] = []
     ctrl = values["controller"]
     try:
-        key(values["robot"]["id"], "telemetry")
+        check_robot_id(values["robot"]["id"])
     except ConfigError as exc:
-        errors.append(f"robot.id: {exc}")
+        return [f"robot.id: {exc}"]  # (no spec holds such an id)
     if ctrl["horizon"] is not None and PRESETS[ctrl["preset"]].damping.horizon is None:
-        errors.append(f"controller.horizon: a gain of the improved law, not of preset {ctrl['preset']!r}; "
-                      "set controller.preset = \"improved\" or drop it")
-        return errors  # (no spec holds such a law)
+        return [f"controller.horizon: a gain of the improved law, not of preset {ctrl['preset']!r}; "
+                "set controller.preset = \"improved\" or drop it"]  # (no spec holds such a law)
     try:
         spec = _spec(values)
     except ConfigError as exc:
-        return [*errors, f"robot/sensor: {exc}"]
-    if spec.robot.spatial:
-        errors += spatial_errors(spec)
-    else:
-        errors += _planar_errors(spec)
+        return [keyed(exc, "sensor", set_keys)]
+    errors += spec_problems(spec)  # (the flags' check: here every key has passed its own already)
+    errors += spatial_errors(spec, set_keys) if spec.robot.spatial else _planar_errors(spec, set_keys)
     for i, (q, j) in enumerate(zip(values["task"]["q0"], values["robot"]["joints"], strict=True)):
         if not j["q_min"] < q < j["q_max"]:
             errors.append(f"task.q0[{i}] = {q!r} is outside robot.joints[{i}]'s range ({j['q_min']!r}, "
@@ -429,7 +475,7 @@ def _build_errors(values: dict[str, dict[str, Any]]) -> list[str]:
         try:
             spec.limits.safety_limits(spec.robot.n_joints)
         except ConfigError as exc:
-            errors.append(f"robot.joints: {exc}")
+            errors.append(keyed(exc, "limits", set_keys))
     if spec.backend.kind == "can":
         try:
             spec.can_config(1.0 / values["loop"]["rate"]).plan(spec.can.buses(), allow_overload=spec.can.allow_overload)
@@ -438,26 +484,34 @@ def _build_errors(values: dict[str, dict[str, Any]]) -> list[str]:
     return errors
 
 
-def _planar_errors(spec: RunSpec) -> list[str]:
-    """What the planar arm's run would refuse: its scenario, rate and force against its limits."""
+def _planar_errors(spec: RunSpec, set_keys: set[str]) -> list[str]:
+    """What the planar arm's run would refuse: its law, scenario, rate, safe stop and force against its limits."""
     errors: list[str] = []
     try:
         spec.controller.law()
     except ConfigError as exc:
-        errors.append(f"controller: {exc}")
+        errors.append(keyed(exc, "controller", set_keys))
     try:
         scenario = spec.scenario()
     except ConfigError as exc:
-        errors.append(f"task: {exc}")
-    else:
-        try:
-            periods(scenario, spec.loop.rate)
-        except ConfigError as exc:
-            errors.append(f"loop.rate: {exc}")
-        if spec.limits is not None:
-            problem = spec.limits.safety_limits(spec.robot.n_joints).reference_problem(scenario.f_ref)
-            if problem:
-                errors.append(f"task.force: {problem}")
+        errors.append(keyed(exc, "task", set_keys))
+        return errors
+    try:
+        period, _ = periods(scenario, spec.loop.rate)
+    except ConfigError as exc:
+        errors.append(keyed(exc, "loop.rate", set_keys))
+        return errors
+    try:
+        limits = None if spec.limits is None else spec.limits.safety_limits(spec.robot.n_joints)
+    except ConfigError:
+        limits = None  # (its error is _build_errors')
+    if limits is not None:
+        problem = limits.reference_problem(scenario.f_ref)
+        if problem:
+            errors.append(f"task.force: {problem}")
+        problem = stop_problem(scenario.arm, np.array(scenario.q0), limits.stop_damping, period)
+        if problem:
+            errors.append(problem)
     return errors
 
 

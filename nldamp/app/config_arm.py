@@ -4,12 +4,13 @@ run would refuse (nldamp.app.spatial_build's checks)."""
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from nldamp.app import spatial_build
-from nldamp.app.config_keys import Key, check, table
+from nldamp.app.config_keys import Key, check, keyed, table
 from nldamp.app.spec import ROBOT_ARMS, RunSpec
 from nldamp.errors import ConfigError, NldampError
 from nldamp.model.robots import load_robot
@@ -101,12 +102,13 @@ def urdf_joints(given: list[dict[str, Any]], urdf: UrdfArm, joint_keys: dict[str
     return joints
 
 
-def spatial_errors(spec: RunSpec) -> list[str]:
-    """What the SE(3) arm's run would refuse (nldamp.app.build.open_spatial_session's checks, devices aside)."""
+def spatial_errors(spec: RunSpec, set_keys: Collection[str] = ()) -> list[str]:
+    """What the SE(3) arm's run would refuse (nldamp.app.build.open_spatial_session's checks, devices aside), each
+    under the key of the parameter it names (``set_keys``: the keys the file set; :func:`keyed`)."""
     try:
         spec.controller.law(6)
     except ConfigError as exc:
-        return [f"controller: {exc}"]
+        return [keyed(exc, "controller", set_keys)]
     try:
         spatial_build.check(spec)
     except ConfigError as exc:
@@ -114,17 +116,17 @@ def spatial_errors(spec: RunSpec) -> list[str]:
     try:
         scenario = spatial_build.arm_scenario(spec)
     except NldampError as exc:
-        return [f"task: {exc}"]
+        return [keyed(exc, "task", set_keys)]
     errors = []
     try:
         period, _ = spatial_periods(scenario, spec.loop.rate or 0.0)
         spatial_build.kalman(spec.sensor, period)
     except ConfigError as exc:
-        errors.append(f"loop.rate/sensor: {exc}")
+        errors.append(keyed(exc, "sensor", set_keys))
     try:
         problem = spatial_build.limits(spec, scenario).reference_problem(scenario.f_ref)
     except ConfigError as exc:
-        errors.append(f"robot.joints: {exc}")
+        errors.append(keyed(exc, "robot.joints", set_keys))
     else:
         if problem:
             errors.append(f"task.force: {problem}")

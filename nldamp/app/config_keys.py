@@ -5,6 +5,7 @@ problems. Every message names the key, quotes the value (cut short) and says wha
 from __future__ import annotations
 
 import math
+from collections.abc import Collection
 from dataclasses import dataclass
 from typing import Any
 
@@ -97,3 +98,27 @@ def table(where: str, keys: dict[str, Key], given: dict[str, Any], n: int, defau
         else:
             values[name] = defaults.get(name, k.default)
     return values
+
+
+#: the config key of each parameter a part of the run names in its ConfigError (its ``param``): a cross-check's
+#: error is headed by the key the user set, not by the table
+PARAM_KEYS = {
+    "q0": "task.q0", "gap": "task.gap", "force": "task.force", "direction": "task.direction", "variant": "task.variant",
+    "k_f": "task.stiffness", "duration": "task.duration", "rate": "loop.rate",
+    **{g: f"controller.{g}" for g in ("ka", "kv", "alpha", "sigma", "horizon")},
+    **{k: "robot.joints" for k in ("q_min", "q_max", "qd_max", "tau_max", "stop_damping")},
+    **{k: f"limits.{k}" for k in ("max_force", "max_moment", "overshoot_margin")},
+    "direction_cone [rad]": "limits.direction_cone",
+    **{k: f"sensor.{k}" for k in ("noise_std", "accel_psd", "tool_mass")},
+}
+
+
+def keyed(exc: Exception, fallback: str, given: Collection[str] = ()) -> str:
+    """``exc`` as a config file's error: headed by the key of the parameter it names (:data:`PARAM_KEYS`), else by
+    ``fallback``; ``given``: the keys the file set ("task.duration": a duration too short is the file's duration,
+    else the rate's, whose one period is longer than the default duration)."""
+    param = getattr(exc, "param", None)
+    where = PARAM_KEYS.get(param, fallback) if isinstance(param, str) else fallback
+    if param == "duration" and "task.duration" not in given:
+        where = "loop.rate"
+    return f"{where}: {exc}"

@@ -29,6 +29,7 @@ from nldamp.ft.frames import SensorMounting, ToolLoad
 from nldamp.hal.can.busplan import Bus
 from nldamp.hal.can.config import EXAMPLE_SCALE, AtiConfig, CanConfig
 from nldamp.hal.can.scaling import JointScale
+from nldamp.hal.zenoh.wire import check_robot_id
 from nldamp.model.base import ArmModel
 from nldamp.model.pinocchio_arm import PinocchioArm
 from nldamp.model.planar import PAPER_ARM, PlanarArm
@@ -88,6 +89,7 @@ class RobotSpec:
     def __post_init__(self) -> None:
         object.__setattr__(self, "joints", tuple(self.joints))
         object.__setattr__(self, "lock", tuple(self.lock))
+        check_robot_id(self.id)  # every path (flags, file) names its keys and its fault files by it
         _choice("robot model", self.model, MODELS)
         _choice("arm", self.arm, ROBOT_ARMS)
         if self.arm == "urdf" and not self.urdf:
@@ -230,7 +232,7 @@ class ControllerSpec:
             if len(override) not in (1, n):
                 axes = "x, y, φ" if n == 3 else "x, y, z, rx, ry, rz"
                 raise ConfigError(f"controller {name}: one value or {n} ({axes}) for this arm's task, got "
-                                  f"{len(override)}: {list(override)}")
+                                  f"{len(override)}: {list(override)}", name)
             return np.broadcast_to(np.array(override), (n,))
 
         d = base.damping
@@ -387,10 +389,11 @@ class RunSpec:
         """The paper's approach-and-press task with this arm and task."""
         t = self.task
         if t.direction is not None and len(t.direction) != 2:
-            raise ConfigError(f"task direction {t.direction}: the planar arm's is (x, y) in the base frame")
+            raise ConfigError(f"task direction {t.direction}: the planar arm's is (x, y) in the base frame",
+                              "direction")
         if t.variant != "A":
             raise ConfigError(f"task variant {t.variant} is an SE(3) arm's table scenario (docs/se3.md); the planar "
-                              "arm's task has its own tilt: drop the variant")
+                              "arm's task has its own tilt: drop the variant", "variant")
         return Scenario(arm=self.robot.planar_arm(), q0=Scenario.q0 if t.q0 is None else t.q0, duration=t.duration,
                         force=t.force, gap=t.gap, tilt=t.tilt,
                         direction=None if t.direction is None else (t.direction[0], t.direction[1]), k_f=t.stiffness)

@@ -10,7 +10,7 @@ from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
 
-from nldamp.app.config import RunConfig, load
+from nldamp.app.config import RunConfig, load, spec_problems
 from nldamp.app.spec import ARMS, BACKENDS, VARIANTS, BackendSpec, ControllerSpec, LoopSpec, RunSpec, TaskSpec
 from nldamp.control.controller import PRESETS
 from nldamp.control.metrics import METRIC_NAMES, ForceMetrics
@@ -93,6 +93,24 @@ def one_int(kind: str) -> Callable[[str], int]:
     return parse
 
 
+#: the flag that sets each config key (nldamp.app.config.SCHEMA): a run of flags is bounded as a file is
+FLAGS = {"robot.id": "--robot", "backend.seed": "--seed", "can.channels": "--channel", "can.bitrate": "--bitrate",
+         "can.sensor_bus": "--sensor-bus", "can.ati_base": "--ati-base", "can.response_timeout": "--response-timeout",
+         **{f"controller.{g}": f"--{g}" for g in ("ka", "kv", "alpha", "sigma", "horizon")},
+         **{f"task.{k}": f"--{k}" for k in ("force", "gap", "stiffness", "duration")},
+         "loop.rate": "--rate", "loop.cpu": "--cpu", "telemetry.every": "--telemetry-every",
+         "robot.joints.node": "--nodes"}
+
+
+def checked(spec: RunSpec) -> RunSpec:
+    """``spec`` if the config file's keys would take its values (nldamp.app.config.spec_problems), else an error
+    naming each flag."""
+    problems = spec_problems(spec, FLAGS)
+    if problems:
+        raise NldampError("; ".join(problems))
+    return spec
+
+
 def defaults(add_parser: AddParser) -> dict[str, Any]:
     """A command's options as they are when none is given."""
     return vars(add_parser(argparse.ArgumentParser().add_subparsers(), "").parse_args([]))
@@ -171,7 +189,7 @@ def device_spec(args: argparse.Namespace, **sections: Any) -> RunSpec:
     """The simulated arm of the device options (:func:`add_device_args`) — the paper's, its workpiece at
     --gap and --tilt, the sensor ideal or real — with the other ``sections`` of the spec given."""
     task = TaskSpec(gap=args.gap, tilt=args.tilt, variant=getattr(args, "variant", "A"))
-    return RunSpec(backend=BackendSpec(ideal=args.ideal, seed=args.seed), task=task, **sections)
+    return checked(RunSpec(backend=BackendSpec(ideal=args.ideal, seed=args.seed), task=task, **sections))
 
 
 def add_can_args(p: Group) -> None:
@@ -227,7 +245,7 @@ def study_spec(args: argparse.Namespace, given: dict[str, Any]) -> tuple[RunSpec
     of --config (a service's file; then no task flag beside it: ``given`` holds the command's
     defaults); the duration and --rate of the flags. The controller is the default one."""
     if args.config is None:
-        return RunSpec(task=task_spec(args), loop=LoopSpec(rate=args.rate)), None
+        return checked(RunSpec(task=task_spec(args), loop=LoopSpec(rate=args.rate))), None
     flags = [k for k in ("force", "gap", "tilt", "stiffness") if getattr(args, k) != given[k]]
     if flags:
         raise NldampError(f"with --config the file's [task] gives the task; drop {', '.join('--' + k for k in flags)}")

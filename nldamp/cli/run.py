@@ -15,6 +15,7 @@ from nldamp.cli.common import (
     add_can_args,
     add_scenario_args,
     add_zenoh_args,
+    checked,
     controller_spec,
     defaults,
     number,
@@ -103,14 +104,14 @@ def run_spec(args: argparse.Namespace) -> RunSpec:
     can = CanSpec(args.interface, tuple(args.channel.split(",")) if args.channel else CanSpec.channels,
                   args.bitrate, args.nodes, args.joint_buses, args.sensor_bus, args.ati_base, args.response_timeout,
                   args.allow_overload)
-    return RunSpec(robot=RobotSpec(id=args.robot, arm=args.arm),
-                   backend=BackendSpec(args.backend, args.ideal, args.seed),
-                   zenoh=ZenohSpec(args.connect, args.zenoh_config), can=can,
-                   controller=controller_spec(args, args.controller),
-                   task=task_spec(args, until_stopped=args.until_stopped),
-                   loop=LoopSpec(args.rate, args.lockstep, args.rt, args.cpu),
-                   telemetry=TelemetrySpec(bool(args.zenoh_listen or args.telemetry), args.zenoh_listen,
-                                           args.telemetry_every))
+    return checked(RunSpec(robot=RobotSpec(id=args.robot, arm=args.arm),
+                           backend=BackendSpec(args.backend, args.ideal, args.seed),
+                           zenoh=ZenohSpec(args.connect, args.zenoh_config), can=can,
+                           controller=controller_spec(args, args.controller),
+                           task=task_spec(args, until_stopped=args.until_stopped),
+                           loop=LoopSpec(args.rate, args.lockstep, args.rt, args.cpu),
+                           telemetry=TelemetrySpec(bool(args.zenoh_listen or args.telemetry), args.zenoh_listen,
+                                                   args.telemetry_every)))
 
 
 def _print(spec: RunSpec, outcome: RunOutcome) -> None:

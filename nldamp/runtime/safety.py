@@ -22,7 +22,7 @@ from numpy.typing import ArrayLike
 from nldamp._jit import jit
 from nldamp._validate import axis_vector, nonnegative, positive
 from nldamp.errors import ConfigError
-from nldamp.model.base import Vec
+from nldamp.model.base import ArmModel, Vec
 from nldamp.runtime.record import columns_json, jsonable
 
 log = logging.getLogger(__name__)
@@ -244,3 +244,36 @@ class SafeStop:
         elapsed = t - self.t_start
         rest = elapsed >= self.limits.stop_ramp and bool(np.all(np.abs(qd) < self.limits.rest_speed))
         return rest or elapsed >= self.limits.stop_timeout
+
+
+#: poses, besides the start pose, at which :func:`stop_problem` checks the safe stop (its inertia changes with them)
+STOP_POSES = 64
+
+
+def stop_problem(arm: ArmModel, q0: Vec, damping: Vec, period: float) -> str | None:
+    """Why the safe stop's damping would not settle this arm, or None.
+
+    The stop commands τ = G(q) − D q̇ once per control period T and the drive holds it (docs/architecture.md), so
+    M(q) q̈ = −D q̇_k over a period: q̇_{k+1} = (1 − T M(q)⁻¹ D) q̇_k. The rule is T · λ_max(M(q)⁻¹ D) ≤ 1: the speed
+    decays without changing sign — stable with the sample of delay of a real device too (z² − z + Tλ: |z| < 1 up
+    to Tλ = 1), where 2 would be the bound without it. λ_max is taken at the start pose, stretched, and at
+    :data:`STOP_POSES` poses spread over a turn of every joint (a fixed draw: the check is repeatable). Links of
+    1e-4 kg under the default damping (Tλ ≈ 3·10⁴) fail it, and so do 1 kg ones of 0.5 m (2.9, stretched): such a
+    stop throws the arm instead of braking it.
+    """
+    d = np.sqrt(np.asarray(damping, dtype=float))
+    n = d.size
+    poses = np.vstack([np.asarray(q0, dtype=float)[None, :], np.zeros((1, n)),  # stretched: often the worst
+                       np.random.default_rng(0).uniform(-math.pi, math.pi, (STOP_POSES, n))])
+    worst, joint = 0.0, 0
+    for q in poses:
+        values, vectors = np.linalg.eigh(d[:, None] * np.linalg.inv(arm.mass_matrix(q)) * d[None, :])
+        if values[-1] > worst:
+            worst, joint = float(values[-1]), int(np.argmax(np.abs(vectors[:, -1])))
+    if period * worst <= 1.0:
+        return None
+    return (f"robot.joints[{joint}].stop_damping: the safe stop's damping {float(d[joint] ** 2):g} N m s/rad is too "
+            f"much for this arm's inertia: held for a control period T = {period * 1e3:g} ms, −D q̇ must keep "
+            f"T · λ_max(M(q)⁻¹ D) ≤ 1, got {period * worst:.3g} (lower the stop damping, or check the links' "
+            f"masses)")
+

@@ -46,7 +46,7 @@ class Scenario:
 
     def __post_init__(self) -> None:
         if len(self.q0) != self.arm.n_joints or not all(map(math.isfinite, self.q0)):
-            raise ConfigError(f"q0 must be {self.arm.n_joints} finite angles, got {self.q0}")
+            raise ConfigError(f"q0 must be {self.arm.n_joints} finite angles, got {self.q0}", "q0")
         positive("gap", self.gap)
         positive("force", self.force)
         positive("duration", self.duration)
@@ -54,12 +54,13 @@ class Scenario:
         tip = self.arm.pose(np.array(self.q0))
         if self.direction is None:
             if not math.isfinite(self.tilt) or abs(self.tilt) >= math.pi / 2:
-                raise ConfigError(f"tilt must be within ±π/2 rad, got {self.tilt!r}")
+                raise ConfigError(f"tilt must be within ±π/2 rad, got {self.tilt!r}", "tilt")
             phi_n = float(tip[2]) - self.tilt
         else:
             d = tuple(float(x) for x in self.direction)
             if len(d) != 2 or not all(map(math.isfinite, d)) or math.hypot(*d) == 0.0:
-                raise ConfigError(f"the force direction must be a finite, non-zero (x, y), got {self.direction!r}")
+                raise ConfigError(f"the force direction must be a finite, non-zero (x, y), got {self.direction!r}",
+                                  "direction")
             object.__setattr__(self, "direction", d)
             # atan2 of the unit normal of an angle gives that angle back: a direction written from
             # this scenario's own normal reproduces it exactly
@@ -67,14 +68,14 @@ class Scenario:
             tilt = math.remainder(float(tip[2]) - phi_n, 2.0 * math.pi)
             if abs(tilt) >= math.pi / 2:
                 raise ConfigError(f"the force direction {d} is {tilt:+.3f} rad from the tool's angle at the start "
-                                  "pose: the tool would press with its side (within ±π/2 rad)")
+                                  "pose: the tool would press with its side (within ±π/2 rad)", "direction")
             object.__setattr__(self, "tilt", tilt)
         n = np.array([math.cos(phi_n), math.sin(phi_n)])
         point = tip[:2] + self.gap * n
         reach = float(n @ point)  # the base's distance to the surface along its normal
         if reach >= self.arm.reach:
             raise ConfigError(f"the surface is {reach:.3f} m from the base along its normal, beyond the arm's "
-                              f"reach of {self.arm.reach:.3f} m: use a smaller gap (got {self.gap} m)")
+                              f"reach of {self.arm.reach:.3f} m: use a smaller gap (got {self.gap} m)", "gap")
         object.__setattr__(self, "workpiece",
                            FlatWorkpiece(phi_n, (float(point[0]), float(point[1])), self.k_f, self.k_tau))
 
@@ -140,10 +141,10 @@ def periods(scenario: Scenario, rate_hz: float | None) -> tuple[float, int]:
     steps = round(ratio)
     if steps < 1 or abs(ratio - steps) > 1e-9 * ratio:
         raise ConfigError(f"control rate must divide the plant rate {plant_rate:g} Hz "
-                          f"(e.g. 10000, 2000, 1000, 500), got {rate:g} Hz")
+                          f"(e.g. 10000, 2000, 1000, 500), got {rate:g} Hz", "rate")
     if round(scenario.duration / scenario.plant_dt) < steps:
         raise ConfigError(f"duration must be at least one control period ({steps * scenario.plant_dt:g} s), "
-                          f"got {scenario.duration:g} s")
+                          f"got {scenario.duration:g} s", "duration")
     return steps * scenario.plant_dt, steps
 
 

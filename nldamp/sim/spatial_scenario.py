@@ -69,7 +69,8 @@ def task_frame(normal: Sequence[float] | Vec) -> Mat:
     n = np.asarray(normal, dtype=float)
     length = float(np.linalg.norm(n)) if n.shape == (3,) else math.nan
     if not (math.isfinite(length) and length > 1e-9):
-        raise ConfigError(f"a table's normal must be 3 finite values, not all 0, got {np.asarray(normal).tolist()}")
+        raise ConfigError(f"a table's normal must be 3 finite values, not all 0, got {np.asarray(normal).tolist()}",
+                          "direction")
     z = n / length
     ref = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < math.cos(0.1) else np.array([0.0, 1.0, 0.0])
     x = ref - (ref @ z) * z
@@ -99,7 +100,7 @@ class SpatialScenario:
 
     def __post_init__(self) -> None:
         if len(self.q0) != self.arm.n_joints or not all(map(math.isfinite, self.q0)):
-            raise ConfigError(f"q0 must be {self.arm.n_joints} finite angles, got {self.q0}")
+            raise ConfigError(f"q0 must be {self.arm.n_joints} finite angles, got {self.q0}", "q0")
         if len(self.modes) != 6 or np.shape(self.f_ref) != (6,):
             raise ConfigError("a spatial scenario needs a mode and a reference on each of 6 task axes")
         positive("duration", self.duration)
@@ -133,11 +134,11 @@ def table_scenario(name: str, arm: SpatialArm, q0: Sequence[float] | Vec, varian
     the tool's z axis (variant B: tilted ``tilt`` about the tool's x), so it meets the table at that angle when the
     tool's z points along the normal at ``q0``, as it does in the study."""
     if variant not in MODES:
-        raise ConfigError(f"variant must be one of {', '.join(MODES)}, got {variant!r}")
+        raise ConfigError(f"variant must be one of {', '.join(MODES)}, got {variant!r}", "variant")
     for key, value in (("gap", gap), ("force", force), ("k_f", k_f), ("k_tau", k_tau)):
         positive(key, value)
     if not (math.isfinite(tilt) and abs(tilt) < math.pi / 2):
-        raise ConfigError(f"tilt must be within ±π/2 rad, got {tilt!r}")
+        raise ConfigError(f"tilt must be within ±π/2 rad, got {tilt!r}", "tilt")
     rotation = task_frame(normal)
     n = rotation[:, 2]
     q = tuple(float(x) for x in q0)
@@ -215,7 +216,8 @@ def controller(scenario: SpatialScenario, law: ForceLaw, rate_hz: float) -> tupl
 def periods(scenario: SpatialScenario, rate_hz: float) -> tuple[float, int]:
     steps = round(1.0 / (positive("rate", rate_hz) * scenario.plant_dt))
     if steps < 1 or abs(steps * scenario.plant_dt * rate_hz - 1.0) > 1e-9:
-        raise ConfigError(f"control rate must divide the plant rate {1 / scenario.plant_dt:g} Hz, got {rate_hz:g} Hz")
+        raise ConfigError(f"control rate must divide the plant rate {1 / scenario.plant_dt:g} Hz, got {rate_hz:g} Hz",
+                          "rate")
     return steps * scenario.plant_dt, steps
 
 

@@ -82,10 +82,10 @@ SE3_BAD = [  # an SE(3) arm's file: the planar arm's keys refused, the URDF's li
                                             "in the base frame, not all 0 (docs/se3.md), got [1.0, 0.0]"),
     (_UR5 + "[task]\ndirection = [0.0, 0.0, 0.0]", "task.direction: an SE(3) arm's is the table's inward normal"),
     (_UR5 + "[task]\nq0 = [0.0, 0.0, 0.0]", "task.q0: expected 6 values (one per joint), got 3"),
-    (_UR5 + "[controller]\nkv = [30.0, 30.0, 30.0]", "controller: controller kv: one value or 6 (x, y, z, rx, ry, "
+    (_UR5 + "[controller]\nkv = [30.0, 30.0, 30.0]", "controller.kv: controller kv: one value or 6 (x, y, z, rx, ry, "
                                                      "rz) for this arm's task, got 3"),
-    ("[controller]\nkv = [30.0, 30.0, 30.0, 30.0, 30.0, 30.0]", "controller: controller kv: one value or 3 (x, y, φ) "
-                                                               "for this arm's task, got 6"),
+    ("[controller]\nkv = [30.0, 30.0, 30.0, 30.0, 30.0, 30.0]",
+     "controller.kv: controller kv: one value or 3 (x, y, φ) for this arm's task, got 6"),
     (_UR5 + "[task]\nforce = 80.0", "task.force: |F_r| = 80 N, |τ_r| = 0 N m with the law's overshoot"),
     (_UR5 + "[backend]\nkind = \"can\"\n[loop]\nrate = 1000.0\n[can]\nchannels = [\"vcan0\", \"vcan1\"]\n"
      + "".join(f"[[robot.joints]]\nbus = {j // 3}\n" for j in range(6)),  # 1 kHz: four buses (docs/can.md)
@@ -114,7 +114,7 @@ BAD = [  # (TOML, the message) — each fails with its key, its value and what i
     ("[controller]\nsigma = [0.3, 0.3]", "controller.sigma: expected 1, 3 or 6 values (x, y, φ of the planar arm; "
                                            "x, y, z, rx, ry, rz of an SE(3) arm), got 2"),
     ("[controller]\npreset = \"pid\"", "controller.preset: 'pid' is not one of high_damping"),
-    ("[task]\nvariant = \"B\"", "task: task variant B is an SE(3) arm's table scenario (docs/se3.md)"),
+    ("[task]\nvariant = \"B\"", "task.variant: task variant B is an SE(3) arm's table scenario (docs/se3.md)"),
     ("[task]\nvariant = \"C\"", "task.variant: 'C' is not one of A, B"),
     ("[task]\nforce = 0", "task.force: expected > 0, got 0"),
     ("[task]\nstiffness = -1.0", "task.stiffness: expected > 0 and ≤ 1e+08, got -1.0"),
@@ -128,7 +128,7 @@ BAD = [  # (TOML, the message) — each fails with its key, its value and what i
     (_joints("rated_torque = 50.0\ntau_max = 2000.0"), "robot.joints[2].tau_max = 2000.0 N m is above"),
     (_joints("qd_max = 1e308"), "robot.joints[2].qd_max: expected > 0 and ≤ 100, got 1e+308"),
     (_joints("q_max = 1e308"), "robot.joints[2].q_max: expected ≥ -6.28319 and ≤ 6.28319, got 1e+308"),
-    ("[[robot.joints]]\nmass = 1e308\nlength = 1.0", "robot.joints[0].mass: expected > 0 and ≤ 10000, got 1e+308"),
+    ("[[robot.joints]]\nmass = 1e308\nlength = 1.0", "robot.joints[0].mass: expected ≥ 0.1 and ≤ 10000, got 1e+308"),
     ("[limits]\nmax_force = 1e308", "limits.max_force: expected > 0 and ≤ 10000, got 1e+308"),
     ("[limits]\nmax_moment = 1e308", "limits.max_moment: expected > 0 and ≤ 1000, got 1e+308"),
     ("[robot]\ngravity = 1e308", "robot.gravity: expected ≥ 0 and ≤ 50, got 1e+308"),
@@ -151,7 +151,18 @@ BAD = [  # (TOML, the message) — each fails with its key, its value and what i
                                    "SE(3) arm), got 1"),
     ("[task]\ndirection = [0.0, -1.0, 0.0]", "task.direction: the planar arm's F_r direction is (x, y) in the base "
                                            "frame, got [0.0, -1.0, 0.0]"),
-    ("[task]\ndirection = [0.0, -1.0]", "task: the force direction (0.0, -1.0) is -2.912 rad from the tool's angle"),
+    ("[task]\ndirection = [0.0, -1.0]", "task.direction: the force direction (0.0, -1.0) is -2.912 rad from the tool's "
+                                          "angle"),
+    # cross-checks under the key the user set, not the table's name
+    ("[task]\ngap = 1.9", "task.gap: the surface is 3.369 m from the base along its normal, beyond the arm's reach"),
+    ("[task]\nduration = 0.0001", "task.duration: duration must be at least one control period (0.001 s)"),
+    ("[loop]\nrate = 0.5", "loop.rate: duration must be at least one control period (2 s), got 1.5 s"),
+    # physical bounds on the arm: a link's mass, and a safe stop that brakes it (T · λ_max(M⁻¹ D) ≤ 1)
+    ("".join("[[robot.joints]]\nmass = 1e-4\nlength = 0.5\n" for _ in range(3)),
+     "robot.joints[0].mass: expected ≥ 0.1 and ≤ 10000, got 0.0001"),
+    ("".join("[[robot.joints]]\nmass = 1.0\nlength = 0.5\n" for _ in range(3)),
+     "robot.joints[1].stop_damping: the safe stop's damping 100 N m s/rad is too much for this arm's inertia: held "
+     "for a control period T = 1 ms, −D q̇ must keep T · λ_max(M(q)⁻¹ D) ≤ 1, got 2.91"),
     ("[task]\nq0 = [0.1, 0.2]", "task.q0: expected 3 values (one per joint), got 2"),
     ("[sensor]\nrotation = [0.0, 1.0]", "sensor.rotation: expected 3 values (roll, pitch, yaw), got 2"),
     ("[sensor]\ntool_mass = -1", "sensor.tool_mass: expected ≥ 0 and ≤ 100, got -1"),

@@ -55,6 +55,59 @@ def test_bad_rate_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
     assert "must divide the plant rate" in capsys.readouterr().err
 
 
+_CAN = ["--backend", "can", "--channel", "vcan0"]
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--rt", "--cpu", "100000000000000000000000"], "--cpu (loop.cpu): expected ≥ 0 and ≤ 4095, got 1000000000000000"),
+    (["--duration", "1e12"], "--duration (task.duration): expected ≥ 0 and ≤ 3600, got 1000000000000.0"),
+    (["--seed", "-1"], "--seed (backend.seed): expected ≥ 0 and ≤ 9223372036854775807, got -1"),
+    (["--kv", "1e9"], "--kv (controller.kv): expected ≥ 0 and ≤ 1e+06, got [1000000000.0]"),
+    (["--stiffness", "1e12"], "--stiffness (task.stiffness): expected > 0 and ≤ 1e+08"),
+    (["--gap", "5"], "--gap (task.gap): expected > 0 and ≤ 2, got 5.0"),
+    (["--rate", "20000"], "--rate (loop.rate): expected > 0 and ≤ 10000, got 20000.0"),
+    (["--zenoh-listen", "tcp/127.0.0.1:1", "--telemetry-every", "0"],
+     "--telemetry-every (telemetry.every): expected ≥ 1 and ≤ 10000, got 0"),
+    ([*_CAN, "--nodes", "0,1,2"], "--nodes (robot.joints[0].node): expected ≥ 1 and ≤ 127, got 0"),
+    ([*_CAN, "--ati-base", "0x800"], "--ati-base (can.ati_base): expected ≥ 0 and ≤ 127, got 2048"),
+    ([*_CAN, "--sensor-bus", "9"], "--sensor-bus (can.sensor_bus): expected ≥ 0 and ≤ 7, got 9"),
+    ([*_CAN, "--response-timeout", "1e9"], "--response-timeout (can.response_timeout): expected > 0 and ≤ 10"),
+    ([*_CAN, "--bitrate", "1.5"], "--bitrate (can.bitrate): expected an integer, got 1.5"),
+], ids=lambda v: v if isinstance(v, str) and v.startswith("--") and " " not in v else None)
+def test_each_flag_is_bounded_as_its_config_key_is(argv: list[str], message: str,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """The flags' RunSpec goes through the file's keys (nldamp.app.config.spec_problems): refused before anything
+    starts, the flag and its key named — not a traceback from the scheduler, not an hour-long trace."""
+    assert main(["run", "--lockstep", *argv]) == 2
+    out = capsys.readouterr()
+    assert message in out.err and out.out == ""
+
+
+@pytest.mark.parametrize("argv", [["run", "--lockstep", "--duration", "0.01"], ["sim"], ["monitor", "--wait", "0.1"]])
+def test_a_robot_id_longer_than_the_configs_is_refused_by_every_command(argv: list[str], tmp_path: Path,
+                                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    """64 printable characters, as robot.id: a longer id once reached a fault and lost its record (the file name
+    too long); the file says the same bound."""
+    assert main([*argv, "--robot", "a" * 65]) == 2
+    err = capsys.readouterr().err
+    assert "robot id must be one key segment of at most 64 printable characters" in err and "(65 characters)" in err
+    path = tmp_path / "long.toml"
+    path.write_text(f"[robot]\nid = \"{'a' * 65}\"\n")
+    assert main(["config", "check", str(path)]) == 2
+    assert "robot.id: expected printable text of at most 64 characters" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["sim", "--seed", "-1"], "--seed (backend.seed): expected ≥ 0"),
+    (["sim", "--gap", "5"], "--gap (task.gap): expected > 0 and ≤ 2"),
+    (["simulate", "--duration", "1e12"], "--duration (task.duration): expected ≥ 0 and ≤ 3600"),
+])
+def test_the_other_commands_flags_are_bounded_too(argv: list[str], message: str,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
+
+
 def test_registry_lists_and_loads_backends() -> None:
     assert "sim" in registry.available()
     assert registry.get("sim") is SimBackend

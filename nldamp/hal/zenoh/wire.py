@@ -52,6 +52,7 @@ SEQ_MOD = 1 << 32  #: sequence numbers are u32
 MAGIC_STEP = 0x53  # "S"
 MAGIC_STATE = 0x51  # "Q"
 MAX_JOINTS = 32
+MAX_ROBOT_ID = 64  #: the longest robot id [characters]
 _HEAD = struct.Struct("<BBBBIQd")
 _STATE_HEAD = struct.Struct("<BBBBIQd")
 _SENSOR_SEQ = struct.Struct("<Q")
@@ -82,11 +83,20 @@ def seq_ahead(seq: int, last: int) -> int:
     return (seq - last) % SEQ_MOD
 
 
+def check_robot_id(robot: str) -> str:
+    """``robot`` if it is a robot id: one plain key segment of at most :data:`MAX_ROBOT_ID` printable characters
+    (it names the fault files too, whose names a file system caps at 255 bytes)."""
+    if not robot or len(robot) > MAX_ROBOT_ID or not robot.isprintable() or any(c in robot for c in "/*$?#") \
+            or robot.strip() != robot:
+        shown = repr(robot) if len(robot) <= 40 else repr(robot[:37]) + "…"
+        raise ConfigError(f"robot id must be one key segment of at most {MAX_ROBOT_ID} printable characters, "
+                          f"without / * $ ? # or spaces at its ends, got {shown} ({len(robot)} characters)")
+    return robot
+
+
 def key(robot: str, leaf: str) -> str:
-    """``nldamp/v1/<robot>/<leaf>``; the robot id is one plain key segment."""
-    if not robot or any(c in robot for c in "/*$?#") or robot.strip() != robot:
-        raise ConfigError(f"robot id must be one key segment without / * $ ? # or spaces, got {robot!r}")
-    return f"nldamp/v{VERSION}/{robot}/{leaf}"
+    """``nldamp/v1/<robot>/<leaf>``; the robot id is one plain key segment (:func:`check_robot_id`)."""
+    return f"nldamp/v{VERSION}/{check_robot_id(robot)}/{leaf}"
 
 
 def realtime_publisher(session: zenoh.Session, key_expr: str) -> zenoh.Publisher:
