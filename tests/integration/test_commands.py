@@ -29,6 +29,8 @@ class Running:
     server: CommandServer
     ask: Callable[[object], dict[str, object]]
     stop: threading.Event
+    #: set: the loop waits between two cycles as soon as it is in STOPPING (a stop held mid-brake), until cleared
+    freeze_stopping: threading.Event
 
 
 @pytest.fixture
@@ -37,10 +39,12 @@ def running() -> Iterator[Running]:
     b = open_session(connect=ep)
     session = sim_session(Scenario(duration=30.0), PRESETS["nonlinear_damping"], 1000.0, ideal=True)
     server = CommandServer(a, session.loop)
-    stop = threading.Event()
+    stop, freeze = threading.Event(), threading.Event()
 
     def paced() -> bool:  # lockstep, slowed to about real time so that commands land mid-run
         time.sleep(0.0005)
+        while freeze.is_set() and session.loop.state is LoopState.STOPPING and not stop.is_set():
+            time.sleep(0.001)
         return stop.is_set()
 
     thread = threading.Thread(target=session.loop.run, args=(session.scenario.f_ref,),
@@ -57,7 +61,7 @@ def running() -> Iterator[Running]:
         raise AssertionError("no reply")
 
     try:
-        yield Running(session, server, ask, stop)
+        yield Running(session, server, ask, stop, freeze)
     finally:
         stop.set()
         thread.join(timeout=30)
@@ -115,6 +119,26 @@ def test_disable_stops_the_arm_and_reset_resumes(running: Running) -> None:
     assert loop.report.faults[-1].code is FaultCode.COMMAND and not loop.robot.enabled
     assert running.ask({"command": "reset"}) == {"ok": True}
     wait_for(lambda: loop.state is LoopState.RUNNING and loop.robot.enabled)
+
+
+@pytest.mark.parametrize("command", ["enable", "reset"])
+def test_enable_or_reset_while_the_safe_stop_brakes_is_refused_and_the_stop_goes_on(running: Running,
+                                                                                     command: str) -> None:
+    """Enable/reset only from a finished stop: mid-stop the command server refuses it with the reason (the loop's
+    own refusal would come after an {"ok": true}, in its log), and the stop still ends in STOPPED, disabled."""
+    loop = running.session.loop
+    wait_for(lambda: loop.state is LoopState.RUNNING and loop.report.cycles > 200)
+    running.freeze_stopping.set()  # the stop held mid-brake: the refusal is seen in STOPPING, not after it
+    assert running.ask({"command": "disable"}) == {"ok": True}
+    wait_for(lambda: loop.state is LoopState.STOPPING)
+    reply = running.ask({"command": command})
+    assert reply["ok"] is False and "the safe stop is still braking the arm" in str(reply["reason"]), reply
+    assert loop.state is LoopState.STOPPING
+    running.freeze_stopping.clear()
+    wait_for(lambda: loop.state is LoopState.STOPPED)
+    time.sleep(0.05)  # (a reset queued by mistake would run now)
+    assert loop.state is LoopState.STOPPED and not loop.robot.enabled
+    assert loop.report.faults[-1].code is FaultCode.COMMAND
 
 
 def test_nldamp_run_serves_telemetry_and_commands() -> None:

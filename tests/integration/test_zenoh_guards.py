@@ -274,6 +274,36 @@ def test_a_torque_command_cannot_jump_the_sequence_ahead(realtime: tuple[str, Si
         _close(robot, sensor)
 
 
+def test_a_torque_above_the_arms_bound_is_dropped_even_from_the_lease_holder(
+        realtime: tuple[str, SimWorld, ZenohSim]) -> None:
+    """The real-time simulator bounds what it applies (±tau_max, the paper's 10 kN m here): a command above it —
+    with the holder's lease and the next sequence number, so nothing else would drop it — is counted and
+    dropped, never applied; it takes no sequence number, so the holder's genuine command of that number is taken."""
+    ep, world, sim = realtime
+    robot, sensor = _realtime(ep)
+    z = open_session(connect=ep)
+    too_much = np.array([0.0, 1.5 * float(sim.tau_max[1]), 0.0])
+    try:
+        robot.enable(hold=SC.arm.gravity(robot.read().q))
+        pub = z.declare_publisher(torque_key("arm"))
+        link = robot.link
+        for _ in range(2000):  # until the injector's route exists and five of its commands were dropped
+            _drive(robot)
+            assert link.latest is not None
+            pub.put(Step(Op.STEP, link.seq + 1, link.latest.t, too_much, link.lease).encode())
+            assert not np.any(np.abs(world.torque) > sim.tau_max)
+            if sim.stats.dropped >= 5:
+                break
+        assert sim.stats.dropped >= 5 and sim.stats.foreign == 0 and sim.stats.jumped == 0
+        taken = sim.stats.torques
+        _drive(robot)
+        wait_for(lambda: sim.stats.torques > taken)  # the holder's own commands are taken all along
+        assert not np.any(np.abs(world.torque) > sim.tau_max)
+    finally:
+        z.close()  # type: ignore[no-untyped-call]
+        _close(robot, sensor)
+
+
 # ============================================================================================
 # what a request may ask for
 
