@@ -61,5 +61,11 @@ class DeviceLost(DeviceFault):
     only a new run that sets the devices up again — the loop ends the run (docs/architecture.md, the fault table)."""
 
 
+class RunAborted(NldampError):
+    """The run started and its loop aborted on an error (e.g. the simulated plant diverged under a safe stop): the
+    loop latched INTERNAL and recorded it, so ``nldamp run`` exits 1, as a run that ends with a fault latched —
+    not 2, which says the input was refused and nothing started."""
+
+
 class PeerLost(BackendError):
     """The process on the other side (a simulator, a device server) has gone: as :class:`DeviceLost`, the run ends."""

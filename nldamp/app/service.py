@@ -33,6 +33,7 @@ from nldamp.app.config import RELOADABLE, RunConfig, load
 from nldamp.app.session import Session, observing
 from nldamp.app.spec import RunSpec
 from nldamp.control.metrics import ForceMetrics
+from nldamp.errors import NldampError, RunAborted
 from nldamp.hal.zenoh.session import open_session as open_zenoh
 from nldamp.remote.commands import CommandServer
 from nldamp.remote.telemetry import TelemetryPublisher
@@ -181,7 +182,15 @@ def serve(spec: RunSpec, config: RunConfig | None = None, state_dir: str | Path 
                         reloader.apply(telemetry)
                     return bool(stop)
 
-                metrics = session.run(should_stop=should_stop, until_stopped=spec.task.until_stopped)
+                try:
+                    metrics = session.run(should_stop=should_stop, until_stopped=spec.task.until_stopped)
+                except NldampError as exc:
+                    faults = session.loop.report.faults
+                    if not faults:
+                        raise  # (refused before the first cycle: nothing started)
+                    first = faults[0]
+                    raise RunAborted(f"the run aborted at t = {faults[-1].t:.4f} s with fault {first.code} latched "
+                                     f"({first.message}): {exc}") from exc
             if stop:
                 notifier.stopping("SIGTERM: commanding the safe state, closing the backends")
         finally:

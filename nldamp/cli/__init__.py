@@ -7,7 +7,7 @@ import importlib
 import sys
 from collections.abc import Iterable, Sequence
 
-from nldamp.errors import NldampError
+from nldamp.errors import NldampError, RunAborted
 
 #: every command: the module holding its parser (``add_parser(subparsers, help)``) and its
 #: ``main(args)``, and its line in ``nldamp --help``. Only the chosen command's module is imported
@@ -47,4 +47,4 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args))
     except NldampError as exc:
         print(f"nldamp: error: {exc}", file=sys.stderr)
-        return 2
+        return 1 if isinstance(exc, RunAborted) else 2  # (1: a fault latched at the end; 2: refused, nothing ran)

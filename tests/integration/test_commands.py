@@ -133,7 +133,8 @@ def test_enable_or_reset_while_the_safe_stop_brakes_is_refused_and_the_stop_goes
     wait_for(lambda: loop.state is LoopState.STOPPING)
     reply = running.ask({"command": command})
     assert reply["ok"] is False and "the safe stop is still braking the arm" in str(reply["reason"]), reply
-    assert loop.state is LoopState.STOPPING
+    still = loop.state  # (read once: the state the refusal left)
+    assert still is LoopState.STOPPING
     running.freeze_stopping.clear()
     wait_for(lambda: loop.state is LoopState.STOPPED)
     time.sleep(0.05)  # (a reset queued by mistake would run now)

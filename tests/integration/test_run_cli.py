@@ -14,8 +14,11 @@ from pathlib import Path
 
 import pytest
 
+import nldamp.cli.run as run_cli
+from nldamp.app.service import serve
+from nldamp.app.spec import JointSpec, LoopSpec, RobotSpec, RunSpec, TaskSpec
 from nldamp.cli import main
-from nldamp.errors import ConfigError
+from nldamp.errors import ConfigError, RunAborted
 from nldamp.hal import registry
 from nldamp.hal.sim import SimBackend
 
@@ -106,6 +109,21 @@ def test_the_other_commands_flags_are_bounded_too(argv: list[str], message: str,
                                                   capsys: pytest.CaptureFixture[str]) -> None:
     assert main(argv) == 2
     assert message in capsys.readouterr().err
+
+
+def test_a_run_that_aborts_after_a_latched_fault_exits_1_with_both_kept(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    """Links of 1e-4 kg (which `config check` refuses: a mass ≥ 0.1 kg and a stop that brakes) given as a spec: the
+    arm trips velocity_limit, the safe stop throws the plant, the loop aborts (INTERNAL). The run did start and ends
+    with faults latched and recorded: exit 1, not the 2 of a refused input."""
+    light = RunSpec(robot=RobotSpec(joints=tuple(JointSpec(1e-4, 0.5) for _ in range(3))),
+                    task=TaskSpec(duration=0.5), loop=LoopSpec(lockstep=True))
+    with pytest.raises(RunAborted, match=r"with fault velocity_limit latched .*the plant diverged"):
+        serve(light, None, tmp_path)
+    assert sorted(p.name.split("-")[2] for p in (tmp_path / "faults").iterdir()) == ["internal", "velocity_limit"]
+    monkeypatch.setattr(run_cli, "run_spec", lambda args: light)  # (the flags cannot say such an arm)
+    assert main(["run", "--state-dir", str(tmp_path)]) == 1
+    assert "the run aborted" in capsys.readouterr().err
 
 
 def test_registry_lists_and_loads_backends() -> None:
