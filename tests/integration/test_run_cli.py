@@ -61,7 +61,7 @@ def test_bad_rate_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
 _CAN = ["--backend", "can", "--channel", "vcan0"]
 
 
-@pytest.mark.parametrize(("argv", "message"), [
+_FLAG_BOUNDS = [
     (["--rt", "--cpu", "100000000000000000000000"], "--cpu (loop.cpu): expected ≥ 0 and ≤ 4095, got 1000000000000000"),
     (["--duration", "1e12"], "--duration (task.duration): expected ≥ 0 and ≤ 3600, got 1000000000000.0"),
     (["--seed", "-1"], "--seed (backend.seed): expected ≥ 0 and ≤ 9223372036854775807, got -1"),
@@ -76,7 +76,10 @@ _CAN = ["--backend", "can", "--channel", "vcan0"]
     ([*_CAN, "--sensor-bus", "9"], "--sensor-bus (can.sensor_bus): expected ≥ 0 and ≤ 7, got 9"),
     ([*_CAN, "--response-timeout", "1e9"], "--response-timeout (can.response_timeout): expected > 0 and ≤ 10"),
     ([*_CAN, "--bitrate", "1.5"], "--bitrate (can.bitrate): expected an integer, got 1.5"),
-], ids=lambda v: v if isinstance(v, str) and v.startswith("--") and " " not in v else None)
+]
+
+
+@pytest.mark.parametrize(("argv", "message"), _FLAG_BOUNDS, ids=[m.split(" ")[0] for _, m in _FLAG_BOUNDS])
 def test_each_flag_is_bounded_as_its_config_key_is(argv: list[str], message: str,
                                                    capsys: pytest.CaptureFixture[str]) -> None:
     """The flags' RunSpec goes through the file's keys (nldamp.app.config.spec_problems): refused before anything

@@ -15,8 +15,9 @@ from tests.integration._zenoh import REPO
 
 def _file(tmp_path: Path, joints: int, buses: int) -> Path:
     """A CAN robot of ``joints`` drives spread over ``buses`` buses two by two, the sensor on the last."""
+    # (stop_damping 4: the default 50 would throw these light links, T · λ_max(M⁻¹ D) ≈ 9 — config check refuses it)
     tables = "".join(f"[[robot.joints]]\nname = \"j{j + 1}\"\nmass = 2.0\nlength = 0.2\nnode = {j + 1}\n"
-                     f"bus = {min(j // 2, buses - 1)}\n" for j in range(joints))
+                     f"bus = {min(j // 2, buses - 1)}\nstop_damping = 4.0\n" for j in range(joints))
     channels = ", ".join(f'"can{i}"' for i in range(buses))
     path = tmp_path / f"arm{joints}-{buses}.toml"
     path.write_text(f"[robot]\nid = \"arm{joints}\"\n{tables}[backend]\nkind = \"can\"\n"
