@@ -64,7 +64,8 @@ def test_gain_overrides_change_the_result(capsys: pytest.CaptureFixture[str]) ->
     (["--duration", "abc"], "duration [s] must be a number"),
     (["--tilt", "2"], "tilt must be within"),
     (["--duration", "0.00001"], "at least one control period"),
-    (["--gap", "3"], "beyond the arm's reach"),
+    (["--gap", "1.9"], "beyond the arm's reach"),
+    (["--gap", "3"], "--gap (task.gap): expected > 0 and ≤ 2, got 3.0"),  # the bound of the file's key
     (["--controller", "pid"], "invalid choice"),
     (["--controller", "nonlinear_damping", "--horizon", "0.003"], "--horizon is a gain of the improved law"),
     (["--controller", "improved", "--horizon", "-1"], "horizon [s] must be >= 0"),
