@@ -14,8 +14,11 @@ from pathlib import Path
 
 import pytest
 
+import nldamp.cli.run as run_cli
+from nldamp.app.service import serve
+from nldamp.app.spec import JointSpec, LoopSpec, RobotSpec, RunSpec, TaskSpec
 from nldamp.cli import main
-from nldamp.errors import ConfigError
+from nldamp.errors import ConfigError, RunAborted
 from nldamp.hal import registry
 from nldamp.hal.sim import SimBackend
 
@@ -53,6 +56,77 @@ def test_human_output_names_the_run(capsys: pytest.CaptureFixture[str]) -> None:
 def test_bad_rate_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["run", "--lockstep", "--rate", "3000"]) == 2
     assert "must divide the plant rate" in capsys.readouterr().err
+
+
+_CAN = ["--backend", "can", "--channel", "vcan0"]
+
+
+_FLAG_BOUNDS = [
+    (["--rt", "--cpu", "100000000000000000000000"], "--cpu (loop.cpu): expected ≥ 0 and ≤ 4095, got 1000000000000000"),
+    (["--duration", "1e12"], "--duration (task.duration): expected ≥ 0 and ≤ 3600, got 1000000000000.0"),
+    (["--seed", "-1"], "--seed (backend.seed): expected ≥ 0 and ≤ 9223372036854775807, got -1"),
+    (["--kv", "1e9"], "--kv (controller.kv): expected ≥ 0 and ≤ 1e+06, got [1000000000.0]"),
+    (["--stiffness", "1e12"], "--stiffness (task.stiffness): expected > 0 and ≤ 1e+08"),
+    (["--gap", "5"], "--gap (task.gap): expected > 0 and ≤ 2, got 5.0"),
+    (["--rate", "20000"], "--rate (loop.rate): expected > 0 and ≤ 10000, got 20000.0"),
+    (["--zenoh-listen", "tcp/127.0.0.1:1", "--telemetry-every", "0"],
+     "--telemetry-every (telemetry.every): expected ≥ 1 and ≤ 10000, got 0"),
+    ([*_CAN, "--nodes", "0,1,2"], "--nodes (robot.joints[0].node): expected ≥ 1 and ≤ 127, got 0"),
+    ([*_CAN, "--ati-base", "0x800"], "--ati-base (can.ati_base): expected ≥ 0 and ≤ 127, got 2048"),
+    ([*_CAN, "--sensor-bus", "9"], "--sensor-bus (can.sensor_bus): expected ≥ 0 and ≤ 7, got 9"),
+    ([*_CAN, "--response-timeout", "1e9"], "--response-timeout (can.response_timeout): expected > 0 and ≤ 10"),
+    ([*_CAN, "--bitrate", "1.5"], "--bitrate (can.bitrate): expected an integer, got 1.5"),
+]
+
+
+@pytest.mark.parametrize(("argv", "message"), _FLAG_BOUNDS, ids=[m.split(" ")[0] for _, m in _FLAG_BOUNDS])
+def test_each_flag_is_bounded_as_its_config_key_is(argv: list[str], message: str,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """The flags' RunSpec goes through the file's keys (nldamp.app.config.spec_problems): refused before anything
+    starts, the flag and its key named — not a traceback from the scheduler, not an hour-long trace."""
+    assert main(["run", "--lockstep", *argv]) == 2
+    out = capsys.readouterr()
+    assert message in out.err and out.out == ""
+
+
+@pytest.mark.parametrize("argv", [["run", "--lockstep", "--duration", "0.01"], ["sim"], ["monitor", "--wait", "0.1"]])
+def test_a_robot_id_longer_than_the_configs_is_refused_by_every_command(argv: list[str], tmp_path: Path,
+                                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    """64 printable characters, as robot.id: a longer id once reached a fault and lost its record (the file name
+    too long); the file says the same bound."""
+    assert main([*argv, "--robot", "a" * 65]) == 2
+    err = capsys.readouterr().err
+    assert "robot id must be one key segment of at most 64 printable characters" in err and "(65 characters)" in err
+    path = tmp_path / "long.toml"
+    path.write_text(f"[robot]\nid = \"{'a' * 65}\"\n")
+    assert main(["config", "check", str(path)]) == 2
+    assert "robot.id: expected printable text of at most 64 characters" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["sim", "--seed", "-1"], "--seed (backend.seed): expected ≥ 0"),
+    (["sim", "--gap", "5"], "--gap (task.gap): expected > 0 and ≤ 2"),
+    (["simulate", "--duration", "1e12"], "--duration (task.duration): expected ≥ 0 and ≤ 3600"),
+])
+def test_the_other_commands_flags_are_bounded_too(argv: list[str], message: str,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_a_run_that_aborts_after_a_latched_fault_exits_1_with_both_kept(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    """Links of 1e-4 kg (which `config check` refuses: a mass ≥ 0.1 kg and a stop that brakes) given as a spec: the
+    arm trips velocity_limit, the safe stop throws the plant, the loop aborts (INTERNAL). The run did start and ends
+    with faults latched and recorded: exit 1, not the 2 of a refused input."""
+    light = RunSpec(robot=RobotSpec(joints=tuple(JointSpec(1e-4, 0.5) for _ in range(3))),
+                    task=TaskSpec(duration=0.5), loop=LoopSpec(lockstep=True))
+    with pytest.raises(RunAborted, match=r"with fault velocity_limit latched .*the plant diverged"):
+        serve(light, None, tmp_path)
+    assert sorted(p.name.split("-")[2] for p in (tmp_path / "faults").iterdir()) == ["internal", "velocity_limit"]
+    monkeypatch.setattr(run_cli, "run_spec", lambda args: light)  # (the flags cannot say such an arm)
+    assert main(["run", "--state-dir", str(tmp_path)]) == 1
+    assert "the run aborted" in capsys.readouterr().err
 
 
 def test_registry_lists_and_loads_backends() -> None:
