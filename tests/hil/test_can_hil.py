@@ -36,6 +36,7 @@ from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
+import can
 import numpy as np
 import pytest
 
@@ -43,10 +44,11 @@ from nldamp.app.build import backend_session, spatial_backend_session, within_dr
 from nldamp.control import PRESETS
 from nldamp.hal.can.busplan import Bus
 from nldamp.hal.can.canopen301 import HEARTBEAT_BASE, SYNC_ID
+from nldamp.hal.can.cia402 import Command
 from nldamp.hal.can.config import EXAMPLE_SCALE, CanConfig
 from nldamp.sim.scenario import Scenario
 from tests.hil.vm import require_vcan, run_with_vcan
-from tests.integration._can import make_rig
+from tests.integration._can import assert_closed, make_rig
 from tests.integration.test_can_robot import robot_rig
 from tests.integration.test_can_ur5 import LIMITS as UR5_LIMITS
 from tests.integration.test_can_ur5 import SCENARIO as UR5_SCENARIO
@@ -168,16 +170,77 @@ kill -TERM $sim 2>/dev/null; wait $sim; rc_sim=$?
 echo "run=$rc_run sim=$rc_sim" > "$rw/{name}.status"
 """
 
+#: SYNCs on the bus before `nldamp run --until-stopped` gets its SIGTERM: set-up done, force control running
+SIGTERM_AFTER = 200
+# a service run until stopped: SIGTERM once the bus has carried SIGTERM_AFTER SYNCs; it must leave at once,
+# the drives disabled and reset (docs/service.md), exit 0
+_SIGTERM_RUN = """
+candump -L -r 4194304 vcan0 > "$rw/sigterm.vcan0.log" 2> "$rw/sigterm.candump.err" &
+dump=$!
+nldamp can-sim {flags} > "$rw/sigterm.sim.out" 2> "$rw/sigterm.sim.err" &
+sim=$!
+i=0
+while ! grep -q ready "$rw/sigterm.sim.out" 2>/dev/null; do
+    sleep 0.1; i=$((i + 1))
+    if [ $i -gt 1800 ] || gone $sim; then echo "can-sim did not start" >> "$rw/sigterm.sim.err"; break; fi
+done
+nldamp run --backend can {flags} --until-stopped --json --state-dir "$rw/state" > "$rw/sigterm.run.json" \
+    2> "$rw/sigterm.run.err" &
+run=$!
+i=0
+while ! gone $run && [ "$(grep -c ' 080#$' "$rw/sigterm.vcan0.log" 2>/dev/null)" -lt {syncs} ]; do
+    sleep 0.1; i=$((i + 1))
+    [ $i -gt 3000 ] && {{ echo "the run did not reach {syncs} SYNCs" >> "$rw/sigterm.run.err"; break; }}
+done
+kill -TERM $run
+wait $run; rc_run=$?
+kill -TERM $sim 2>/dev/null; wait $sim; rc_sim=$?
+sleep 0.3; kill -TERM $dump; wait $dump
+echo "run=$rc_run sim=$rc_sim" > "$rw/sigterm.status"
+"""
 
-def _script() -> str:
-    runs = "".join(_RUN.format(name=name, channels=" ".join(c.channels), devices=c.commands()[0],
-                               controller=c.commands()[1] + ' --state-dir "$rw/state"') for name, c in CASES.items())
-    faults = "".join(_FAULT_RUN.format(name=name, flags=_FAULT_FLAGS, inject=inject, duration=DURATION)
-                     for name, inject in FAULTS.items())
-    own = 'python -m tests.hil.own_frames "$rw/own_frames.json" 2> "$rw/own_frames.err" || rc=1\n'
-    # a process has ended: reaped, or a zombie not yet waited for (kill -0 still finds one)
-    gone = "gone() { [ ! -e /proc/$1 ] || grep -q '^State:.*Z' /proc/$1/status 2>/dev/null; }\n"
-    return 'rw="$NLDAMP_HIL_RWDIR"\nrc=0\n' + gone + own + runs + faults + "exit $rc\n"
+# a process has ended: reaped, or a zombie not yet waited for (kill -0 still finds one)
+_GONE = "gone() { [ ! -e /proc/$1 ] || grep -q '^State:.*Z' /proc/$1/status 2>/dev/null; }\n"
+#: the runs in two lanes of about equal length (in the VM, lane b runs at the same time in a network namespace of
+#: its own, with its own vcan0 and vcan1: the guest's two CPUs each carry one lockstep pair)
+LANES = {"a": ("own_frames", "one-bus-500hz", "two-buses-1khz", "emcy", "sigterm"),
+         "b": ("three-drives-500hz", "ur5-500hz", "killed")}
+# lane b in its own network namespace where the guest can make one; else (natively) after lane a
+_MAIN = """rw="$NLDAMP_HIL_RWDIR"
+if [ "$NLDAMP_HIL_MODE" = vm ] && ip netns add hil-b; then
+    ip -n hil-b link set up dev lo
+    for ch in vcan0 vcan1; do ip -n hil-b link add dev $ch type vcan && ip -n hil-b link set up dev $ch; done
+    sh "$rw/lane-a.sh" & a=$!
+    ip netns exec hil-b sh "$rw/lane-b.sh" & b=$!
+    wait $a; rc_a=$?; wait $b; rc_b=$?
+else
+    sh "$rw/lane-a.sh"; rc_a=$?; sh "$rw/lane-b.sh"; rc_b=$?
+fi
+echo "lane-a=$rc_a lane-b=$rc_b" > "$rw/lanes.status"
+[ $rc_a = 0 ] && [ $rc_b = 0 ]
+"""
+
+
+def _run(name: str) -> str:
+    """The shell lines of one run of :data:`LANES`."""
+    if name == "own_frames":
+        return 'python -m tests.hil.own_frames "$rw/own_frames.json" 2> "$rw/own_frames.err" || rc=1\n'
+    if name in FAULTS:
+        return _FAULT_RUN.format(name=name, flags=_FAULT_FLAGS, inject=FAULTS[name], duration=DURATION)
+    if name == "sigterm":
+        return _SIGTERM_RUN.format(flags=_FAULT_FLAGS, syncs=SIGTERM_AFTER)
+    c = CASES[name]
+    return _RUN.format(name=name, channels=" ".join(c.channels), devices=c.commands()[0],
+                       controller=c.commands()[1] + ' --state-dir "$rw/state"')
+
+
+def _lanes(rwdir: Path) -> str:
+    """Write each lane's script into ``rwdir``; the script that runs them."""
+    assert sorted(n for lane in LANES.values() for n in lane) == sorted(["own_frames", "sigterm", *CASES, *FAULTS])
+    for lane, names in LANES.items():
+        body = "".join(map(_run, names))
+        (rwdir / f"lane-{lane}.sh").write_text('rw="$NLDAMP_HIL_RWDIR"\nrc=0\n' + _GONE + body + "exit $rc\n")
+    return _MAIN
 
 
 @dataclass
@@ -208,7 +271,7 @@ def hil(tmp_path_factory: pytest.TempPathFactory) -> HilRun:
         subprocess.run([sys.executable, "-m", "nldamp.cli", "run", "--arm", arm, "--lockstep", "--ideal", "--duration",
                         "0.02", "--json"], check=True, cwd=REPO, env={**os.environ, **env}, capture_output=True,
                        timeout=300)
-    result = run_with_vcan(_script(), timeout=1200.0, rwdir=rwdir, cwd=REPO, mode=mode, env=env)
+    result = run_with_vcan(_lanes(rwdir), timeout=1200.0, rwdir=rwdir, cwd=REPO, mode=mode, env=env)
     files = "\n".join(f"--- {p.name}\n{p.read_text()[-2000:]}" for p in sorted(rwdir.glob("*.err"))
                       if p.stat().st_size) + "".join(f"\n--- {p.name}: {p.read_text()}" for p in rwdir.glob("*.status"))
     output = f"--- stdout\n{result.stdout[-3000:]}\n--- stderr\n{result.stderr[-3000:]}\n{files}"
@@ -363,3 +426,15 @@ def test_figures(hil: HilRun) -> None:
                      f"{per_cycle} frames per cycle")
         assert np.median(dt) > 0
     print("\n[hil-can] " + "\n[hil-can] ".join(lines))
+
+
+def test_sigterm_to_a_run_until_stopped_disables_and_resets_the_drives_and_exits_0(hil: HilRun) -> None:
+    """`nldamp run --until-stopped` on real SocketCAN, SIGTERM mid-run: every drive's last RPDO1 is disable voltage,
+    a SYNC applies it, NMT reset communication to each drive, nothing more from the master; no fault, exit 0."""
+    run, status = _fault_run(hil, "sigterm")
+    assert status == {"run": "0", "sim": "0"}, hil.output
+    assert run["faults"] == [] and run["cycles"] > 0, run
+    frames = [can.Message(arbitration_id=cid, data=bytes.fromhex(data)) for _, cid, data in
+              _frames(hil, "sigterm", "vcan0")]
+    assert sum(m.arbitration_id == SYNC_ID for m in frames) >= SIGTERM_AFTER
+    assert_closed(frames, Command.DISABLE_VOLTAGE)

@@ -18,6 +18,7 @@ import can
 from nldamp.clock import LockstepClock
 from nldamp.hal import registry
 from nldamp.hal.can.backend import CanForceSensor, CanRobot
+from nldamp.hal.can.canopen301 import RPDO1_BASE, SYNC_ID, NmtCommand
 from nldamp.hal.can.config import EXAMPLE_SCALE, CanConfig
 from nldamp.sim.can.devices import SimCanDevices, scenario_devices
 from nldamp.sim.scenario import Scenario
@@ -124,3 +125,21 @@ def make_rig(rate: float = 500.0, joint_buses: tuple[int, ...] = (0, 0, 0), sens
                                   "sensor_bus": sensor_bus, **config}
     cfg = CanConfig.make(NODES, EXAMPLE_SCALE, buses=joint_buses, **options)
     return Rig(clock, cfg, first.arm.world, first.peers, buses)
+
+
+def _after_last(frames: list[can.Message], node: int) -> tuple[int, list[can.Message]]:
+    """The controlword of the node's last RPDO1, and every frame after it."""
+    i = max(k for k, m in enumerate(frames) if m.arbitration_id == RPDO1_BASE + node)
+    return int.from_bytes(frames[i].data[:2], "little"), frames[i + 1:]
+
+
+def assert_closed(frames: list[can.Message], controlword: int) -> None:
+    """Every drive's last RPDO1 says ``controlword``; after them SYNC (at which it takes effect), then NMT reset
+    communication to every drive, and nothing more from the master."""
+    last = [_after_last(frames, n) for n in NODES]
+    assert [cw for cw, _ in last] == [controlword] * 3, [hex(cw) for cw, _ in last]
+    tail = min((rest for _, rest in last), key=len)
+    master = [m for m in tail if m.arbitration_id in (0x000, SYNC_ID)]
+    ids = [m.arbitration_id for m in master]
+    assert ids[-3:] == [0, 0, 0] and ids[:-3] and set(ids[:-3]) == {SYNC_ID}, ids
+    assert [tuple(m.data) for m in master[-3:]] == [(NmtCommand.RESET_COMMUNICATION, n) for n in NODES]

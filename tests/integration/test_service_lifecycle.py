@@ -32,7 +32,6 @@ from nldamp.app.service import RunOutcome, serve
 from nldamp.cli import build_parser
 from nldamp.cli.run import run_spec
 from nldamp.control import PRESETS
-from nldamp.hal.can.canopen301 import RPDO1_BASE, SYNC_ID, NmtCommand
 from nldamp.hal.can.cia402 import Command
 from nldamp.hal.zenoh.session import open_session
 from nldamp.hal.zenoh.wire import Op, State, Step
@@ -41,6 +40,7 @@ from nldamp.remote.telemetry import decode_telemetry, telemetry_key
 from nldamp.sim.scenario import Scenario
 from nldamp.sim.world import SimWorld
 from nldamp.sim.zenoh_sim import ZenohSim
+from tests.integration._can import assert_closed
 from tests.integration._zenoh import (
     ANY_PORT,
     REPO,
@@ -52,8 +52,6 @@ from tests.integration._zenoh import (
     sim_process,
     wait_for,
 )
-
-NODES = (1, 2, 3)
 
 
 def _wait_ready(sock: socket.socket, alive: Callable[[], bool], timeout: float = 120.0) -> None:
@@ -258,24 +256,6 @@ def _frames(monitor: can.BusABC) -> list[can.Message]:
     return got
 
 
-def _after_last(frames: list[can.Message], node: int) -> tuple[int, list[can.Message]]:
-    """The controlword of the node's last RPDO1, and every frame after it."""
-    i = max(k for k, m in enumerate(frames) if m.arbitration_id == RPDO1_BASE + node)
-    return int.from_bytes(frames[i].data[:2], "little"), frames[i + 1:]
-
-
-def _assert_closed(frames: list[can.Message], controlword: int) -> None:
-    """Every drive's last RPDO1 says ``controlword``; after them SYNC (at which it takes effect), then NMT reset
-    communication to every drive, and nothing more from the master."""
-    last = [_after_last(frames, n) for n in NODES]
-    assert [cw for cw, _ in last] == [controlword] * 3, [hex(cw) for cw, _ in last]
-    tail = min((rest for _, rest in last), key=len)
-    master = [m for m in tail if m.arbitration_id in (0x000, SYNC_ID)]
-    ids = [m.arbitration_id for m in master]
-    assert ids[-3:] == [0, 0, 0] and ids[:-3] and set(ids[:-3]) == {SYNC_ID}, ids
-    assert [tuple(m.data) for m in master[-3:]] == [(NmtCommand.RESET_COMMUNICATION, n) for n in NODES]
-
-
 @contextlib.contextmanager
 def _can_service(notify_socket: tuple[str, socket.socket], monkeypatch: pytest.MonkeyPatch, *extra: str) -> Iterator[
         tuple[CanDevices, can.BusABC, Callable[[Callable[[], None], float], RunOutcome]]]:
@@ -338,7 +318,7 @@ def test_a_lost_drive_ends_the_run_after_quick_stop_then_nmt_reset(notify_socket
         frames = _frames(monitor)
     assert outcome.fault is not None and outcome.fault.values["kind"] == "heartbeat_lost", outcome.fault
     assert outcome.report.cycles - outcome.fault.cycle <= 3  # within a few periods of the latch
-    _assert_closed(frames, Command.QUICK_STOP)  # the latch's quick stop stays: no disable voltage after it
+    assert_closed(frames, Command.QUICK_STOP)  # the latch's quick stop stays: no disable voltage after it
 
 
 def test_a_drive_fault_latches_the_service_until_a_reset_then_sigterm_disables(
@@ -362,4 +342,4 @@ def test_a_drive_fault_latches_the_service_until_a_reset_then_sigterm_disables(
         frames = _frames(monitor)
     assert [(f.code, f.values.get("kind")) for f in outcome.report.faults] == [("backend", "emcy")]
     assert outcome.fault is None  # cleared: `nldamp run` exits 0
-    _assert_closed(frames, Command.DISABLE_VOLTAGE)
+    assert_closed(frames, Command.DISABLE_VOLTAGE)
