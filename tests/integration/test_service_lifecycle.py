@@ -90,32 +90,52 @@ WORK = 3.0  #: CPU seconds of the lockstep loop per window (≈ 7000 cycles here
 SLACK = 256 * 1024  #: what a bounded process may still move by in a window (allocator arenas, pages)
 
 
-def test_a_service_run_keeps_its_resident_size_flat(notify_socket: tuple[str, socket.socket]) -> None:
+def _flat(pids: list[int], work_pid: int, alive: Callable[[], bool]) -> list[list[int]]:
+    """VmRSS of each of ``pids`` at READY and after each of two windows of WORK CPU seconds of ``work_pid``."""
+    marks = [[_rss(p) for p in pids]]
+    for _ in range(2):
+        target = _cpu(work_pid) + WORK
+        end = time.monotonic() + 120  # a bound on a hang
+        while _cpu(work_pid) < target:
+            assert alive() and time.monotonic() < end
+            time.sleep(0.05)
+        marks.append([_rss(p) for p in pids])
+    return marks
+
+
+@pytest.mark.parametrize("backend", ["sim", "zenoh"])
+def test_a_service_run_keeps_its_resident_size_flat(notify_socket: tuple[str, socket.socket], backend: str) -> None:
     """The measure: VmRSS growth over two windows of equal *work* — CPU time of the process, which a lockstep loop
     turns into cycles at one rate whatever the machine's load (wall time would not) — one after the other, after
     READY. Memory that grows with the cycles grows as much in the second window as in the first; bounded memory
     may settle in the first, not in the second: the second may grow by at most a quarter of the first, or SLACK.
     The traces this replaced grew 10 MB per window (the plant's) and 1.5 MB (the measured force's, alone), well
-    above both bounds; now the first window moves by 64 kB at most and the second by nothing."""
+    above both bounds; now the first window moves by 64 kB at most and the second by nothing. Over Zenoh (the
+    measured force's trace grew 110 kB/s at 500 Hz) the controller and the simulator process are both measured."""
     path, sock = notify_socket
-    proc = _nldamp("run", "--until-stopped", "--lockstep", "--json", notify_path=path)
+    sim = None
+    if backend == "zenoh":
+        sim, ep = sim_process()
+        proc = _nldamp("run", "--backend", "zenoh", "--connect", ep, "--until-stopped", "--lockstep", "--ideal",
+                       "--json", notify_path=path)
+    else:
+        proc = _nldamp("run", "--until-stopped", "--lockstep", "--json", notify_path=path)
     try:
         _wait_ready(sock, lambda: proc.poll() is None)
-        marks = [_rss(proc.pid)]
-        for _ in range(2):
-            target = _cpu(proc.pid) + WORK
-            end = time.monotonic() + 120  # a bound on a hang
-            while _cpu(proc.pid) < target:
-                assert proc.poll() is None and time.monotonic() < end
-                time.sleep(0.05)
-            marks.append(_rss(proc.pid))
+        pids = [proc.pid] + ([sim.pid] if sim else [])
+        marks = _flat(pids, proc.pid, lambda: proc.poll() is None and (sim is None or sim.poll() is None))
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=60)
     finally:
         proc.kill()
+        if sim is not None:
+            sim.kill()
+            sim.communicate()
     assert proc.returncode == 0, err
-    first, second = marks[1] - marks[0], marks[2] - marks[1]
-    assert second <= max(SLACK, first / 4), f"VmRSS {[m / 1e6 for m in marks]} MB: {second / 1e6:.2f} MB per window"
+    for i, who in enumerate(["controller", "simulator"][:len(marks[0])]):
+        first, second = marks[1][i] - marks[0][i], marks[2][i] - marks[1][i]
+        assert second <= max(SLACK, first / 4), \
+            f"{who}: VmRSS {[m[i] / 1e6 for m in marks]} MB: {second / 1e6:.2f} MB per window"
     assert json.loads(out)["metrics"]["contact_time_s"] is not None  # the metrics, measured without a trace
 
 
