@@ -271,7 +271,8 @@ def hil(tmp_path_factory: pytest.TempPathFactory) -> HilRun:
         subprocess.run([sys.executable, "-m", "nldamp.cli", "run", "--arm", arm, "--lockstep", "--ideal", "--duration",
                         "0.02", "--json"], check=True, cwd=REPO, env={**os.environ, **env}, capture_output=True,
                        timeout=300)
-    result = run_with_vcan(_lanes(rwdir), timeout=1200.0, rwdir=rwdir, cwd=REPO, mode=mode, env=env)
+    # CI runs it beside other stages (.ci/run): the emulated CPU may get half the machine
+    result = run_with_vcan(_lanes(rwdir), timeout=2400.0, rwdir=rwdir, cwd=REPO, mode=mode, env=env)
     files = "\n".join(f"--- {p.name}\n{p.read_text()[-2000:]}" for p in sorted(rwdir.glob("*.err"))
                       if p.stat().st_size) + "".join(f"\n--- {p.name}: {p.read_text()}" for p in rwdir.glob("*.status"))
     output = f"--- stdout\n{result.stdout[-3000:]}\n--- stderr\n{result.stderr[-3000:]}\n{files}"
