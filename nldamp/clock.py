@@ -13,7 +13,7 @@ from typing import Protocol
 
 from nldamp.errors import ConfigError
 
-__all__ = ["Clock", "DeviceClock", "LockstepClock", "RealTimeClock", "SyncClock"]
+__all__ = ["Clock", "DeviceClock", "LockstepClock", "RealTimeClock", "SyncClock", "TickedClock"]
 
 
 class Clock(Protocol):
@@ -89,6 +89,34 @@ class RealTimeClock:
             time.sleep(remaining - self.spin)
         while time.perf_counter() < end:
             pass
+
+
+class TickedClock(RealTimeClock):
+    """Real time with a simulated device's cycle: ticks every ``period`` seconds of its own time line.
+
+    The in-process simulator in real time is sampled and actuated at these ticks, as ``nldamp sim --realtime``
+    and a CiA 402 bus are at theirs (:meth:`grid`): the loop's first deadline is the tick at or before its
+    start, every later one a tick, each read sees the world at the latest tick and a torque written within
+    a period acts from that period's tick — where the lockstep run has it. Without the ticks the world was
+    sampled at the read's wall time and actuated at the write's (the wake-up and the compute after the
+    deadline, 0.1–0.2 periods, a phase lag the lockstep run does not have), from a start off the plant's
+    step grid: settling came 11 ms later than in lockstep (docs/architecture.md, "One time origin").
+    """
+
+    def __init__(self, period: float, spin: float = 300e-6) -> None:
+        if not period > 0:
+            raise ConfigError(f"a tick period must be > 0 s, got {period!r}")
+        super().__init__(spin)
+        self.period = float(period)
+
+    def grid(self, t: float) -> float:
+        """The tick the loop's deadlines start from: the first at or after ``t``, which its first cycle sleeps to."""
+        return math.ceil(t / self.period - 1e-6) * self.period
+
+    def device_time(self, t: float) -> float:
+        """Where the device is at time ``t``: its latest tick at or before (a tick within float rounding of ``t``
+        is ``t``'s)."""
+        return math.floor(t / self.period + 1e-6) * self.period
 
 
 class DeviceClock:

@@ -21,7 +21,7 @@ from nldamp.app import spatial_build
 from nldamp.app.devices import sensor_model
 from nldamp.app.session import MeasuredTrace, Session
 from nldamp.app.spec import RunSpec
-from nldamp.clock import Clock, LockstepClock, RealTimeClock
+from nldamp.clock import Clock, LockstepClock, RealTimeClock, TickedClock
 from nldamp.control.controller import ForceController
 from nldamp.control.force_loop import ForceLaw
 from nldamp.control.position import PositionGains
@@ -105,6 +105,13 @@ def backend_session(scenario: Scenario, law: ForceLaw, robot: Robot, sensor: For
     return Session(scenario, loop, clock, trace=trace)
 
 
+def sim_clock(lockstep: bool, period: float) -> Clock:
+    """The in-process simulator's clock: lockstep time, or real time ticking every control period — the world
+    sampled and actuated at the ticks the loop's deadlines are on, so that the plant's time of a real-time run is
+    the lockstep run's (:class:`~nldamp.clock.TickedClock`)."""
+    return LockstepClock() if lockstep else TickedClock(period)
+
+
 def sim_session(scenario: Scenario, law: ForceLaw, rate_hz: float, lockstep: bool = True,
                 ideal: bool = False, force_ramp: float | None = None, seed: int = 0,
                 limits: SafetyLimits | None = None, model: ArmModel | None = None,
@@ -118,7 +125,7 @@ def sim_session(scenario: Scenario, law: ForceLaw, rate_hz: float, lockstep: boo
     chain: the sensor's mounting and tool, on the simulated arm and in the loop (default: neither).
     """
     period, _ = periods(scenario, rate_hz)
-    clock: Clock = LockstepClock() if lockstep else RealTimeClock()
+    clock = sim_clock(lockstep, period)
     plant = Plant(scenario.arm, scenario.workpiece, scenario.q0, dt=scenario.plant_dt)
     world = SimWorld(plant, *_carried(chain), sensor=sensor_model(ideal, seed))
     # stale after more than 3 periods (3.5: clear of rounding at exactly 3)
@@ -136,7 +143,7 @@ def spatial_sim_session(scenario: SpatialScenario, law: ForceLaw, rate_hz: float
     URDF's (:func:`nldamp.app.spatial_build.urdf_limits`)."""
     period, _ = spatial_periods(scenario, rate_hz)
     chain = chain or ChainParams(components=SPATIAL_COMPONENTS, tool=ToolLoad(gravity=(0.0, 0.0, -9.81)))
-    clock: Clock = LockstepClock() if lockstep else RealTimeClock()
+    clock = sim_clock(lockstep, period)
     world = spatial_build.spatial_world(scenario, chain, sensor_model(ideal, seed))
     robot, sensor = registry.get("sim").open(world=world, clock=clock, max_age=3.5 * period)
     loop = spatial_build.spatial_loop(scenario, law, robot, sensor, clock, rate_hz, ideal, chain, kalman, limits)

@@ -3,7 +3,9 @@
 The world (``nldamp.sim.world.SimWorld``) is handed in; this module does not import the
 simulator. Whenever a device is read, the world first catches up with the clock: in lockstep it
 advances exactly one control period per cycle, so a run through the loop reproduces
-``nldamp simulate --rate`` sample for sample; in real time it advances by the wall time passed.
+``nldamp simulate --rate`` sample for sample; in real time it advances by the wall time passed — on a clock
+with ticks (:class:`~nldamp.clock.TickedClock`) to the latest tick, a device sampled and actuated
+once a period, so that a real-time run reproduces the lockstep one in the plant's time.
 Disabling the robot engages the simulated brakes.
 """
 
@@ -11,6 +13,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from typing import Any, Protocol
 
 from nldamp._validate import whole
@@ -41,6 +44,12 @@ class SimulatedWorld(Protocol):
     def tare_sensor(self) -> None: ...
 
 
+def device_now(clock: Clock) -> float:
+    """The time the world is brought to at a device access: the clock's, or its latest tick if it ticks."""
+    at: Callable[[float], float] | None = getattr(clock, "device_time", None)
+    return clock.now() if at is None else at(clock.now())
+
+
 class SimRobot(Robot):
     """``actuation_delay`` > 0 makes the simulated joints act like CiA 402 CST drives: a torque
     written in one cycle acts that many cycles later (the world gets each write's torque that
@@ -54,24 +63,25 @@ class SimRobot(Robot):
         self._queue: deque[Vec] = deque()
 
     def _read(self) -> JointState:
-        self.world.advance_to(self.clock.now())
+        self.world.advance_to(device_now(self.clock))
         q, qd, t, seq = self.world.joint_state()
         return JointState(q, qd, t, seq)
 
-    # the world integrates lazily: bring it up to now under the old torque or brake state first
+    # the world integrates lazily: bring it up to now under the old torque or brake state first (on a ticking
+    # clock a torque written within the period of the tick just read acts from that tick: the world is still there)
     def _write(self, tau: Vec) -> None:
-        self.world.advance_to(self.clock.now())
+        self.world.advance_to(device_now(self.clock))
         self._queue.append(tau.copy())
         self.world.set_torque(self._queue.popleft())
 
     def _enable(self, hold: Vec) -> None:
-        self.world.advance_to(self.clock.now())
+        self.world.advance_to(device_now(self.clock))
         self.world.set_torque(hold)
         self._queue = deque([hold.copy()] * self.actuation_delay)
         self.world.brake(False)
 
     def _disable(self) -> None:
-        self.world.advance_to(self.clock.now())
+        self.world.advance_to(device_now(self.clock))
         self.world.brake(True)
 
 
@@ -81,7 +91,7 @@ class SimForceSensor(ForceSensor):
         self.world = world
 
     def _read(self) -> Wrench | None:
-        self.world.advance_to(self.clock.now())
+        self.world.advance_to(device_now(self.clock))
         values, t, seq = self.world.sensor_sample()
         return None if values is None else Wrench(values, t, seq)
 

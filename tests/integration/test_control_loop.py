@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from nldamp.app.build import sim_session
-from nldamp.clock import LockstepClock, RealTimeClock
+from nldamp.clock import LockstepClock, RealTimeClock, TickedClock
 from nldamp.control import PRESETS
 from nldamp.runtime.realtime import configure_realtime
 from nldamp.runtime.record import LoopState
@@ -80,6 +80,55 @@ def test_real_time_run_completes_and_reports_statistics() -> None:
         assert 0.0 <= stats["p50"] <= stats["p99"] <= stats["max"]
     t, _, _ = session.world.trace()
     assert t[-1] - session.loop.t_active >= 0.3 - 1e-4
+
+
+class _LateWall(TickedClock):
+    """Real time without a machine's load, so that a test can say what must happen: every sleep lands ``late``
+    after its deadline and every look at the clock takes ``cost`` (a cycle's wake-up, I/O and compute — never a
+    whole period), from a start off the plant's step grid."""
+
+    def __init__(self, period: float, start: float = 0.1234567, late: float = 150e-6, cost: float = 20e-6) -> None:
+        super().__init__(period)
+        self.t, self.late, self.cost = start, late, cost
+
+    def now(self) -> float:
+        self.t += self.cost
+        return self.t
+
+    def sleep_until(self, deadline: float) -> None:
+        self.t = max(self.t, deadline + self.late)
+
+
+@pytest.mark.parametrize("ideal", [True, False])
+def test_a_real_time_run_agrees_with_the_lockstep_run_in_the_plants_time(ideal: bool) -> None:
+    """One time origin (issue 16, part 4): the plant of a real-time run in process, late on every deadline as a
+    real one is, goes through the lockstep run's samples from the loop's first cycle on (its origin t_active, a
+    tick), and so has its contact and settling times. Before, the world was sampled at each read's wall time and
+    actuated from each write's, from a start off its step grid: settling came 11 ms late at 1 kHz."""
+    scenario = Scenario(duration=0.4)
+    lockstep = sim_session(scenario, PRESETS["nonlinear_damping"], 1000.0, lockstep=True, ideal=ideal)
+    session = sim_session(scenario, PRESETS["nonlinear_damping"], 1000.0, lockstep=False, ideal=ideal)
+    assert isinstance(session.clock, TickedClock) and session.clock.period == 1e-3  # the wiring the clock stands in for
+    clock = _LateWall(1e-3)
+    for device in (session.loop.robot, session.loop.sensor):
+        device.clock = clock
+    session.loop.clock = session.clock = clock
+    expected, got = lockstep.run(), session.run()
+    report = session.loop.report
+    assert report.faults == [] and report.cycles == 400 and report.missed_deadlines == 0
+    assert np.min(report.period_error.values()) >= 150e-6  # every cycle late, as in real time
+    t0 = session.loop.t_active
+    assert t0 > 0.1234567 and t0 / 1e-3 == pytest.approx(round(t0 / 1e-3), abs=1e-9)  # the origin: a tick
+    t, q, w = session.world.trace()
+    keep = t >= t0 - 1e-12
+    t_lock, q_lock, w_lock = lockstep.world.trace()
+    mine = t_lock >= lockstep.loop.t_active - 1e-12  # (0, or after the real sensor's tare)
+    np.testing.assert_allclose(t[keep] - t0, t_lock[mine] - lockstep.loop.t_active, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(q[keep], q_lock[mine], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(w[keep], w_lock[mine], rtol=0, atol=1e-6)
+    assert expected.contact_time_s is not None and expected.settling_time_s is not None
+    assert got.contact_time_s == pytest.approx(expected.contact_time_s, abs=1e-9)
+    assert got.settling_time_s == pytest.approx(expected.settling_time_s, abs=1e-9)
 
 
 def test_real_time_clock_never_returns_before_the_deadline() -> None:
