@@ -182,8 +182,9 @@ def decode_state(data: bytes) -> State:
     size = _STATE_HEAD.size + 16 * n + 8 + 48
     if not 1 <= n <= MAX_JOINTS or len(data) != size:
         raise ZenohError(f"state reply: {len(data)} bytes for {n} joints, expected {size}")
-    v = np.frombuffer(data, dtype="<f8", count=2 * n, offset=_STATE_HEAD.size).astype(float)
     (sensor_seq,) = _SENSOR_SEQ.unpack_from(data, _STATE_HEAD.size + 16 * n)
-    w = np.frombuffer(data, dtype="<f8", count=6, offset=_STATE_HEAD.size + 16 * n + 8).astype(float)
-    return State(seq, joint_seq, t, v[:n], v[n:], sensor_seq, w if flags & FT_VALID else None,
+    # one copy of every f8 after the header (the sensor sequence among them, read above and skipped): this runs in
+    # the state callback, on the path from the simulator's tick to the loop's wake-up
+    v = np.frombuffer(data, dtype="<f8", count=2 * n + 7, offset=_STATE_HEAD.size).astype(float)
+    return State(seq, joint_seq, t, v[:n], v[n:2 * n], sensor_seq, v[2 * n + 1:] if flags & FT_VALID else None,
                  bool(flags & HOLDING), bool(flags & LEASED))
