@@ -3,13 +3,15 @@
     python bench/zenoh_realtime.py [--runs N] [--rates 1000,500] [--duration S] [--json FILE]
 
 For each rate, N runs (default 3) of the paper scenario (0.5 s, exact sensor) through `nldamp run` — in process
-(`--backend sim`, real time) and against `nldamp sim --realtime` (`--backend zenoh`: the simulator is the clock
-master, one torque per tick, applied at the next one) — each printing the loop's figures: compute time and period
+(`--backend sim`, real time; "in-proc"), in process with each torque acting one period late ("in-proc+1",
+bench/_inproc.py: the actuation the Zenoh simulator has, and the reference of its overshoot and settling) and
+against `nldamp sim --realtime` (`--backend zenoh`: the simulator is the clock master, one torque per tick, applied
+at the next one) — each printing the loop's figures: compute time and period
 error (p50/p99), overruns and whole periods missed, overshoot, settling, faults; and for Zenoh the simulator's: the
 response time (its state published → the command answering it arrived; the budget is one period), the ticks whose
 command came too late, the ticks it woke late. Then, per rate and kind, the summary: runs completed without a fault,
 faults by code, compute and response percentiles (the median over the runs of each run's p50 and p99, and their
-range), overshoot and settling (median over the completed runs, Zenoh ÷ in process).
+range), overshoot and settling (median over the completed runs, Zenoh ÷ each in-process kind).
 
 Beside the runs, in the same invocation so that their ratio is this machine's whatever its mood: a bare Zenoh
 put/subscribe ping-pong between two Python processes (bench/_pingpong.py), once per rate, and the Zenoh path piece
@@ -64,6 +66,13 @@ def _json(text: str) -> dict[str, Any]:
 def run_inproc(rate: float, duration: float) -> dict[str, Any]:
     common = ["--ideal", "--duration", f"{duration:g}", "--rate", f"{rate:g}", "--json"]
     out = subprocess.run(_nldamp("run", "--backend", "sim", *common), capture_output=True, text=True, check=False)
+    return _json(out.stdout)
+
+
+def run_inproc_delayed(rate: float, duration: float) -> dict[str, Any]:
+    """In process, each torque acting one period late as over Zenoh (bench/_inproc.py)."""
+    out = subprocess.run([sys.executable, str(HERE / "_inproc.py"), f"{rate:g}", f"{duration:g}"],
+                         capture_output=True, text=True, check=False)
     return _json(out.stdout)
 
 
@@ -158,13 +167,16 @@ def summary(kind: str, runs: list[tuple[dict[str, Any], dict[str, Any] | None]])
     return out
 
 
-def report(rate: float, inproc: dict[str, Any], zenoh: dict[str, Any], ping: np.ndarray,
-           path: dict[str, list[np.ndarray]]) -> None:
+def report(summaries: dict[str, dict[str, Any]], ping: np.ndarray, path: dict[str, list[np.ndarray]]) -> None:
+    zenoh = summaries["zenoh"]
     for key, unit in (("overshoot_pct", "%"), ("settling_time_s", "s")):
-        a, b = inproc[key], zenoh[key]
-        ratio = f"{b / a:.2f}" if a and b else "—"
-        print(f"  {key:<16} in process {a if a is None else f'{a:.4g}'} {unit}, Zenoh "
-              f"{b if b is None else f'{b:.4g}'} {unit}: Zenoh ÷ in process {ratio} (goal within 10 %)")
+        b = zenoh[key]
+        parts = []
+        for kind in ("in-proc", "in-proc+1"):
+            a = summaries[kind][key]
+            parts.append(f"÷ {kind} ({a if a is None else f'{a:.4g}'}) {f'{b / a:.2f}' if a and b else '—'}")
+        print(f"  {key:<16} Zenoh {b if b is None else f'{b:.4g}'} {unit}: " + ", ".join(parts)
+              + " (goal: within 10 % of the run with the same actuation, in-proc+1)")
     print(f"  bare ping-pong (two Python processes, this run): p50/p99 {_p(ping)} µs")
     base = float(np.median(ping)) if ping.size else float("nan")
     print("  the Zenoh path, every run's ticks pooled, p50 / p99 µs (p50 ÷ ping-pong p50):")
@@ -188,23 +200,26 @@ def main() -> None:
         for rate in (float(r) for r in args.rates.split(",")):
             print(f"{rate:g} Hz (period {1e6 / rate:.0f} µs), paper scenario {args.duration:g} s, exact sensor")
             ping = pingpong()
-            runs: dict[str, list[tuple[dict[str, Any], dict[str, Any] | None]]] = {"in-proc": [], "zenoh": []}
+            runs: dict[str, list[tuple[dict[str, Any], dict[str, Any] | None]]] = {
+                "in-proc": [], "in-proc+1": [], "zenoh": []}
             path: dict[str, list[np.ndarray]] = collections.defaultdict(list)
             for _ in range(args.runs):
                 loop = run_inproc(rate, args.duration)
                 runs["in-proc"].append((loop, None))
                 print(line("in-proc", loop, None), flush=True)
+                loop = run_inproc_delayed(rate, args.duration)
+                runs["in-proc+1"].append((loop, None))
+                print(line("in-proc+1", loop, None), flush=True)
                 zloop, sim, points = run_zenoh(rate, args.duration, Path(tmp))
                 runs["zenoh"].append((zloop, sim))
                 for label, a in pieces(points).items():
                     path[label].append(a)
                 print(line("zenoh", zloop, sim), flush=True)
             print(f"summary at {rate:g} Hz")
-            inproc, zenoh = summary("in process", runs["in-proc"]), summary("Zenoh", runs["zenoh"])
-            report(rate, inproc, zenoh, ping, path)
-            summaries[f"{rate:g}"] = {"in_process": inproc, "zenoh": zenoh,
-                                      "pingpong_us": {"p50": float(np.median(ping) * 1e6),
-                                                      "p99": float(np.percentile(ping, 99) * 1e6)}}
+            kinds = {kind: summary(kind, kind_runs) for kind, kind_runs in runs.items()}
+            report(kinds, ping, path)
+            summaries[f"{rate:g}"] = {**kinds, "pingpong_us": {"p50": float(np.median(ping) * 1e6),
+                                                               "p99": float(np.percentile(ping, 99) * 1e6)}}
     if args.json:
         Path(args.json).write_text(json.dumps(summaries, indent=1))
 
