@@ -133,7 +133,10 @@ class DeviceClock:
 
     def __init__(self, patience: float = 3e-3) -> None:
         self.patience = patience
-        self._cond = threading.Condition()
+        # a plain lock, taken directly by now() and grid() (a few times a cycle, on the path from a state's arrival
+        # to the torque answering it): Condition's own default is an RLock behind Python-level __enter__/__exit__
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
         self._tick = -math.inf  #: device time of the latest sample [s]
         self._wall = time.perf_counter()  #: when it arrived
         self._last = -math.inf  #: the latest time now() returned
@@ -145,14 +148,14 @@ class DeviceClock:
                 self._cond.notify_all()
 
     def now(self) -> float:
-        with self._cond:
+        with self._lock:
             t = max(self._last, self._tick + (time.perf_counter() - self._wall))
             self._last = t
             return t
 
     def grid(self, t: float) -> float:
         """The tick time the loop's deadline grid starts from: the latest tick at or before ``t``."""
-        with self._cond:
+        with self._lock:
             return min(t, self._tick)
 
     def sleep_until(self, deadline: float) -> None:
