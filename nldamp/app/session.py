@@ -37,8 +37,10 @@ def scenario_metrics(scenario: AnyScenario, t: Vec, w: Mat) -> ForceMetrics:
 
 
 class MeasuredTrace:
-    """A loop observer keeping each cycle's time and measured task wrench (f_raw; a cycle without
-    a new sample holds the last one) — the force response where no plant trace exists.
+    """A loop observer keeping each cycle's deadline and measured task wrench (f_raw; a cycle without
+    a new sample holds the last one) — the force response where no plant trace exists. The deadline (the cycle's
+    time less its period error) is the tick whose sample a device-paced cycle read (Zenoh's, the in-process
+    simulator's in real time), not the moment the cycle began after it: in lockstep the two are the same.
 
     :meth:`stream` turns the lists off: each sample then goes into :class:`StreamingMetrics`
     (constant memory, the same metrics)."""
@@ -61,13 +63,14 @@ class MeasuredTrace:
     def __call__(self, row: np.void) -> None:
         w = row["f_raw"]
         if np.all(np.isfinite(w)):
+            t = float(row["t"]) - float(row["period_error"])  # the deadline
             if self._stream is not None and w.shape[0] == 6:
-                self._stream.add(float(row["t"]), float(w[:3] @ self._normal), float(w[3:] @ self._about))
+                self._stream.add(t, float(w[:3] @ self._normal), float(w[3:] @ self._about))
             elif self._stream is not None:
                 n = self._normal
-                self._stream.add(float(row["t"]), float(w[0] * n[0] + w[1] * n[1]), float(w[2]))
+                self._stream.add(t, float(w[0] * n[0] + w[1] * n[1]), float(w[2]))
             else:
-                self.t.append(float(row["t"]))
+                self.t.append(t)
                 self.w.append(np.array(w))
 
     def metrics(self, scenario: AnyScenario, t0: float) -> ForceMetrics:
@@ -114,9 +117,9 @@ class Session:
 
     def run(self, should_stop: Callable[[], bool] | None = None, until_stopped: bool = False) -> ForceMetrics:
         """Run the scenario's duration — or, ``until_stopped``, as long as ``should_stop()`` is
-        false (a service) — through the loop; metrics from the loop's first cycle on (a tare before
-        it takes time with the drives off). The loop may end earlier: ``should_stop()`` (SIGTERM),
-        a device or peer lost."""
+        false (a service) — through the loop; metrics from the loop's first cycle on, their origin its first
+        deadline (``loop.t_active``; a tare before it takes time with the drives off). The loop may end earlier:
+        ``should_stop()`` (SIGTERM), a device or peer lost."""
         if not until_stopped:
             return self._run_for(should_stop)
         if self.world is not None:

@@ -5,13 +5,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nldamp.app.build import sim_session
+from nldamp.app.build import backend_session, sim_session
+from nldamp.app.devices import sensor_model
 from nldamp.clock import LockstepClock, RealTimeClock, TickedClock
 from nldamp.control import PRESETS
+from nldamp.hal import registry
 from nldamp.runtime.realtime import configure_realtime
 from nldamp.runtime.record import LoopState
+from nldamp.sim.plant import Plant
 from nldamp.sim.scenario import Scenario, simulate
 from nldamp.sim.sensor import REAL_SENSOR
+from nldamp.sim.world import SimWorld
 
 
 @pytest.mark.parametrize("rate", [1000.0, 500.0])
@@ -129,6 +133,26 @@ def test_a_real_time_run_agrees_with_the_lockstep_run_in_the_plants_time(ideal: 
     assert expected.contact_time_s is not None and expected.settling_time_s is not None
     assert got.contact_time_s == pytest.approx(expected.contact_time_s, abs=1e-9)
     assert got.settling_time_s == pytest.approx(expected.settling_time_s, abs=1e-9)
+
+
+def test_the_measured_force_of_a_real_time_run_is_on_the_lockstep_runs_times() -> None:
+    """The measured-force metrics (a backend without a plant trace: Zenoh, CAN) stamp each sample with its cycle's
+    deadline — the tick it was read at —, not the moment the late cycle began: a real-time run late on every
+    deadline measures the lockstep run's contact and settling times. Before, both came ``late`` + the reads'
+    time (0.19 ms here) later."""
+    scenario = Scenario(duration=0.4)
+    runs = {}
+    for name, clock in (("lockstep", LockstepClock()), ("real time", _LateWall(1e-3))):
+        world = SimWorld(Plant(scenario.arm, scenario.workpiece, scenario.q0, dt=scenario.plant_dt),
+                         sensor=sensor_model(True, 0))
+        robot, sensor = registry.get("sim").open(world=world, clock=clock, max_age=3.5e-3)
+        runs[name] = backend_session(scenario, PRESETS["nonlinear_damping"], robot, sensor, clock, 1000.0, ideal=True)
+    expected, got = runs["lockstep"].run(), runs["real time"].run()
+    assert runs["real time"].loop.report.missed_deadlines == 0 and runs["real time"].loop.report.faults == []
+    assert expected.contact_time_s is not None and expected.settling_time_s is not None
+    assert got.contact_time_s == pytest.approx(expected.contact_time_s, abs=1e-9)
+    assert got.settling_time_s == pytest.approx(expected.settling_time_s, abs=1e-9)
+    assert got.overshoot_pct == pytest.approx(expected.overshoot_pct, rel=1e-9)
 
 
 def test_real_time_clock_never_returns_before_the_deadline() -> None:
