@@ -13,7 +13,7 @@ from typing import Protocol
 
 from nldamp.errors import ConfigError
 
-__all__ = ["Clock", "DeviceClock", "LockstepClock", "RealTimeClock", "SyncClock"]
+__all__ = ["Clock", "DeviceClock", "LockstepClock", "RealTimeClock", "SyncClock", "TickedClock"]
 
 
 class Clock(Protocol):
@@ -91,6 +91,34 @@ class RealTimeClock:
             pass
 
 
+class TickedClock(RealTimeClock):
+    """Real time with a simulated device's cycle: ticks every ``period`` seconds of its own time line.
+
+    The in-process simulator in real time is sampled and actuated at these ticks, as ``nldamp sim --realtime``
+    and a CiA 402 bus are at theirs (:meth:`grid`): the loop's first deadline is the tick at or before its
+    start, every later one a tick, each read sees the world at the latest tick and a torque written within
+    a period acts from that period's tick — where the lockstep run has it. Without the ticks the world was
+    sampled at the read's wall time and actuated at the write's (the wake-up and the compute after the
+    deadline, 0.1–0.2 periods, a phase lag the lockstep run does not have), from a start off the plant's
+    step grid: settling came 11 ms later than in lockstep (docs/architecture.md, "One time origin").
+    """
+
+    def __init__(self, period: float, spin: float = 300e-6) -> None:
+        if not period > 0:
+            raise ConfigError(f"a tick period must be > 0 s, got {period!r}")
+        super().__init__(spin)
+        self.period = float(period)
+
+    def grid(self, t: float) -> float:
+        """The tick the loop's deadlines start from: the first at or after ``t``, which its first cycle sleeps to."""
+        return math.ceil(t / self.period - 1e-6) * self.period
+
+    def device_time(self, t: float) -> float:
+        """Where the device is at time ``t``: its latest tick at or before (a tick within float rounding of ``t``
+        is ``t``'s)."""
+        return math.floor(t / self.period + 1e-6) * self.period
+
+
 class DeviceClock:
     """Real time whose ticks are a device's samples: the device is the clock master.
 
@@ -105,7 +133,10 @@ class DeviceClock:
 
     def __init__(self, patience: float = 3e-3) -> None:
         self.patience = patience
-        self._cond = threading.Condition()
+        # a plain lock, taken directly by now() and grid() (a few times a cycle, on the path from a state's arrival
+        # to the torque answering it): Condition's own default is an RLock behind Python-level __enter__/__exit__
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
         self._tick = -math.inf  #: device time of the latest sample [s]
         self._wall = time.perf_counter()  #: when it arrived
         self._last = -math.inf  #: the latest time now() returned
@@ -117,14 +148,14 @@ class DeviceClock:
                 self._cond.notify_all()
 
     def now(self) -> float:
-        with self._cond:
+        with self._lock:
             t = max(self._last, self._tick + (time.perf_counter() - self._wall))
             self._last = t
             return t
 
     def grid(self, t: float) -> float:
         """The tick time the loop's deadline grid starts from: the latest tick at or before ``t``."""
-        with self._cond:
+        with self._lock:
             return min(t, self._tick)
 
     def sleep_until(self, deadline: float) -> None:

@@ -8,8 +8,13 @@ class NldampError(Exception):
 class ConfigError(NldampError, ValueError):
     """A parameter, gain or option is invalid; raised before anything moves.
 
-    The message names the parameter, the bad value and what is allowed.
+    The message names the parameter, the bad value and what is allowed; ``param``, when one parameter is at fault,
+    is its name as the raiser knows it (``"gap"``, ``"kv"``), which a config file maps to its own key.
     """
+
+    def __init__(self, message: str, param: str | None = None) -> None:
+        super().__init__(message)
+        self.param = param
 
 
 class ModelError(NldampError):
@@ -54,6 +59,12 @@ class DeviceFault(BackendError):
 class DeviceLost(DeviceFault):
     """A device has gone (its heartbeat stopped) or has lost its set-up (it rebooted): no reset can bring it back,
     only a new run that sets the devices up again — the loop ends the run (docs/architecture.md, the fault table)."""
+
+
+class RunAborted(NldampError):
+    """The run started and its loop aborted on an error (e.g. the simulated plant diverged under a safe stop): the
+    loop latched INTERNAL and recorded it, so ``nldamp run`` exits 1, as a run that ends with a fault latched —
+    not 2, which says the input was refused and nothing started."""
 
 
 class PeerLost(BackendError):

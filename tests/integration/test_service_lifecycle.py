@@ -32,7 +32,6 @@ from nldamp.app.service import RunOutcome, serve
 from nldamp.cli import build_parser
 from nldamp.cli.run import run_spec
 from nldamp.control import PRESETS
-from nldamp.hal.can.canopen301 import RPDO1_BASE, SYNC_ID, NmtCommand
 from nldamp.hal.can.cia402 import Command
 from nldamp.hal.zenoh.session import open_session
 from nldamp.hal.zenoh.wire import Op, State, Step
@@ -41,6 +40,7 @@ from nldamp.remote.telemetry import decode_telemetry, telemetry_key
 from nldamp.sim.scenario import Scenario
 from nldamp.sim.world import SimWorld
 from nldamp.sim.zenoh_sim import ZenohSim
+from tests.integration._can import assert_closed
 from tests.integration._zenoh import (
     ANY_PORT,
     REPO,
@@ -52,8 +52,6 @@ from tests.integration._zenoh import (
     sim_process,
     wait_for,
 )
-
-NODES = (1, 2, 3)
 
 
 def _wait_ready(sock: socket.socket, alive: Callable[[], bool], timeout: float = 120.0) -> None:
@@ -92,32 +90,52 @@ WORK = 3.0  #: CPU seconds of the lockstep loop per window (≈ 7000 cycles here
 SLACK = 256 * 1024  #: what a bounded process may still move by in a window (allocator arenas, pages)
 
 
-def test_a_service_run_keeps_its_resident_size_flat(notify_socket: tuple[str, socket.socket]) -> None:
+def _flat(pids: list[int], work_pid: int, alive: Callable[[], bool]) -> list[list[int]]:
+    """VmRSS of each of ``pids`` at READY and after each of two windows of WORK CPU seconds of ``work_pid``."""
+    marks = [[_rss(p) for p in pids]]
+    for _ in range(2):
+        target = _cpu(work_pid) + WORK
+        end = time.monotonic() + 120  # a bound on a hang
+        while _cpu(work_pid) < target:
+            assert alive() and time.monotonic() < end
+            time.sleep(0.05)
+        marks.append([_rss(p) for p in pids])
+    return marks
+
+
+@pytest.mark.parametrize("backend", ["sim", "zenoh"])
+def test_a_service_run_keeps_its_resident_size_flat(notify_socket: tuple[str, socket.socket], backend: str) -> None:
     """The measure: VmRSS growth over two windows of equal *work* — CPU time of the process, which a lockstep loop
     turns into cycles at one rate whatever the machine's load (wall time would not) — one after the other, after
     READY. Memory that grows with the cycles grows as much in the second window as in the first; bounded memory
     may settle in the first, not in the second: the second may grow by at most a quarter of the first, or SLACK.
     The traces this replaced grew 10 MB per window (the plant's) and 1.5 MB (the measured force's, alone), well
-    above both bounds; now the first window moves by 64 kB at most and the second by nothing."""
+    above both bounds; now the first window moves by 64 kB at most and the second by nothing. Over Zenoh (the
+    measured force's trace grew 110 kB/s at 500 Hz) the controller and the simulator process are both measured."""
     path, sock = notify_socket
-    proc = _nldamp("run", "--until-stopped", "--lockstep", "--json", notify_path=path)
+    sim = None
+    if backend == "zenoh":
+        sim, ep = sim_process()
+        proc = _nldamp("run", "--backend", "zenoh", "--connect", ep, "--until-stopped", "--lockstep", "--ideal",
+                       "--json", notify_path=path)
+    else:
+        proc = _nldamp("run", "--until-stopped", "--lockstep", "--json", notify_path=path)
     try:
         _wait_ready(sock, lambda: proc.poll() is None)
-        marks = [_rss(proc.pid)]
-        for _ in range(2):
-            target = _cpu(proc.pid) + WORK
-            end = time.monotonic() + 120  # a bound on a hang
-            while _cpu(proc.pid) < target:
-                assert proc.poll() is None and time.monotonic() < end
-                time.sleep(0.05)
-            marks.append(_rss(proc.pid))
+        pids = [proc.pid] + ([sim.pid] if sim else [])
+        marks = _flat(pids, proc.pid, lambda: proc.poll() is None and (sim is None or sim.poll() is None))
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=60)
     finally:
         proc.kill()
+        if sim is not None:
+            sim.kill()
+            sim.communicate()
     assert proc.returncode == 0, err
-    first, second = marks[1] - marks[0], marks[2] - marks[1]
-    assert second <= max(SLACK, first / 4), f"VmRSS {[m / 1e6 for m in marks]} MB: {second / 1e6:.2f} MB per window"
+    for i, who in enumerate(["controller", "simulator"][:len(marks[0])]):
+        first, second = marks[1][i] - marks[0][i], marks[2][i] - marks[1][i]
+        assert second <= max(SLACK, first / 4), \
+            f"{who}: VmRSS {[m[i] / 1e6 for m in marks]} MB: {second / 1e6:.2f} MB per window"
     assert json.loads(out)["metrics"]["contact_time_s"] is not None  # the metrics, measured without a trace
 
 
@@ -258,24 +276,6 @@ def _frames(monitor: can.BusABC) -> list[can.Message]:
     return got
 
 
-def _after_last(frames: list[can.Message], node: int) -> tuple[int, list[can.Message]]:
-    """The controlword of the node's last RPDO1, and every frame after it."""
-    i = max(k for k, m in enumerate(frames) if m.arbitration_id == RPDO1_BASE + node)
-    return int.from_bytes(frames[i].data[:2], "little"), frames[i + 1:]
-
-
-def _assert_closed(frames: list[can.Message], controlword: int) -> None:
-    """Every drive's last RPDO1 says ``controlword``; after them SYNC (at which it takes effect), then NMT reset
-    communication to every drive, and nothing more from the master."""
-    last = [_after_last(frames, n) for n in NODES]
-    assert [cw for cw, _ in last] == [controlword] * 3, [hex(cw) for cw, _ in last]
-    tail = min((rest for _, rest in last), key=len)
-    master = [m for m in tail if m.arbitration_id in (0x000, SYNC_ID)]
-    ids = [m.arbitration_id for m in master]
-    assert ids[-3:] == [0, 0, 0] and ids[:-3] and set(ids[:-3]) == {SYNC_ID}, ids
-    assert [tuple(m.data) for m in master[-3:]] == [(NmtCommand.RESET_COMMUNICATION, n) for n in NODES]
-
-
 @contextlib.contextmanager
 def _can_service(notify_socket: tuple[str, socket.socket], monkeypatch: pytest.MonkeyPatch, *extra: str) -> Iterator[
         tuple[CanDevices, can.BusABC, Callable[[Callable[[], None], float], RunOutcome]]]:
@@ -338,7 +338,7 @@ def test_a_lost_drive_ends_the_run_after_quick_stop_then_nmt_reset(notify_socket
         frames = _frames(monitor)
     assert outcome.fault is not None and outcome.fault.values["kind"] == "heartbeat_lost", outcome.fault
     assert outcome.report.cycles - outcome.fault.cycle <= 3  # within a few periods of the latch
-    _assert_closed(frames, Command.QUICK_STOP)  # the latch's quick stop stays: no disable voltage after it
+    assert_closed(frames, Command.QUICK_STOP)  # the latch's quick stop stays: no disable voltage after it
 
 
 def test_a_drive_fault_latches_the_service_until_a_reset_then_sigterm_disables(
@@ -362,4 +362,4 @@ def test_a_drive_fault_latches_the_service_until_a_reset_then_sigterm_disables(
         frames = _frames(monitor)
     assert [(f.code, f.values.get("kind")) for f in outcome.report.faults] == [("backend", "emcy")]
     assert outcome.fault is None  # cleared: `nldamp run` exits 0
-    _assert_closed(frames, Command.DISABLE_VOLTAGE)
+    assert_closed(frames, Command.DISABLE_VOLTAGE)

@@ -26,7 +26,7 @@ holding torque; brakes off; takes the arm's lease), ``DISABLE`` (brakes on; give
 to see who answers before it starts). Sequence numbers wrap after 2³² − 1 to 1 (:func:`next_seq`).
 
 State reply (``MAGIC_STATE``, version 2): u8 magic, u8 version, u8 flags, u8 n, u32 seq (the
-request's; in real time the latest torque command applied, 0 before the first),
+request's; in real time the torque command acting from the state's tick on, 0: none, the holding torque),
 u64 joint sample sequence, f64 t [s], f64 q[n] [rad], f64 q̇[n] [rad/s], u64 sensor sequence, f64 F/T
 in the sensor frame [6] (N, N m); flags bit 0: the F/T sample is valid (bit clear: lost, the six
 values are NaN); bit 1: the simulator holds its safe torque (commands stopped) and takes none; bit 2:
@@ -52,6 +52,7 @@ SEQ_MOD = 1 << 32  #: sequence numbers are u32
 MAGIC_STEP = 0x53  # "S"
 MAGIC_STATE = 0x51  # "Q"
 MAX_JOINTS = 32
+MAX_ROBOT_ID = 64  #: the longest robot id [characters]
 _HEAD = struct.Struct("<BBBBIQd")
 _STATE_HEAD = struct.Struct("<BBBBIQd")
 _SENSOR_SEQ = struct.Struct("<Q")
@@ -82,11 +83,20 @@ def seq_ahead(seq: int, last: int) -> int:
     return (seq - last) % SEQ_MOD
 
 
+def check_robot_id(robot: str) -> str:
+    """``robot`` if it is a robot id: one plain key segment of at most :data:`MAX_ROBOT_ID` printable characters
+    (it names the fault files too, whose names a file system caps at 255 bytes)."""
+    if not robot or len(robot) > MAX_ROBOT_ID or not robot.isprintable() or any(c in robot for c in "/*$?#") \
+            or robot.strip() != robot:
+        shown = repr(robot) if len(robot) <= 40 else repr(robot[:37]) + "…"
+        raise ConfigError(f"robot id must be one key segment of at most {MAX_ROBOT_ID} printable characters, "
+                          f"without / * $ ? # or spaces at its ends, got {shown} ({len(robot)} characters)")
+    return robot
+
+
 def key(robot: str, leaf: str) -> str:
-    """``nldamp/v1/<robot>/<leaf>``; the robot id is one plain key segment."""
-    if not robot or any(c in robot for c in "/*$?#") or robot.strip() != robot:
-        raise ConfigError(f"robot id must be one key segment without / * $ ? # or spaces, got {robot!r}")
-    return f"nldamp/v{VERSION}/{robot}/{leaf}"
+    """``nldamp/v1/<robot>/<leaf>``; the robot id is one plain key segment (:func:`check_robot_id`)."""
+    return f"nldamp/v{VERSION}/{check_robot_id(robot)}/{leaf}"
 
 
 def realtime_publisher(session: zenoh.Session, key_expr: str) -> zenoh.Publisher:
@@ -182,8 +192,9 @@ def decode_state(data: bytes) -> State:
     size = _STATE_HEAD.size + 16 * n + 8 + 48
     if not 1 <= n <= MAX_JOINTS or len(data) != size:
         raise ZenohError(f"state reply: {len(data)} bytes for {n} joints, expected {size}")
-    v = np.frombuffer(data, dtype="<f8", count=2 * n, offset=_STATE_HEAD.size).astype(float)
     (sensor_seq,) = _SENSOR_SEQ.unpack_from(data, _STATE_HEAD.size + 16 * n)
-    w = np.frombuffer(data, dtype="<f8", count=6, offset=_STATE_HEAD.size + 16 * n + 8).astype(float)
-    return State(seq, joint_seq, t, v[:n], v[n:], sensor_seq, w if flags & FT_VALID else None,
+    # one copy of every f8 after the header (the sensor sequence among them, read above and skipped): this runs in
+    # the state callback, on the path from the simulator's tick to the loop's wake-up
+    v = np.frombuffer(data, dtype="<f8", count=2 * n + 7, offset=_STATE_HEAD.size).astype(float)
+    return State(seq, joint_seq, t, v[:n], v[n:2 * n], sensor_seq, v[2 * n + 1:] if flags & FT_VALID else None,
                  bool(flags & HOLDING), bool(flags & LEASED))
