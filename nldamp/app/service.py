@@ -39,9 +39,10 @@ from nldamp.remote.commands import CommandServer
 from nldamp.remote.telemetry import TelemetryPublisher
 from nldamp.runtime.faultlog import FaultArchive, FaultFollower, state_directory
 from nldamp.runtime.journal import JournalHandler
-from nldamp.runtime.loop import ControlLoop, LoopReport
+from nldamp.runtime.loop import ControlLoop
 from nldamp.runtime.notify import LoopNotifier, Notifier
 from nldamp.runtime.realtime import configure_realtime
+from nldamp.runtime.report import LoopReport
 from nldamp.runtime.safety import Fault
 
 log = logging.getLogger(__name__)

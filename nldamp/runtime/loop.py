@@ -21,7 +21,7 @@ import queue
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -37,7 +37,8 @@ from nldamp.ft.chain import TaskWrench, WrenchChain
 from nldamp.hal.base import ForceSensor, Robot
 from nldamp.model.base import Vec
 from nldamp.runtime.record import FtStatus, LoopState
-from nldamp.runtime.ring import CycleRing, oldest_first
+from nldamp.runtime.report import LoopReport
+from nldamp.runtime.ring import CycleRing
 from nldamp.runtime.safety import Fault, FaultCode, SafeStop, SafetyLimits, check_state, check_wrench, torque_problems
 from nldamp.runtime.tasks import task_controller
 from nldamp.types import JointState, Wrench
@@ -116,57 +117,6 @@ def _ramp_step(value: Vec, target: Vec, rate: float, dt: float) -> Vec:
         moved: Vec = value + delta * min(1.0, rate * dt / biggest)
         return moved
     return value
-
-
-class TimingWindow:
-    """The last ``size`` samples of a per-cycle time [s] (for percentiles) and the largest ever:
-    bounded memory however long the service runs (2¹⁷ cycles ≈ 131 s at 1 kHz, 1 MiB)."""
-
-    def __init__(self, size: int = 1 << 17) -> None:
-        self._buf = np.full(size, 0.0)  # written now: no page is first touched inside a cycle
-        self._n = 0
-        self.max = 0.0
-
-    def append(self, value: float) -> None:
-        self._buf[self._n % self._buf.shape[0]] = value
-        self._n += 1
-        if abs(value) > self.max:
-            self.max = abs(value)
-
-    def __len__(self) -> int:
-        return min(self._n, self._buf.shape[0])
-
-    def values(self) -> np.ndarray:
-        """The window's samples, oldest first (a copy)."""
-        return oldest_first(self._buf, self._n)
-
-    def stats_us(self) -> dict[str, float | None]:
-        """p50 and p99 of |value| over the window, max over the whole run, in µs."""
-        if not self._n:
-            return {"p50": None, "p99": None, "max": None}
-        a = np.abs(self.values()) * 1e6
-        return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": self.max * 1e6}
-
-
-@dataclass
-class LoopReport:
-    """Statistics of a run: period error and compute time per cycle [s] (a bounded window),
-    overruns, faults."""
-
-    cycles: int = 0
-    overruns: int = 0
-    missed_deadlines: int = 0
-    period_error: TimingWindow = field(default_factory=TimingWindow)
-    compute: TimingWindow = field(default_factory=TimingWindow)
-    faults: list[Fault] = field(default_factory=list)
-    ft_missing: int = 0
-    ft_rejected: int = 0
-    damped_cycles: int = 0
-    saturated_cycles: int = 0
-
-    def summary(self) -> dict[str, Any]:
-        return {"cycles": self.cycles, "overruns": self.overruns, "period_error_us": self.period_error.stats_us(),
-                "compute_us": self.compute.stats_us(), "faults": [f.to_dict() for f in self.faults]}
 
 
 class ControlLoop:
