@@ -77,12 +77,12 @@ def test_parse_fault_reads_integers_hex_booleans_and_text() -> None:
 def test_can_sim_refuses_a_bad_inject_before_anything_starts(inject: str, message: str,
                                                              capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as exit_:
-        main(["can-sim", "--interface", "virtual", "--channel", uuid.uuid4().hex, f"--inject={inject}"])
+        main(["can-sim", "--interface", "virtual", "--channel", uuid.uuid4().hex[:15], f"--inject={inject}"])
     assert exit_.value.code == 2 and message in capsys.readouterr().err
 
 
 def test_can_sim_refuses_a_fault_on_a_node_it_does_not_serve(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["can-sim", "--interface", "virtual", "--channel", uuid.uuid4().hex, "--lockstep",
+    assert main(["can-sim", "--interface", "virtual", "--channel", uuid.uuid4().hex[:15], "--lockstep",
                  "--inject", "0.1:emcy:node=9"]) == 2
     err = capsys.readouterr().err
     assert "--inject emcy" in err and "one of the drives on this bus [1, 2, 3]" in err

@@ -283,7 +283,7 @@ def _can_service(notify_socket: tuple[str, socket.socket], monkeypatch: pytest.M
     can-sim`), lockstep at 500 Hz on a virtual bus; a monitor on the bus sees every frame. The third is
     ``run(action, grace)``: serve() here, ``action`` in a thread, which then sends SIGTERM unless serve() has
     returned within ``grace`` seconds (0: at once; else a bound on a run that does not end by itself)."""
-    ch = uuid.uuid4().hex
+    ch = uuid.uuid4().hex[:15]  # a channel name is at most 15 characters (can.channels)
     spec = run_spec(build_parser().parse_args(["run", "--backend", "can", "--interface", "virtual", "--channel", ch,
                                                "--rate", "500", "--lockstep", "--ideal", "--until-stopped", *extra]))
     devices = CanDevices.open(spec, 1 / 500)
