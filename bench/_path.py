@@ -91,11 +91,12 @@ def _patch_run(period: float) -> None:
         _mark("loop_read", _tick(got.stamp, period), t)
         return got
 
-    def put_torque(self: backend.ZenohLink, tau: Any) -> None:
+    def put_torque(self: backend.ZenohLink, tau: Any) -> float:
         k = -1 if self.latest is None else _tick(self.latest.t, period)
         _mark("loop_put", k, time.perf_counter())
-        put(self, tau)
+        answered: float = put(self, tau)  # the time of the state the command answers (the backend's stamp)
         _mark("loop_put_done", k, time.perf_counter())
+        return answered
 
     backend.ZenohLink._on_state = _on_state  # type: ignore[method-assign]
     backend.ZenohLink.put_torque = put_torque  # type: ignore[method-assign]
