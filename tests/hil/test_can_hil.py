@@ -123,13 +123,7 @@ for ch in {channels}; do
 done
 {devices} > "$rw/{name}.sim.out" 2> "$rw/{name}.sim.err" &
 sim=$!
-i=0
-while ! grep -q ready "$rw/{name}.sim.out" 2>/dev/null; do
-    sleep 0.1; i=$((i + 1))
-    if [ $i -gt 1800 ] || ! kill -0 $sim 2>/dev/null; then
-        echo "can-sim did not start" >> "$rw/{name}.sim.err"; break
-    fi
-done
+started {name} $sim
 start=$(cut -d' ' -f1 /proc/uptime)
 {controller} > "$rw/{name}.run.json" 2> "$rw/{name}.run.err"
 rc_run=$?
@@ -152,11 +146,7 @@ FAULTS = {"emcy": f"{FAULT_AT:g}:emcy:node=2,code=0x2310", "killed": f"{FAULT_AT
 _FAULT_RUN = """
 nldamp can-sim {flags} --inject {inject} > "$rw/{name}.sim.out" 2> "$rw/{name}.sim.err" &
 sim=$!
-i=0
-while ! grep -q ready "$rw/{name}.sim.out" 2>/dev/null; do
-    sleep 0.1; i=$((i + 1))
-    if [ $i -gt 1800 ] || gone $sim; then echo "can-sim did not start" >> "$rw/{name}.sim.err"; break; fi
-done
+started {name} $sim
 nldamp run --backend can {flags} --duration {duration} --json --state-dir "$rw/state" > "$rw/{name}.run.json" \
     2> "$rw/{name}.run.err" &
 run=$!
@@ -179,11 +169,7 @@ candump -L -r 4194304 vcan0 > "$rw/sigterm.vcan0.log" 2> "$rw/sigterm.candump.er
 dump=$!
 nldamp can-sim {flags} > "$rw/sigterm.sim.out" 2> "$rw/sigterm.sim.err" &
 sim=$!
-i=0
-while ! grep -q ready "$rw/sigterm.sim.out" 2>/dev/null; do
-    sleep 0.1; i=$((i + 1))
-    if [ $i -gt 1800 ] || gone $sim; then echo "can-sim did not start" >> "$rw/sigterm.sim.err"; break; fi
-done
+started sigterm $sim
 nldamp run --backend can {flags} --until-stopped --json --state-dir "$rw/state" > "$rw/sigterm.run.json" \
     2> "$rw/sigterm.run.err" &
 run=$!
@@ -199,8 +185,17 @@ sleep 0.3; kill -TERM $dump; wait $dump
 echo "run=$rc_run sim=$rc_sim" > "$rw/sigterm.status"
 """
 
-# a process has ended: reaped, or a zombie not yet waited for (kill -0 still finds one)
-_GONE = "gone() { [ ! -e /proc/$1 ] || grep -q '^State:.*Z' /proc/$1/status 2>/dev/null; }\n"
+# gone PID: a process has ended — reaped, or a zombie not yet waited for (kill -0 still finds one);
+# started NAME PID: wait until the devices of run NAME say they are ready (3 min at most), or are gone
+_HELPERS = """gone() { [ ! -e /proc/$1 ] || grep -q '^State:.*Z' /proc/$1/status 2>/dev/null; }
+started() {
+    i=0
+    while ! grep -q ready "$rw/$1.sim.out" 2>/dev/null; do
+        sleep 0.1; i=$((i + 1))
+        if [ $i -gt 1800 ] || gone $2; then echo "can-sim did not start" >> "$rw/$1.sim.err"; break; fi
+    done
+}
+"""
 #: the runs in two lanes of about equal length (in the VM, lane b runs at the same time in a network namespace of
 #: its own, with its own vcan0 and vcan1: the guest's two CPUs each carry one lockstep pair)
 LANES = {"a": ("own_frames", "one-bus-500hz", "two-buses-1khz", "emcy", "sigterm"),
@@ -239,7 +234,7 @@ def _lanes(rwdir: Path) -> str:
     assert sorted(n for lane in LANES.values() for n in lane) == sorted(["own_frames", "sigterm", *CASES, *FAULTS])
     for lane, names in LANES.items():
         body = "".join(map(_run, names))
-        (rwdir / f"lane-{lane}.sh").write_text('rw="$NLDAMP_HIL_RWDIR"\nrc=0\n' + _GONE + body + "exit $rc\n")
+        (rwdir / f"lane-{lane}.sh").write_text('rw="$NLDAMP_HIL_RWDIR"\nrc=0\n' + _HELPERS + body + "exit $rc\n")
     return _MAIN
 
 
