@@ -61,6 +61,8 @@ def _instrument(session: Any) -> dict[str, Timer]:
         setattr(obj, attr, t.wrap(getattr(obj, attr)))
 
     on("cycle (all of it)", loop, "_one_cycle")
+    if loop._fast is not None:
+        on("the compiled usual cycle (PlanarCycle.run)", loop._fast, "run")
     on("joint read (+ world)", loop.robot, "read")
     on("F/T read (+ world)", loop.sensor, "read")
     on("model evaluate", loop.controller, "evaluate")
@@ -71,7 +73,7 @@ def _instrument(session: Any) -> dict[str, Timer]:
         if hasattr(loop_module, fn):  # saturated: before torque_problems took its place
             on(f"check: {fn}", loop_module, fn)
     on("torque write", loop, "_write")
-    on("ring buffer row (_record)", loop, "_record")
+    on("ring buffer row (_finish)", loop, "_finish")
     return timers
 
 
@@ -88,11 +90,13 @@ def _empty() -> None:
     return None
 
 
-def measure(arm: str, cycles: int, ideal: bool) -> dict[str, Any]:
+def measure(arm: str, cycles: int, ideal: bool, general: bool = False) -> dict[str, Any]:
     spec = RunSpec(robot=RobotSpec(arm=arm), backend=BackendSpec(ideal=ideal),
                    task=TaskSpec(duration=1.0 + cycles / 1000.0), loop=LoopSpec(rate=1000.0, lockstep=True))
     session = open_session(spec)
     loop = session.loop
+    if general:  # every cycle on the general path, as before the compiled usual cycle (the same numbers)
+        loop._fast = None
     f_ref = session.scenario.f_ref
     loop.run(f_ref, cycles=400)  # into contact, every kernel loaded
     timers = _instrument(session)
@@ -122,7 +126,8 @@ def measure(arm: str, cycles: int, ideal: bool) -> dict[str, Any]:
                                     "p99_us": float(np.percentile(compute, 99)) / 1e3}
     for r in rows.values():
         r["per_numpy_call"] = r["p50_us"] * 1e3 / numpy_call
-    return {"arm": arm, "cycles": cycles, "ideal": ideal, "rows": rows}
+    return {"arm": arm, "cycles": cycles, "ideal": ideal, "general": general, "rows": rows,
+            "compiled_cycles": loop.report.compiled_cycles, "all_cycles": loop.report.cycles}
 
 
 def main() -> None:
@@ -130,14 +135,17 @@ def main() -> None:
     ap.add_argument("--arm", default="paper", choices=("paper", "ur5", "panda"))
     ap.add_argument("--cycles", type=int, default=5000)
     ap.add_argument("--ideal", action="store_true", help="the ideal sensor (no noise, no filter)")
+    ap.add_argument("--general", action="store_true",
+                    help="every cycle on the general path (LoopConfig.compiled_cycle off): the pieces one by one")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
-    out = measure(args.arm, args.cycles, args.ideal)
+    out = measure(args.arm, args.cycles, args.ideal, args.general)
     if args.json:
         print(json.dumps(out, indent=1))
         return
     print(f"arm {out['arm']}, {out['cycles']} lockstep cycles at 1 kHz in contact, "
-          f"{'ideal sensor' if out['ideal'] else 'real sensor + Kalman filter'}; wrapper cost subtracted\n")
+          f"{'ideal sensor' if out['ideal'] else 'real sensor + Kalman filter'}; wrapper cost subtracted; "
+          f"{out['compiled_cycles']} of {out['all_cycles']} cycles compiled\n")
     print("| piece | calls/cycle | p50 [µs] | p99 [µs] | p50 ÷ one numpy call |")
     print("|---|---|---|---|---|")
     for name, r in out["rows"].items():

@@ -8,6 +8,7 @@ singularities. Whenever it is active the result says so: q̈ = α then no longer
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,8 +20,59 @@ from nldamp.model.base import DynamicsTerms, Mat, Vec
 
 
 @jit
+def _svd_rows(J: Mat) -> tuple[Mat, Vec, Mat]:
+    """(U, s, Vᵀ) of a J with no more rows than columns — ``np.linalg.svd(J, full_matrices=False)``, s descending
+    — by one-sided Jacobi rotations of its rows (Hestenes): J = U A with U orthogonal, rotated until A's rows are
+    orthogonal; s are their norms, Vᵀ's rows their directions. For the controller's 3 × n Jacobian every cycle:
+    a few sweeps of plain arithmetic instead of LAPACK's call, its workspace and its checks (4 µs of a 3 × 3
+    here), to the same accuracy (tests/unit/test_computed_torque.py holds it against LAPACK)."""
+    m, n = J.shape
+    A = np.ascontiguousarray(J).copy()
+    U = np.eye(m)
+    for _ in range(60):  # quadratic convergence: a handful of sweeps
+        rotated = False
+        for i in range(m - 1):
+            for j in range(i + 1, m):
+                alpha = beta = gamma = 0.0
+                for k in range(n):
+                    alpha += A[i, k] * A[i, k]
+                    beta += A[j, k] * A[j, k]
+                    gamma += A[i, k] * A[j, k]
+                if gamma == 0.0 or abs(gamma) <= 1e-15 * math.sqrt(alpha * beta):
+                    continue
+                rotated = True
+                zeta = (beta - alpha) / (2.0 * gamma)
+                t = (1.0 if zeta >= 0.0 else -1.0) / (abs(zeta) + math.sqrt(1.0 + zeta * zeta))
+                c = 1.0 / math.sqrt(1.0 + t * t)
+                sn = c * t
+                for k in range(n):
+                    ai, aj = A[i, k], A[j, k]
+                    A[i, k], A[j, k] = c * ai - sn * aj, sn * ai + c * aj
+                for k in range(m):
+                    ui, uj = U[k, i], U[k, j]
+                    U[k, i], U[k, j] = c * ui - sn * uj, sn * ui + c * uj
+        if not rotated:
+            break
+    norms = np.empty(m)
+    for i in range(m):
+        norms[i] = math.sqrt(np.dot(A[i], A[i]))
+    order = np.argsort(-norms)
+    s, Us, Vt = np.empty(m), np.empty((m, m)), np.zeros((m, n))
+    for r in range(m):
+        i = order[r]
+        s[r] = norms[i]
+        Us[:, r] = U[:, i]
+        if norms[i] > 0.0:
+            Vt[r] = A[i] / norms[i]
+    return Us, s, Vt
+
+
+@jit
 def _sr_solve(J: Mat, b: Vec, threshold: float, lambda_max: float) -> tuple[Vec, bool]:
-    U, s, Vt = np.linalg.svd(np.ascontiguousarray(J), full_matrices=False)
+    if J.shape[0] <= J.shape[1]:
+        U, s, Vt = _svd_rows(J)
+    else:
+        U, s, Vt = np.linalg.svd(np.ascontiguousarray(J), full_matrices=False)
     s_min = s[-1] if J.shape[0] <= J.shape[1] else 0.0
     if s_min >= threshold:
         return Vt.T @ ((U.T @ b) / s), False

@@ -96,6 +96,17 @@ class ForceController:
         self._v_r = np.zeros(self.model.task_dim)
         self._f_prev = None
 
+    def kernel_state(self) -> tuple[Vec, Vec]:
+        """(p_r, ṗ_r): the force loop's state, for a compiled step outside (the loop's usual cycle,
+        nldamp/runtime/cycle.py) that advances it in place; then :meth:`advanced`. Only after :meth:`reset`."""
+        assert self._p_r is not None
+        return self._p_r, self._v_r
+
+    def advanced(self, f_meas: Vec) -> None:
+        """A step done outside on :meth:`kernel_state` with the measured wrench ``f_meas``: kept, as :meth:`step`
+        keeps it, for the backward difference of F_s (a copy: the caller's array is reused)."""
+        self._f_prev = f_meas.copy()
+
     def step(self, q: Vec, qd: Vec, f_meas: Vec, f_ref: Vec, terms: DynamicsTerms | None = None,
              f_rate: Vec | None = None) -> ControlOutput:
         """One control period from joint state q [rad], q̇ [rad/s], the measured wrench F_s and

@@ -87,6 +87,10 @@ class WrenchChain:
         """The current bias [N, N m], sensor frame (a copy)."""
         return self._bias.copy()
 
+    def kernel_bias(self) -> Vec:
+        """The bias itself (not a copy), for a compiled step outside the chain (the loop's usual cycle)."""
+        return self._bias
+
     def compensate(self, values: Vec, R_base_tool: Mat) -> Vec:
         """Steps 1–3: the raw sensor-frame sample (6,) → the base-frame wrench at the tool (6,)."""
         m, tool = self.params.mounting, self.params.tool

@@ -254,6 +254,15 @@ class WrenchKalman:
         self._k += 1
         return self._x, self._P, self._run
 
+    def arrays(self) -> tuple[Vec, Mat, NDArray[np.int64]]:
+        """The state a compiled step outside the filter updates in place (x, P, the rejection runs), for a step in
+        which every axis is accepted (the loop's usual cycle, nldamp/runtime/cycle.py); then :meth:`advanced`."""
+        return self._x, self._P, self._run
+
+    def advanced(self) -> None:
+        """Count a step done outside the filter on :meth:`arrays` (what :meth:`begin` counts)."""
+        self._k += 1
+
     def finish(self, zv: Vec, value: Vec, rate: Vec, d2: Vec, ok: NDArray[np.bool_], accepted: bool,
                finite: bool) -> FilterStep:
         """The step's result from :func:`_kalman_cycle`'s (for the measurement zv): the counters, and the rejected

@@ -26,7 +26,6 @@ from typing import Any
 
 import numpy as np
 
-from nldamp._jit import jit
 from nldamp._validate import positive, whole
 from nldamp.clock import Clock
 from nldamp.control.controller import ForceController
@@ -36,6 +35,8 @@ from nldamp.errors import BackendError, ConfigError, DeviceFault, DeviceLost, Pe
 from nldamp.ft.chain import TaskWrench, WrenchChain
 from nldamp.hal.base import ForceSensor, Robot
 from nldamp.model.base import Vec
+from nldamp.runtime.cycle import PlanarCycle
+from nldamp.runtime.ramp import RateLimiter
 from nldamp.runtime.record import FtStatus, LoopState
 from nldamp.runtime.report import LoopReport
 from nldamp.runtime.ring import CycleRing
@@ -66,7 +67,9 @@ class LoopConfig:
     NaN/Inf) before a fault — they are held, never read as zero; overrun_streak: deadlines missed in a row before
     a fault; late_streak: commands in a row that missed the tick they were due at, as the device tells
     (``Robot.timing``), before a fault; history: cycles kept for fault records; tare_samples: F/T samples averaged
-    into the chain's bias at start, with the drives still off and the tool out of contact (0: no tare)."""
+    into the chain's bias at start, with the drives still off and the tool out of contact (0: no tare);
+    compiled_cycle: run a usual cycle of the planar arm as one compiled call (nldamp/runtime/cycle.py; False: the
+    general path every cycle — the same numbers, slower)."""
 
     rate_hz: float = 1000.0
     force_ramp: float = 2000.0
@@ -76,6 +79,7 @@ class LoopConfig:
     history: int = 256
     tare_samples: int = 0
     predict_delay: bool = True
+    compiled_cycle: bool = True
 
     def __post_init__(self) -> None:
         positive("rate_hz", self.rate_hz)
@@ -90,35 +94,6 @@ class LoopConfig:
         return 1.0 / self.rate_hz
 
 
-class RateLimiter:
-    """Moves a vector towards its target along a straight line, no component faster than
-    ``rate`` per second (F_r ramps instead of stepping, and keeps its direction, so the force
-    ratios of Assumption 1 hold during the ramp too)."""
-
-    def __init__(self, start: Vec, rate: float) -> None:
-        self.value = np.array(start, dtype=float)
-        self.rate = rate
-
-    def step(self, target: Vec, dt: float) -> Vec:
-        if math.isinf(self.rate):
-            self.value = np.array(target, dtype=float)
-        else:
-            self.value = _ramp_step(self.value, np.asarray(target, dtype=float), self.rate, dt)
-        return self.value
-
-
-@jit
-def _ramp_step(value: Vec, target: Vec, rate: float, dt: float) -> Vec:
-    """RateLimiter's step in one compiled call: value + δ min(1, rate dt / max|δ|), δ = target − value (value
-    itself, the same array, when δ = 0)."""
-    delta = target - value
-    biggest = np.max(np.abs(delta))
-    if biggest > 0:
-        moved: Vec = value + delta * min(1.0, rate * dt / biggest)
-        return moved
-    return value
-
-
 class ControlLoop:
     """Runs ``controller`` on ``robot`` and ``sensor`` at a fixed rate on ``clock``."""
 
@@ -128,8 +103,7 @@ class ControlLoop:
                  observer: Callable[[np.void], None] | None = None) -> None:
         self.controller: TaskController = task_controller(controller)
         self.robot, self.sensor, self.chain = robot, sensor, chain
-        self.clock, self.limits = clock, limits
-        self.config = config or LoopConfig()
+        self.clock, self._limits, self._config = clock, limits, config or LoopConfig()
         if abs(self.controller.period - self.config.period) > 1e-12:
             raise ConfigError(f"controller period {self.controller.period} s differs from the loop's "
                               f"{self.config.period} s")
@@ -146,6 +120,8 @@ class ControlLoop:
         self._js_fresh = False
         self._ft_status = FtStatus.MISSING
         self._last_task: TaskWrench | None = None
+        self._compile()  # the compiled usual cycle, _fast
+        self._fast_sample: Wrench | None = None  #: the sample of the last usual cycle, while _last_task is not made
         self._missing = 0
         self._rejects: deque[bool] = deque(maxlen=REJECT_WINDOW)
         self._distrusted = 0  #: how many of _rejects are True (kept, not summed every cycle)
@@ -169,6 +145,32 @@ class ControlLoop:
         self.task_direction: Vec | None = None
         self._commands: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
 
+    # -- what the compiled usual cycle is built from: a change rebuilds it ------------------------
+    @property
+    def limits(self) -> SafetyLimits:
+        return self._limits
+
+    @limits.setter
+    def limits(self, limits: SafetyLimits) -> None:
+        self._limits = limits
+        self._compile()
+
+    @property
+    def config(self) -> LoopConfig:
+        return self._config
+
+    @config.setter
+    def config(self, config: LoopConfig) -> None:
+        self._config = config
+        self._compile()
+
+    def _compile(self) -> None:
+        """The compiled usual cycle for the limits and config now, where it applies (None: the general path every
+        cycle); its kernel is loaded at the warm-up."""
+        c = self._config
+        self._fast: PlanarCycle | None = None if not c.compiled_cycle else \
+            PlanarCycle.of(self.controller, self.chain, self._limits, c.period, c.force_ramp)
+
     # -- lifecycle -----------------------------------------------------------------------------
     def warm_up(self, q: Vec) -> None:
         """Run the controller and the F/T chain once off-line at joint angles ``q`` and forget it.
@@ -188,6 +190,9 @@ class ControlLoop:
         check_wrench(self.limits, zero)
         torque_problems(self.limits, terms.gravity)
         RateLimiter(zero, 1.0).step(zero, self.config.period)
+        if self._fast is not None:  # on a sample it refuses (NaN): loaded, and nothing changed
+            self._fast.run(q, np.zeros_like(q), np.full(6, np.nan), zero.copy(), zero, 0, 0, 0, self._alphas,
+                           self._alpha_write)
 
     def start(self) -> None:
         """Tare the F/T chain if configured, enable the drives; the controller then activates
@@ -387,6 +392,13 @@ class ControlLoop:
         js = self._read_joints()
         sample = self._sample_sensor()
         c0 = time.perf_counter()  # compute: F/T chain, controller, supervisor — not device I/O
+        if js is not None and self._usual(js, sample, f_target):
+            fast = self._fast
+            assert fast is not None
+            compute = time.perf_counter() - c0
+            self._write(fast.tau)
+            self._finish(t0, deadline, compute, js, (fast.raw, fast.value, fast.rate), (fast.rho, fast.p_r))
+            return
         terms = None if js is None else self.controller.evaluate(js.q, js.qd)
         task = self._process_wrench(sample, terms)
         out: TaskOutput | None = None
@@ -405,9 +417,53 @@ class ControlLoop:
             self._alpha = self._no_alpha  # holding or stopping: no commanded acceleration to predict with
         if tau is not None:
             self._write(tau)
-        self.report.period_error.append(t0 - deadline)
-        self.report.compute.append(compute)
-        self._record(t0, js, task, out, t0 - deadline, compute)
+        self._finish(t0, deadline, compute, js, None if task is None else (task.raw, task.value, task.rate),
+                     None if out is None else (out.rho, out.p_r))
+
+    def _usual(self, js: JointState, sample: Wrench | str | None, f_target: Vec) -> bool:
+        """Run the cycle as one compiled call if it is a usual one (:mod:`nldamp.runtime.cycle`): force control
+        running, a fresh joint state, a new sample, the filter initialised, no streak of late commands — and the
+        call finds nothing unusual. False: nothing changed, the general path takes the cycle."""
+        fast = self._fast
+        if (fast is None or self.state is not LoopState.RUNNING or not self._js_fresh or self._ramp is None
+                or not isinstance(sample, Wrench) or not fast.kalman.initialised):
+            return False
+        timing = self.robot.timing
+        if timing is not None and timing.streak >= self.config.late_streak:
+            return False  # the general path stops on it
+        delay, acting = self.robot.actuation() if self.robot.actuation_delay and self.config.predict_delay \
+            else (0, 0)
+        if fast.run(js.q, js.qd, sample.values, self._ramp.value, f_target, delay, acting, self.robot.writes,
+                    self._alphas, self._alpha_write):
+            return False
+        # what the general path keeps of a usual cycle (_process_wrench, _control)
+        self._missing = 0
+        self._ft_status = FtStatus.FRESH
+        self._trust(False)
+        self._fast_sample = sample  # _last_task is made from the outputs only when the general path needs it
+        self._alpha = fast.alpha
+        if fast.damped:
+            self.report.damped_cycles += 1
+        self._saturated = 0
+        self.report.compiled_cycles += 1
+        return True
+
+    def _held_task(self) -> TaskWrench | None:
+        """The last task wrench the controller used: made from the compiled cycle's outputs (copies) if that cycle
+        had it."""
+        sample, fast = self._fast_sample, self._fast
+        if sample is not None and fast is not None:
+            self._last_task = TaskWrench(fast.value.copy(), fast.rate.copy(), fast.raw.copy(), True, sample.stamp,
+                                         sample.seq, fast.d2.copy(), False)
+            self._fast_sample = None
+        return self._last_task
+
+    def _trust(self, distrusted: bool) -> None:
+        """One new sample into the window of the filter's distrust (REJECT_WINDOW samples)."""
+        if len(self._rejects) == REJECT_WINDOW:
+            self._distrusted -= self._rejects[0]  # the oldest leaves the window
+        self._rejects.append(distrusted)
+        self._distrusted += distrusted
 
     def _read_joints(self) -> JointState | None:
         self._js_fresh = False
@@ -450,24 +506,21 @@ class ControlLoop:
                 self._fault_once(FaultCode.FT_INVALID if invalid else FaultCode.FT_MISSING,
                                  sample if isinstance(sample, str) else
                                  f"no F/T sample for {self._missing} periods", periods=self._missing)
-            return self._last_task
+            return self._held_task()
         self._missing = 0
         task = self.chain.process(sample, terms.rotation, terms.position)
         self._ft_status = FtStatus.FRESH if task.accepted else FtStatus.REJECTED
-        distrusted = (not task.accepted) or task.reinit
-        if len(self._rejects) == REJECT_WINDOW:
-            self._distrusted -= self._rejects[0]  # the oldest leaves the window
-        self._rejects.append(distrusted)
-        self._distrusted += distrusted
+        self._trust((not task.accepted) or task.reinit)
         if not task.accepted:
             self.report.ft_rejected += 1
-            if self._last_task is not None and not np.all(np.isfinite(task.value)):
-                return self._last_task
+            held = self._held_task()
+            if held is not None and not np.all(np.isfinite(task.value)):
+                return held
         recent = self._distrusted
         if recent > REJECT_SHARE * REJECT_WINDOW:
             self._fault_once(FaultCode.FT_REJECTED, f"the filter distrusted {recent} of the last {REJECT_WINDOW} "
                              "F/T samples (gate rejections and re-initialisations)", distrusted=recent)
-        self._last_task = task
+        self._last_task, self._fast_sample = task, None
         if self.state is LoopState.RUNNING:
             bad = check_wrench(self.limits, task.raw)
             if bad:
@@ -588,20 +641,21 @@ class ControlLoop:
             self.safe_stop(code, message, joint, **values)
 
     # -- ring buffer ---------------------------------------------------------------------------
-    def _record(self, t: float, js: JointState | None, task: TaskWrench | None, out: TaskOutput | None,
-                period_error: float, compute: float) -> None:
-        """One row per cycle; what a cycle did not have stays NaN (a row is never half old).
-
-        f_raw is the new sample's task wrench (NaN when none arrived: ``ft`` says why), f_meas and
-        f_rate what the controller used (held over missing samples), q/qd the joint state used.
-        """
+    def _finish(self, t: float, deadline: float, compute: float, js: JointState | None,
+                task: tuple[Vec, Vec, Vec] | None, out: tuple[Vec, Vec] | None) -> None:
+        """The cycle's timing into the report and its row into the ring buffer: ``task`` the task wrench (raw,
+        filtered, its rate), ``out`` the controller's (ρ, p_r), None for what the cycle did not have (NaN in the
+        row: a row is never half old). f_raw is the new sample's (NaN when none arrived: ``ft`` says why), f_meas
+        and f_rate what the controller used (held over missing samples), q/qd the joint state used."""
+        self.report.period_error.append(t - deadline)
+        self.report.compute.append(compute)
         ft = self._ft_status
         i = self._ring.write(
-            self._cycle, t, period_error, compute, self.state, ft, None if js is None else js.q,
-            None if js is None else js.qd, task.raw if task is not None and ft in _NEW_SAMPLE else None,
-            None if task is None else task.value, None if task is None else task.rate,
+            self._cycle, t, t - deadline, compute, self.state, ft, None if js is None else js.q,
+            None if js is None else js.qd, task[0] if task is not None and ft in _NEW_SAMPLE else None,
+            None if task is None else task[1], None if task is None else task[2],
             (self._ramp.value if self._ramp else 0.0) if out is not None else None,
-            None if out is None else out.rho, None if out is None else out.p_r, self._tau)
+            None if out is None else out[0], None if out is None else out[1], self._tau)
         if self.observer is not None:
             self.observer(self._ring[i])
 

@@ -58,7 +58,9 @@ class LoopReport:
     ft_rejected: int = 0
     damped_cycles: int = 0
     saturated_cycles: int = 0
+    compiled_cycles: int = 0  #: cycles run as one compiled call (nldamp/runtime/cycle.py), the rest the general path
 
     def summary(self) -> dict[str, Any]:
         return {"cycles": self.cycles, "overruns": self.overruns, "period_error_us": self.period_error.stats_us(),
-                "compute_us": self.compute.stats_us(), "faults": [f.to_dict() for f in self.faults]}
+                "compute_us": self.compute.stats_us(), "compiled_cycles": self.compiled_cycles,
+                "faults": [f.to_dict() for f in self.faults]}

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
@@ -194,6 +194,7 @@ def test_each_fault_stays_latched_until_a_reset_after_its_stop(key: FaultCode | 
 def test_an_exception_inside_the_loop_is_latched_until_the_reset() -> None:
     session = _session(duration=3.0)
     loop = session.loop
+    loop.config = replace(loop.config, compiled_cycle=False)  # the bug is in the law's step
     step = loop.controller.step
     broken = [True]
     calls = [0]

@@ -217,6 +217,9 @@ def test_a_non_finite_torque_is_never_written_and_stops_the_arm(value: float) ->
     """A control law that returns inf or NaN (a bug): never clipped to the limit and written — a full-torque
     command — but a safe stop from the last torque written."""
     session = _session()
+    # the bug is planted in the law's step, which the general path calls (the compiled usual cycle, which refuses a
+    # non-finite torque to the general path, is tests/integration/test_compiled_cycle.py's)
+    session.loop.config = replace(session.loop.config, compiled_cycle=False)
     world = _world(session)
     step, set_torque = session.loop.controller.step, world.set_torque
     written: list[np.ndarray] = []
@@ -450,6 +453,7 @@ def test_a_late_first_joint_state_is_waited_for_and_a_dead_one_fails_the_start()
 
 def test_an_exception_inside_the_loop_disables_the_drives_and_is_recorded() -> None:
     session = _session()
+    session.loop.config = replace(session.loop.config, compiled_cycle=False)  # the bug is in the law's step
     step = session.loop.controller.step
     calls = [0]
 

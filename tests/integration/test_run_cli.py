@@ -32,8 +32,9 @@ def _json(capsys: pytest.CaptureFixture[str], argv: list[str]) -> dict[str, obje
 
 def test_lockstep_ideal_run_prints_the_metrics_of_simulate(capsys: pytest.CaptureFixture[str]) -> None:
     run = _json(capsys, ["run", "--backend", "sim", "--lockstep", "--ideal", "--json", "--rate", "1000"])
-    assert set(run) == {"cycles", "overruns", "period_error_us", "compute_us", "metrics", "faults"}
+    assert set(run) == {"cycles", "overruns", "period_error_us", "compute_us", "compiled_cycles", "metrics", "faults"}
     assert run["cycles"] == 1500 and run["overruns"] == 0 and run["faults"] == []
+    assert run["compiled_cycles"] == 0  # the ideal sensor has no Kalman filter: the general path every cycle
     sim = _json(capsys, ["simulate", "--json", "--rate", "1000", "--controller", "nonlinear_damping"])
     expected = sim["controllers"]["nonlinear_damping"]  # type: ignore[index]
     for key, value in expected.items():
@@ -43,6 +44,8 @@ def test_lockstep_ideal_run_prints_the_metrics_of_simulate(capsys: pytest.Captur
 def test_real_time_run_reports_loop_statistics(capsys: pytest.CaptureFixture[str]) -> None:
     run = _json(capsys, ["run", "--json", "--duration", "0.2", "--controller", "low_damping"])
     assert run["cycles"] == 200
+    # the real sensor's run: most cycles the compiled usual cycle's (nldamp/runtime/cycle.py), which the report counts
+    assert 100 < run["compiled_cycles"] < 200  # type: ignore[operator]
     for key in ("period_error_us", "compute_us"):
         assert set(run[key]) == {"p50", "p99", "max"}  # type: ignore[arg-type]
 

@@ -143,3 +143,48 @@ def test_damped_least_squares_formula() -> None:
 def test_inverse_rejects_non_positive_parameters(kwargs: dict[str, float], name: str) -> None:
     with pytest.raises(ConfigError, match=name):
         SingularityRobustInverse(**kwargs)
+
+
+def _jacobi_cases() -> list[np.ndarray]:
+    """3 × n matrices, n = 3..7: random, rank-deficient to 1e-12..1e-1, with equal singular values, and zero."""
+    rng = np.random.default_rng(7)
+    cases = []
+    for k in range(300):
+        J = rng.normal(size=(3, 3 + k % 5))
+        if k % 3 == 1:  # nearly singular: the regime the inverse damps in
+            J[2] = 0.7 * J[0] + 0.2 * J[1] + rng.normal(size=J.shape[1]) * 10.0 ** rng.uniform(-12, -1)
+        cases.append(J)
+    cases += [np.eye(3), 2.0 * np.eye(3)[:, [2, 0, 1]], np.zeros((3, 3)), np.diag([1.0, 1e-9, 0.0])]
+    return cases
+
+
+def test_the_jacobi_svd_is_lapacks_to_rounding() -> None:
+    """_svd_rows replaces np.linalg.svd on the controller's 3 × n Jacobian every cycle: the same singular values
+    (descending, to 1e-14 of the largest), and a decomposition with orthonormal U and Vᵀ rows that rebuilds J."""
+    from nldamp.control.computed_torque import _svd_rows
+    for J in _jacobi_cases():
+        U, s, Vt = _svd_rows(J)
+        ref = np.linalg.svd(J, compute_uv=False)
+        scale = max(ref[0], 1.0)
+        assert np.all(np.diff(s) <= 0.0)
+        np.testing.assert_allclose(s, ref, rtol=0, atol=1e-14 * scale)
+        np.testing.assert_allclose(U * s @ Vt, J, rtol=0, atol=1e-14 * scale)
+        np.testing.assert_allclose(U.T @ U, np.eye(3), rtol=0, atol=1e-14)
+        rows = s > 0.0
+        np.testing.assert_allclose(Vt[rows] @ Vt[rows].T, np.eye(int(rows.sum())), rtol=0, atol=1e-13)
+
+
+def test_the_robust_inverse_on_jacobi_is_the_lapack_one() -> None:
+    """The singularity-robust inverse from the Jacobi SVD against the same formula on LAPACK's SVD."""
+    rng = np.random.default_rng(8)
+    for J in _jacobi_cases():
+        b = rng.normal(size=3)
+        x, damped = INV.solve(J, b)
+        U, s, Vt = np.linalg.svd(J, full_matrices=False)
+        if s[-1] >= INV.threshold:
+            ref, was = Vt.T @ ((U.T @ b) / s), False
+        else:
+            lam2 = INV.lambda_max**2 * (1.0 - (s[-1] / INV.threshold) ** 2)
+            ref, was = Vt.T @ ((U.T @ b) * s / (s * s + lam2)), True
+        assert damped == was
+        np.testing.assert_allclose(x, ref, rtol=1e-9, atol=1e-12 * max(1.0, float(np.abs(ref).max())))
