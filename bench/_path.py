@@ -7,7 +7,7 @@ the backend's state callback, the loop's wake-up on the device clock, its joint 
 simulator's torque callback — then runs the nldamp command and writes {point: [[tick, perf_counter], ...]} to
 OUT.json. time.perf_counter is CLOCK_MONOTONIC on Linux, one time line for both processes. Each wrapper costs a
 perf_counter call and an append (≈ 0.2 µs); the decode the torque callback repeats to find its tick (≈ 3 µs)
-comes after its timestamp.
+comes after the simulator has taken the command (its own response time does not include it).
 """
 
 from __future__ import annotations
@@ -62,9 +62,9 @@ def _patch_sim() -> None:
 
     def _on_torque(self: zenoh_sim.ZenohSim, sample: Any) -> None:
         t = time.perf_counter()
+        on_torque(self, sample)  # first: the simulator's own response time is not to include our decode
         with contextlib.suppress(Exception):  # a malformed one: the simulator's own handling says so
             _mark("sim_torque", _tick(decode_step(sample.payload.to_bytes()).t, self.period), t)
-        on_torque(self, sample)
 
     zenoh_sim.ZenohSim.__init__ = timed_init  # type: ignore[method-assign]
     zenoh_sim.ZenohSim._on_torque = _on_torque  # type: ignore[method-assign]

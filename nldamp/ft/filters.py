@@ -435,17 +435,27 @@ class PassThrough:
         return self._dim
 
     def reset(self) -> None:
-        self._y = np.full(self._dim, np.nan)
-        self._rate = np.full(self._dim, np.nan)
+        self._x = np.full(2 * self._dim, np.nan)  #: (value, rate), updated in place
         self.nonfinite = 0
 
+    @property
+    def period(self) -> float | None:
+        return self._period
+
+    def arrays(self) -> Vec:
+        """The state (value, rate) a compiled step outside the filter updates in place (the loop's usual cycle,
+        nldamp/runtime/cycle.py)."""
+        return self._x
+
     def step(self, z: ArrayLike) -> FilterStep:
-        zv = _check_z(z, self._dim)
-        nan = np.full(self._dim, np.nan)
+        n = self._dim
+        zv = _check_z(z, n)
+        nan = np.full(n, np.nan)
+        y, rate = self._x[:n], self._x[n:]
         if not np.isfinite(zv).all():
             self.nonfinite += 1
-            return FilterStep(self._y.copy(), self._rate.copy(), False, nan, False)
+            return FilterStep(y.copy(), rate.copy(), False, nan, False)
         if self._period is not None:
-            self._rate = (zv - self._y) / self._period      # NaN after the first sample only
-        self._y = zv.copy()
-        return FilterStep(zv.copy(), self._rate.copy(), True, nan, False)
+            rate[:] = (zv - y) / self._period      # NaN after the first sample only
+        y[:] = zv
+        return FilterStep(zv.copy(), rate.copy(), True, nan, False)

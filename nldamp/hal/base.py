@@ -20,10 +20,28 @@ from typing import Self
 import numpy as np
 from numpy.typing import ArrayLike
 
+from nldamp._jit import jit
 from nldamp.clock import Clock
 from nldamp.errors import BackendError, ConfigError, SensorFault, StaleData
 from nldamp.model.base import Vec
 from nldamp.types import JointState, Wrench
+
+
+def _finite_vector(v: ArrayLike, n: int) -> bool:
+    """Whether v is n finite numbers: every device read and write asks it, so a float array in one compiled
+    call (a numpy reduction costs ten times that), anything else through numpy."""
+    if type(v) is np.ndarray and v.dtype == np.float64 and v.ndim == 1 and v.flags.c_contiguous \
+            and v.flags.writeable:  # the one signature the kernel is compiled for (another would compile now)
+        return v.shape[0] == n and _all_finite(v)
+    return np.shape(v) == (n,) and bool(np.all(np.isfinite(v)))
+
+
+@jit
+def _all_finite(v: Vec) -> bool:
+    for x in v:  # noqa: SIM110 (numba compiles the loop; not a generator)
+        if not math.isfinite(x):
+            return False
+    return True
 
 
 class _Device:
@@ -178,7 +196,7 @@ class Robot(_Device, ABC):
         state = self._read()
         n = self._n
         for name, v in (("q", state.q), ("qd", state.qd)):
-            if np.shape(v) != (n,) or not np.all(np.isfinite(v)):
+            if not _finite_vector(v, n):
                 raise BackendError(f"joint {name} must be {n} finite values, got {v!r}")
         if state.tau_measured is not None and np.shape(state.tau_measured) != (n,):
             raise BackendError(f"measured torque must have {n} values, got {state.tau_measured!r}")
@@ -191,7 +209,7 @@ class Robot(_Device, ABC):
         if not self._enabled:
             raise BackendError("torque written while the robot is disabled: call enable() first")
         t = np.asarray(tau, dtype=float)
-        if t.shape != (self._n,) or not np.all(np.isfinite(t)):
+        if not _finite_vector(t, self._n):
             raise ConfigError(f"torque must be {self._n} finite values [N m], got {tau!r}")
         self.writes += 1  # before the hook: a backend tags the command with its number
         self._write(t)
@@ -257,7 +275,7 @@ class ForceSensor(_Device, ABC):
         w = self._read()
         if w is None:
             return None
-        if np.shape(w.values) != (6,) or not np.all(np.isfinite(w.values)):
+        if not _finite_vector(w.values, 6):
             raise SensorFault(f"F/T sample must be 6 finite values, got {w.values!r}")
         if self._last_seq is not None and w.seq == self._last_seq:
             return None

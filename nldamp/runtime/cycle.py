@@ -1,14 +1,15 @@
 """The usual cycle of the planar arm in one compiled call: the loop's hot path (issue 16, the cycle's budget).
 
 On the product's own configuration — the closed-form :class:`~nldamp.model.planar.PlanarArm`, the planar
-:class:`~nldamp.control.controller.ForceController` and the :class:`~nldamp.ft.filters.WrenchKalman` in the F/T
-chain — a cycle that goes as most do (force control running, a fresh joint state, a new F/T sample every axis of
-which the filter's gate accepts, the wrench and the torque within the limits) is one call of :func:`_planar_cycle`:
+:class:`~nldamp.control.controller.ForceController` and the :class:`~nldamp.ft.filters.WrenchKalman` (or, for the
+ideal sensor, the :class:`~nldamp.ft.filters.PassThrough`) in the F/T chain — a cycle that goes as most do (force
+control running, a fresh joint state, a new F/T sample every axis of which the filter's gate accepts, the wrench and
+the torque within the limits) is one call of :func:`_planar_cycle`:
 the model's terms and tool pose, the chain and the filter's step, the wrench check, the F_r ramp, the state
 predicted over the actuation delay and the model there, eqs. 12, 9, 7 and 5, the torque check. It composes the very
 kernels the general path calls one by one (``planar_terms``, ``_task_raw``, ``_kalman_step``, ``_ramp_step``,
 ``_control_kernel``, ``_torque_outside``), in the same order on the same numbers: a run is bit-identical either way
-(tests/unit/test_fast_cycle.py).
+(tests/integration/test_compiled_cycle.py).
 
 The call changes nothing unless the cycle is a usual one: it works on copies of the filter's state and returns a
 code instead when an axis is rejected, the sample is not finite, a limit is hit or the inverse reports a bad
@@ -27,7 +28,7 @@ from numpy.typing import NDArray
 from nldamp._jit import jit
 from nldamp.control.controller import ForceController, _control_kernel
 from nldamp.ft.chain import WrenchChain, _task_raw
-from nldamp.ft.filters import WrenchKalman, _kalman_step
+from nldamp.ft.filters import PassThrough, WrenchKalman, _kalman_step
 from nldamp.ft.frames import _planar_tool_pose
 from nldamp.model.base import Mat, Vec
 from nldamp.model.planar import PlanarArm, planar_terms
@@ -45,18 +46,22 @@ class PlanarCycle:
     What the kernel takes is packed once (each argument of a compiled call costs its dispatch, a tuple more than an
     array): the frozen parameters in one float array (:func:`_pack`), the outputs in one (views below)."""
 
-    def __init__(self, controller: ForceController, chain: WrenchChain, kalman: WrenchKalman,
+    def __init__(self, controller: ForceController, chain: WrenchChain, filt: WrenchKalman | PassThrough,
                  limits: SafetyLimits, period: float, ramp_rate: float) -> None:
         model = controller.model
         assert isinstance(model, PlanarArm)
         n, m = model.n_joints, model.task_dim
-        self.controller, self.chain, self.kalman = controller, chain, kalman
+        self.controller, self.chain, self.filter = controller, chain, filt
         mount, tool = chain.params.mounting, chain.params.tool
-        T_f, q_f, r_f, gate = kalman.kernel_constants
+        if isinstance(filt, WrenchKalman):
+            kalman, (T_f, q_f, r_f, gate) = 1.0, filt.kernel_constants
+        else:  # the pass-through: its period for the rate (0: none, NaN), no gate
+            kalman, T_f, q_f, r_f, gate = 0.0, filt.period or 0.0, np.zeros(m), np.zeros(m), 0.0
         self._consts = _pack(model.masses, model.lengths, model.gravity_accel,
                              mount.rotation, mount.offset, tool.mass, tool.com, tool.gravity,
-                             T_f, q_f, r_f, gate, limits.max_force, limits.max_moment, limits.tau_max,
+                             kalman, T_f, q_f, r_f, gate, limits.max_force, limits.max_moment, limits.tau_max,
                              controller._gains, controller._scalars, period, ramp_rate)
+        self._no_P, self._no_run = np.zeros((0, 0)), np.zeros(0, dtype=np.int64)  #: the pass-through's
         self._idx = np.array(chain.params.components, dtype=np.int64)
         self._out = np.zeros(6 * m + 2 * n + 1)
         views = np.split(self._out[:-1], np.cumsum([m, m, m, m, n, n, m]))
@@ -70,10 +75,17 @@ class PlanarCycle:
         """The compiled cycle for this configuration, or None where it does not apply (another model, controller
         or filter: those run the general path every cycle)."""
         inner = getattr(controller, "controller", None)
+        filt = chain.filter
         if (type(inner) is not ForceController or type(inner.model) is not PlanarArm
-                or type(chain.filter) is not WrenchKalman):
+                or type(filt) not in (WrenchKalman, PassThrough)):
             return None
-        return cls(inner, chain, chain.filter, limits, period, ramp_rate)
+        assert isinstance(filt, WrenchKalman | PassThrough)
+        return cls(inner, chain, filt, limits, period, ramp_rate)
+
+    @property
+    def ready(self) -> bool:
+        """The filter can take a usual step (the Kalman filter once a sample has initialised it)."""
+        return not isinstance(self.filter, WrenchKalman) or self.filter.initialised
 
     @property
     def damped(self) -> bool:
@@ -87,13 +99,14 @@ class PlanarCycle:
         ``acting`` the write acting over the first, ``last`` the latest write, ``alphas`` and ``alpha_write`` the
         α of the latest writes and their numbers, as ControlLoop keeps them. 0 and the outputs written, or the
         code of why the general path must take the cycle (nothing changed)."""
-        ctrl, kf = self.controller, self.kalman
+        ctrl, filt = self.controller, self.filter
         p_r, v_r = ctrl.kernel_state()
-        x, P, run = kf.arrays()
+        x, P, run = filt.arrays() if isinstance(filt, WrenchKalman) else (filt.arrays(), self._no_P, self._no_run)
         code = _planar_cycle(q, qd, values, self._consts, self._idx, self.chain.kernel_bias(), x, P, run, p_r,
                              v_r, f_ref, f_target, delay, acting, last, alphas, alpha_write, self._out)
         if code == 0:
-            kf.advanced()
+            if isinstance(filt, WrenchKalman):
+                filt.advanced()
             ctrl.advanced(self.value)
         return code
 
@@ -126,8 +139,8 @@ def _planar_cycle(q: Vec, qd: Vec, values: Vec, consts: Vec, idx: NDArray[np.int
     tool_mass = consts[at]
     com, at = _take(consts, at + 1, 3)
     g_tool, at = _take(consts, at, 3)
-    T_f = consts[at]
-    q_f, at = _take(consts, at + 1, m)
+    kalman, T_f = consts[at] != 0.0, consts[at + 1]
+    q_f, at = _take(consts, at + 2, m)
     r_f, at = _take(consts, at, m)
     gate, max_force, max_moment = consts[at], consts[at + 1], consts[at + 2]
     tau_max, at = _take(consts, at + 3, n)
@@ -141,7 +154,10 @@ def _planar_cycle(q: Vec, qd: Vec, values: Vec, consts: Vec, idx: NDArray[np.int
     raw = _task_raw(values, bias, R, (R_ts.reshape((3, 3)), p_ts, tool_mass, com, g_tool), idx)
     x_next, P_next = x.copy(), P.copy()
     d2, ok = np.empty(m), np.empty(m, dtype=np.bool_)
-    if not _kalman_step(x_next, P_next, raw, T_f, q_f, r_f, gate, d2, ok) or not ok.all():
+    if kalman:
+        if not _kalman_step(x_next, P_next, raw, T_f, q_f, r_f, gate, d2, ok) or not ok.all():
+            return UNUSUAL_SAMPLE
+    elif not _pass_through(x_next, raw, T_f, d2):
         return UNUSUAL_SAMPLE
     # the supervisor's wrench check (check_wrench, planar)
     if np.hypot(raw[0], raw[1]) > max_force or abs(raw[2]) > max_moment:
@@ -162,6 +178,8 @@ def _planar_cycle(q: Vec, qd: Vec, values: Vec, consts: Vec, idx: NDArray[np.int
         pose, J, jdqd, M, C, G = planar_terms(q, qd, masses, lengths, g)
     # eqs. 12, 9, 7, 5 (ForceController.step) and the torque checks (torque_problems)
     f_meas, f_rate = x_next[:m], x_next[m:]
+    if scalars[3] != 0.0 and not np.isfinite(f_rate).all():
+        return BAD_INPUT  # the improved law on a sensor without a rate: the general path's backward difference
     bad, tau, alpha, damped, fl = _control_kernel(p_r, v_r, f_r, f_meas, f_rate, gains.reshape((7, m)), scalars,
                                                   pose, J, jdqd, M, C, G, qd)
     if bad:
@@ -185,3 +203,19 @@ def _planar_cycle(q: Vec, qd: Vec, values: Vec, consts: Vec, idx: NDArray[np.int
     p_r[:] = fl[2]
     v_r[:] = fl[3]
     return 0
+
+
+@jit
+def _pass_through(x: Vec, z: Vec, period: float, d2: Vec) -> bool:
+    """:class:`~nldamp.ft.filters.PassThrough`'s step on its state x = (value, rate), in place: False for a sample
+    that is not finite (nothing changed)."""
+    m = z.shape[0]
+    for i in range(m):
+        if not math.isfinite(z[i]):
+            return False
+    for i in range(m):
+        if period > 0.0:
+            x[m + i] = (z[i] - x[i]) / period
+        x[i] = z[i]
+        d2[i] = math.nan
+    return True

@@ -426,7 +426,7 @@ class ControlLoop:
         call finds nothing unusual. False: nothing changed, the general path takes the cycle."""
         fast = self._fast
         if (fast is None or self.state is not LoopState.RUNNING or not self._js_fresh or self._ramp is None
-                or not isinstance(sample, Wrench) or not fast.kalman.initialised):
+                or not isinstance(sample, Wrench) or not fast.ready):
             return False
         timing = self.robot.timing
         if timing is not None and timing.streak >= self.config.late_streak:

@@ -293,25 +293,28 @@ class ZenohSim:
     # -- real time ---------------------------------------------------------------------------------
 
     def _on_torque(self, sample: zenoh.Sample) -> None:
+        arrived = self.clock.now()  # the response ends here, as the bare ping-pong's does: the decode is ours
         try:
             step = decode_step(sample.payload.to_bytes())
             n = self.world.n_joints
-            if step.op is not Op.STEP or step.tau.shape != (n,) or not np.all(np.isfinite(step.tau)):
+            # one comparison finds both a torque beyond the arm's and one that is not finite (NaN compares false)
+            if step.op is not Op.STEP or step.tau.shape != (n,) or not (np.abs(step.tau) <= self.tau_max).all():
+                if step.op is Op.STEP and step.tau.shape == (n,) and np.isfinite(step.tau).all():
+                    raise ZenohError(f"torque {step.tau.tolist()} N m is beyond this arm's "
+                                     f"±{self.tau_max.tolist()} N m")
                 raise ZenohError(f"a torque command is op STEP with {n} finite torques, got op "
                                  f"{step.op.name} with {step.tau.tolist()}")
-            if np.any(np.abs(step.tau) > self.tau_max):
-                raise ZenohError(f"torque {step.tau.tolist()} N m is beyond this arm's ±{self.tau_max.tolist()} N m")
         except ZenohError as exc:
             with self._lock:
                 self.stats.dropped += 1
             log.warning("dropped a torque command: %s", exc)
             return
         with self._lock:
-            self._take(step)
+            self._take(step, arrived)
 
-    def _take(self, step: Step) -> None:
-        """A well-formed torque command: taken if it is the lease holder's next; the caller holds the lock."""
-        now = self.clock.now()
+    def _take(self, step: Step, now: float) -> None:
+        """A well-formed torque command that arrived at ``now``: taken if it is the lease holder's next; the caller
+        holds the lock."""
         self._expire()
         if not self._holder or step.lease != self._holder:
             self.stats.foreign += 1
@@ -391,9 +394,9 @@ class ZenohSim:
                 payload = self._state(self._applied).encode()
                 self.stats.published += 1
                 self._tick = k
-                self._published[k] = self.clock.now()
                 for old in [j for j in self._published if j < k - 100]:  # unanswered ticks
                     del self._published[old]
+                self._published[k] = self.clock.now()  # the response starts as the state goes out
             self._state_pub.put(payload)
 
     def _tick_advance(self, t: float) -> None:

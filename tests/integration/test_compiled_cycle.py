@@ -84,6 +84,14 @@ def test_the_compiled_cycle_gives_the_general_paths_numbers(law: str, delay: int
     assert general[1].report.compiled_cycles == 0
 
 
+@pytest.mark.parametrize("delay", [0, 1])
+def test_the_ideal_sensors_pass_through_compiled_gives_the_same_numbers(delay: int) -> None:
+    """The ideal sensor (no filter: nldamp simulate --rate's settings, F_r stepped) in the compiled call too."""
+    compiled, general = _run(True, delay=delay, ideal=True), _run(False, delay=delay, ideal=True)
+    _assert_same(compiled, general)
+    assert compiled[1].report.compiled_cycles > 0.9 * compiled[1].report.cycles
+
+
 def test_over_a_limit_the_general_path_takes_the_cycle_and_stops_the_same() -> None:
     """A force limit the impact exceeds: the compiled call refuses the cycle, the general path faults on it — at the
     same cycle, with the same record, as with the general path alone."""
@@ -119,11 +127,12 @@ def test_the_compiled_cycle_is_loaded_before_the_first_cycle_and_never_again() -
     assert set(cycle._planar_cycle.signatures) == loaded
 
 
-def test_other_configurations_run_the_general_path() -> None:
-    """The ideal sensor has no Kalman filter: nothing compiled to take over, every cycle the general path's."""
-    metrics, loop, _ = _run(True, ideal=True)
-    assert loop._fast is None and loop.report.compiled_cycles == 0
-    assert metrics.contact_time_s is not None
+def test_the_improved_law_without_a_rate_runs_the_general_path() -> None:
+    """The improved law damps on F_s + h Ḟ_s; the ideal sensor gives no Ḟ_s, for which the general path takes the
+    backward difference: the compiled call refuses every cycle, and the run is the general path's."""
+    compiled, general = _run(True, "improved", ideal=True), _run(False, "improved", ideal=True)
+    _assert_same(compiled, general)
+    assert compiled[1]._fast is not None and compiled[1].report.compiled_cycles == 0
 
 
 def test_a_refused_cycle_changes_nothing() -> None:
@@ -143,7 +152,7 @@ def test_a_refused_cycle_changes_nothing() -> None:
     sample = np.asarray(world.sensor_sample()[0], dtype=float)
 
     def state() -> list[np.ndarray]:
-        x, P, run = fast.kalman.arrays()
+        x, P, run = fast.filter.arrays()
         return [a.copy() for a in (x, P, run, ramp.value, *fast.controller.kernel_state(), fast._out, strict._out)]
 
     def attempt(c: cycle.PlanarCycle, qd: np.ndarray, values: np.ndarray) -> int:

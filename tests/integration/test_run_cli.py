@@ -34,7 +34,7 @@ def test_lockstep_ideal_run_prints_the_metrics_of_simulate(capsys: pytest.Captur
     run = _json(capsys, ["run", "--backend", "sim", "--lockstep", "--ideal", "--json", "--rate", "1000"])
     assert set(run) == {"cycles", "overruns", "period_error_us", "compute_us", "compiled_cycles", "metrics", "faults"}
     assert run["cycles"] == 1500 and run["overruns"] == 0 and run["faults"] == []
-    assert run["compiled_cycles"] == 0  # the ideal sensor has no Kalman filter: the general path every cycle
+    assert run["compiled_cycles"] > 1400  # type: ignore[operator]  # the compiled usual cycle, on simulate's numbers
     sim = _json(capsys, ["simulate", "--json", "--rate", "1000", "--controller", "nonlinear_damping"])
     expected = sim["controllers"]["nonlinear_damping"]  # type: ignore[index]
     for key, value in expected.items():

@@ -86,3 +86,19 @@ def test_disable_after_a_failed_enable_is_safe_and_close_disables() -> None:
     robot.close()
     assert not robot.enabled and robot.closed
     np.testing.assert_array_equal(robot.written[-1], [1.0, 2.0])
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
+@pytest.mark.parametrize("v", [
+    np.ones(3), np.array([0.0, np.nan, 1.0]), np.array([np.inf, 0.0, 0.0]), np.ones(4), np.ones(2),
+    _readonly(np.array([1.0, np.nan, 0.0])), _readonly(np.ones(3)), np.ones(6)[::2], np.array([1, 2, 3]),
+    [1.0, 2.0, 3.0], [1.0, float("nan"), 3.0], np.ones((3, 1)), np.ones((1, 3)), 1.0,
+])
+def test_the_devices_finiteness_check_is_numpys(v: object) -> None:
+    """The compiled check every read and write makes answers as numpy does, for any array or sequence."""
+    from nldamp.hal.base import _finite_vector
+    assert _finite_vector(v, 3) == (np.shape(v) == (3,) and bool(np.all(np.isfinite(v))))  # type: ignore[arg-type]
