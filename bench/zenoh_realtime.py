@@ -1,6 +1,6 @@
 """Real time over Zenoh beside the in-process loop: the acceptance bench of issue 16.
 
-    python bench/zenoh_realtime.py [--runs N] [--rates 1000,500] [--duration S] [--json FILE]
+    python bench/zenoh_realtime.py [--runs N] [--rates 1000,500] [--duration S] [--no-rt] [--json FILE]
 
 For each rate, N runs (default 3) of the paper scenario (0.5 s, exact sensor) through `nldamp run` — in process
 (`--backend sim`, real time; "in-proc"), in process with each torque acting one period late ("in-proc+1",
@@ -17,6 +17,12 @@ Beside the runs, in the same invocation so that their ratio is this machine's wh
 put/subscribe ping-pong between two Python processes (bench/_pingpong.py), once per rate, and the Zenoh path piece
 by piece (bench/_path.py: timestamps on one monotonic clock in both processes): the simulator's state put → the
 backend's state callback → the loop's wake-up → its joint read → its torque put → the simulator's torque callback.
+
+Every process runs with ``--rt`` (unless --no-rt): the control thread, and the simulator's tick thread, at
+SCHED_FIFO once they run — as the service runs (deploy/nldamp-*.toml) —, their imports and start-up at normal
+priority. Not ``chrt -f 50`` on the whole bench: seconds of imports at real-time priority exhaust the kernel's
+real-time budget (sched_rt_runtime_us, 95 % of each second), which then stops every real-time task for the rest of
+the second — 25-43 ms, in the first cycles of a run (3 of 40 runs at 500 Hz here ended in a velocity-limit trip).
 """
 
 from __future__ import annotations
@@ -63,15 +69,19 @@ def _json(text: str) -> dict[str, Any]:
     return json.loads(text[text.index("{"):text.rindex("}") + 1])
 
 
+#: ``--rt`` for every process the bench starts, unless --no-rt
+RT: list[str] = ["--rt"]
+
+
 def run_inproc(rate: float, duration: float) -> dict[str, Any]:
-    common = ["--ideal", "--duration", f"{duration:g}", "--rate", f"{rate:g}", "--json"]
+    common = ["--ideal", "--duration", f"{duration:g}", "--rate", f"{rate:g}", "--json", *RT]
     out = subprocess.run(_nldamp("run", "--backend", "sim", *common), capture_output=True, text=True, check=False)
     return _json(out.stdout)
 
 
 def run_inproc_delayed(rate: float, duration: float) -> dict[str, Any]:
     """In process, each torque acting one period late as over Zenoh (bench/_inproc.py)."""
-    out = subprocess.run([sys.executable, str(HERE / "_inproc.py"), f"{rate:g}", f"{duration:g}"],
+    out = subprocess.run([sys.executable, str(HERE / "_inproc.py"), f"{rate:g}", f"{duration:g}", *RT],
                          capture_output=True, text=True, check=False)
     return _json(out.stdout)
 
@@ -81,13 +91,14 @@ def run_zenoh(rate: float, duration: float, tmp: Path) -> tuple[dict[str, Any], 
     ep, rate_s = _endpoint(), f"{rate:g}"
     sim_points, run_points = tmp / "sim.json", tmp / "run.json"
     sim = subprocess.Popen([sys.executable, str(HERE / "_path.py"), str(sim_points), "sim", "--realtime",
-                            "--rate", rate_s, "--ideal", "--listen", ep],
+                            "--rate", rate_s, "--ideal", "--listen", ep, *RT],
                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
     assert sim.stdout is not None and "ready" in sim.stdout.readline()
     try:
         out = subprocess.run([sys.executable, str(HERE / "_path.py"), str(run_points), "run", "--backend", "zenoh",
-                              "--connect", ep, "--ideal", "--duration", f"{duration:g}", "--rate", rate_s, "--json"],
+                              "--connect", ep, "--ideal", "--duration", f"{duration:g}", "--rate", rate_s, "--json",
+                              *RT],
                              capture_output=True, text=True, check=False)
     finally:
         sim.send_signal(signal.SIGTERM)
@@ -192,8 +203,11 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--rates", default="1000,500")
     ap.add_argument("--duration", type=float, default=0.5)
+    ap.add_argument("--no-rt", action="store_true", help="every process at normal priority (no --rt)")
     ap.add_argument("--json", metavar="FILE", help="also write the summaries there")
     args = ap.parse_args()
+    if args.no_rt:
+        RT.clear()
     print(f"machine: {cpu_name()}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}; figures p50/p99")
     summaries = {}
     with tempfile.TemporaryDirectory() as tmp:

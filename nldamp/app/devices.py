@@ -19,6 +19,7 @@ from nldamp.app.spec import RunSpec
 from nldamp.clock import Clock, RealTimeClock, SyncClock
 from nldamp.errors import ConfigError, NldampError
 from nldamp.hal.zenoh.session import DEFAULT_ENDPOINT, open_session
+from nldamp.runtime.realtime import configure_realtime
 from nldamp.sim.can.devices import SimCanDevices, config_devices, serve
 from nldamp.sim.plant import Plant
 from nldamp.sim.sensor import REAL_SENSOR, SensorModel
@@ -41,9 +42,11 @@ class ZenohDevices:
     where: str  #: the endpoint listened at, or the config file
 
     @classmethod
-    def open(cls, spec: RunSpec, listen: str | None, rate: float | None, hold_after: float) -> ZenohDevices:
+    def open(cls, spec: RunSpec, listen: str | None, rate: float | None, hold_after: float,
+             rt: bool = False) -> ZenohDevices:
         """Listen at ``listen`` (None: tcp/127.0.0.1:7447, or the spec's Zenoh config alone); lockstep, or
-        in real time at ``rate`` [Hz], holding a safe torque ``hold_after`` [s] without a command."""
+        in real time at ``rate`` [Hz], holding a safe torque ``hold_after`` [s] without a command; ``rt``: the tick
+        thread at SCHED_FIFO, as ``nldamp run --rt``'s control thread (Zenoh's threads and this one stay normal)."""
         sensor = sensor_model(spec.backend.ideal, spec.backend.seed)
         # the torques it takes are bounded by the run's torque limit, if the spec has one (else the paper's; a
         # named URDF arm's: its URDF effort)
@@ -61,7 +64,8 @@ class ZenohDevices:
         endpoint = listen or (None if spec.zenoh.config else DEFAULT_ENDPOINT)
         session = open_session(listen=endpoint, config_file=spec.zenoh.config)
         try:
-            sim = ZenohSim(world, session, spec.robot.id, rate=rate, hold_after=hold_after, tau_max=tau_max)
+            sim = ZenohSim(world, session, spec.robot.id, rate=rate, hold_after=hold_after, tau_max=tau_max,
+                           on_tick_thread=(lambda: configure_realtime(lock_memory=False)) if rt else None)
         except BaseException:
             session.close()  # type: ignore[no-untyped-call]
             raise

@@ -30,6 +30,9 @@ def add_parser(subparsers: Subparsers[argparse.ArgumentParser], summary: str) ->
     p.add_argument("--hold-after", type=number("hold-after [s]", 0.0), default=0.1, metavar="S",
                    help="with --realtime: hold the safe torque after this long without a command (default 0.1, "
                         "as a CiA 402 drive's 3 missed heartbeats of 50 ms)")
+    p.add_argument("--rt", action="store_true",
+                   help="with --realtime: SCHED_FIFO for the tick thread, once it runs (as `nldamp run --rt` for the "
+                        "control thread; refusals are reported)")
     add_zenoh_args(p, "--listen", "where to listen (default tcp/127.0.0.1:7447)")
     add_device_args(p)
     add_arm_arg(p)
@@ -42,7 +45,7 @@ def main(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    devices = ZenohDevices.open(spec, args.listen, args.rate if args.realtime else None, args.hold_after)
+    devices = ZenohDevices.open(spec, args.listen, args.rate if args.realtime else None, args.hold_after, args.rt)
     mode = f"real time at {args.rate:g} Hz" if args.realtime else "lockstep"
     joints = devices.sim.world.n_joints
     arm = "" if args.arm == "paper" else f", the {args.arm}"

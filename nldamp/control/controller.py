@@ -96,6 +96,11 @@ class ForceController:
         self._v_r = np.zeros(self.model.task_dim)
         self._f_prev = None
 
+    @property
+    def kernel_constants(self) -> tuple[Mat, Vec]:
+        """What :func:`_control_kernel` takes of the frozen law, gains and inverse: (gains, scalars)."""
+        return self._gains, self._scalars
+
     def kernel_state(self) -> tuple[Vec, Vec]:
         """(p_r, ṗ_r): the force loop's state, for a compiled step outside (the loop's usual cycle,
         nldamp/runtime/cycle.py) that advances it in place; then :meth:`advanced`. Only after :meth:`reset`."""

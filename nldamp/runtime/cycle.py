@@ -34,6 +34,7 @@ from nldamp.model.base import Mat, Vec
 from nldamp.model.planar import PlanarArm, planar_terms
 from nldamp.runtime.ramp import _ramp_step
 from nldamp.runtime.safety import SafetyLimits, _torque_outside
+from nldamp.runtime.tasks import PlanarTask
 
 #: what :func:`_planar_cycle` returns besides 0 (a usual cycle, done): the general path takes the cycle over
 UNUSUAL_SAMPLE, OVER_LIMIT, BAD_INPUT, TORQUE = 1, 2, 3, 4
@@ -60,7 +61,7 @@ class PlanarCycle:
         self._consts = _pack(model.masses, model.lengths, model.gravity_accel,
                              mount.rotation, mount.offset, tool.mass, tool.com, tool.gravity,
                              kalman, T_f, q_f, r_f, gate, limits.max_force, limits.max_moment, limits.tau_max,
-                             controller._gains, controller._scalars, period, ramp_rate)
+                             *controller.kernel_constants, period, ramp_rate)
         self._no_P, self._no_run = np.zeros((0, 0)), np.zeros(0, dtype=np.int64)  #: the pass-through's
         self._idx = np.array(chain.params.components, dtype=np.int64)
         self._out = np.zeros(6 * m + 2 * n + 1)
@@ -74,13 +75,12 @@ class PlanarCycle:
            ramp_rate: float) -> PlanarCycle | None:
         """The compiled cycle for this configuration, or None where it does not apply (another model, controller
         or filter: those run the general path every cycle)."""
-        inner = getattr(controller, "controller", None)
         filt = chain.filter
-        if (type(inner) is not ForceController or type(inner.model) is not PlanarArm
-                or type(filt) not in (WrenchKalman, PassThrough)):
+        if (type(controller) is not PlanarTask or type(controller.controller) is not ForceController
+                or type(controller.model) is not PlanarArm or type(filt) not in (WrenchKalman, PassThrough)):
             return None
         assert isinstance(filt, WrenchKalman | PassThrough)
-        return cls(inner, chain, filt, limits, period, ramp_rate)
+        return cls(controller.controller, chain, filt, limits, period, ramp_rate)
 
     @property
     def ready(self) -> bool:

@@ -47,6 +47,7 @@ import logging
 import math
 import threading
 from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -123,8 +124,10 @@ class ZenohSim:
 
     def __init__(self, world: SimWorld, session: zenoh.Session, robot: str = "arm", rate: float | None = None,
                  hold_after: float = 0.1, damping: float = 5.0, clock: Clock | None = None,
-                 tau_max: ArrayLike = TAU_MAX, lease: float = LEASE, max_advance: float = MAX_ADVANCE) -> None:
+                 tau_max: ArrayLike = TAU_MAX, lease: float = LEASE, max_advance: float = MAX_ADVANCE,
+                 on_tick_thread: Callable[[], object] | None = None) -> None:
         self.world = world
+        self.on_tick_thread = on_tick_thread  #: real time: called first in the tick thread (its scheduling policy)
         self.robot = robot
         self.stats = SimStats()
         self.paused = False  #: answer no step request (a hung lockstep simulator, for tests)
@@ -340,6 +343,8 @@ class ZenohSim:
 
     def _run(self) -> None:
         try:
+            if self.on_tick_thread is not None:
+                self.on_tick_thread()
             self._ticks()
         except Exception:
             log.exception("the simulator's ticks failed: withdrawing its liveliness token")

@@ -188,3 +188,25 @@ def test_only_the_control_thread_runs_at_real_time_priority(tmp_path: Path) -> N
         proc.kill()
     assert policies["fifo"] == [proc.pid]  # the main (control) thread alone …
     assert len(policies["other"]) >= 3  # … not Zenoh's runtime threads, nor the rest
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_FIFO needs root or LimitRTPRIO (the unit's)")
+def test_only_the_simulators_tick_thread_runs_at_real_time_priority() -> None:
+    """`nldamp sim --realtime --rt`: the tick thread at SCHED_FIFO once it runs (the imports and the start-up at
+    normal priority: bench/zenoh_realtime.py), the main thread and Zenoh's at normal priority."""
+    proc = subprocess.Popen([sys.executable, "-m", "nldamp.cli", "sim", "--realtime", "--rt", "--listen", ANY_PORT],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None and "ready" in proc.stdout.readline()
+        policies: dict[str, list[int]] = {}
+        deadline = time.monotonic() + 60
+        while "fifo" not in policies:
+            assert time.monotonic() < deadline and proc.poll() is None, "the tick thread never asked for SCHED_FIFO"
+            time.sleep(0.2)
+            policies = _policies(proc.pid)
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert len(policies["fifo"]) == 1 and policies["fifo"] != [proc.pid]  # one thread, not the main one …
+    assert proc.pid in policies["other"] and len(policies["other"]) >= 3  # … nor Zenoh's
