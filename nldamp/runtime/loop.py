@@ -2,8 +2,9 @@
 
 Each cycle, at an absolute deadline k·T (no drift): read the joints and the F/T sensor, run the
 F/T chain, step the :class:`~nldamp.control.ForceController`, let the supervisor check limits,
-write the torques. The clock is injected: :class:`~nldamp.clock.RealTimeClock` on a robot,
-:class:`~nldamp.clock.LockstepClock` in simulation and tests.
+write the torques — on the planar arm a usual cycle's compute in one compiled call
+(:mod:`nldamp.runtime.cycle`), the rest step by step. The clock is injected:
+:class:`~nldamp.clock.RealTimeClock` on a robot, :class:`~nldamp.clock.LockstepClock` in simulation and tests.
 
 Faults (docs/architecture.md, the fault table) are latched: the loop switches to a safe stop,
 records the fault with the last cycles from its ring buffer, and stays stopped until
@@ -120,8 +121,9 @@ class ControlLoop:
         self._js_fresh = False
         self._ft_status = FtStatus.MISSING
         self._last_task: TaskWrench | None = None
-        self._compile()  # the compiled usual cycle, _fast
         self._fast_sample: Wrench | None = None  #: the sample of the last usual cycle, while _last_task is not made
+        self._fast: PlanarCycle | None = None
+        self._compile()
         self._missing = 0
         self._rejects: deque[bool] = deque(maxlen=REJECT_WINDOW)
         self._distrusted = 0  #: how many of _rejects are True (kept, not summed every cycle)
@@ -167,8 +169,9 @@ class ControlLoop:
     def _compile(self) -> None:
         """The compiled usual cycle for the limits and config now, where it applies (None: the general path every
         cycle); its kernel is loaded at the warm-up."""
+        self._held_task()  # the wrench held from the old one's outputs, before they go
         c = self._config
-        self._fast: PlanarCycle | None = None if not c.compiled_cycle else \
+        self._fast = None if not c.compiled_cycle else \
             PlanarCycle.of(self.controller, self.chain, self._limits, c.period, c.force_ramp)
 
     # -- lifecycle -----------------------------------------------------------------------------

@@ -170,3 +170,29 @@ def test_a_refused_cycle_changes_nothing() -> None:
             assert np.array_equal(a, b, equal_nan=True)
     assert attempt(fast, js.qd, sample) == 0
     assert not all(np.array_equal(a, b, equal_nan=True) for a, b in zip(before, state(), strict=True))
+
+
+def test_the_wrench_held_over_a_lost_sample_survives_new_limits() -> None:
+    """After usual cycles the loop's limits are replaced (the compiled call is rebuilt for them) and two F/T samples
+    are lost: the wrench held over them is the last usual cycle's, as on the general path."""
+    runs = []
+    for compiled in (True, False):
+        clock = LockstepClock()
+        world = SimWorld(Plant(SC.arm, SC.workpiece, SC.q0, dt=SC.plant_dt), sensor=SensorModel())
+        robot, sensor = registry.get("sim").open(world=world, clock=clock, max_age=3.5 / RATE)
+        loop = paper_loop(SC, PRESETS["nonlinear_damping"], robot, sensor, clock, RATE)
+        loop.config = dataclasses.replace(loop.config, compiled_cycle=compiled)
+        loop.run(SC.f_ref, cycles=250)  # in contact
+        loop.limits = dataclasses.replace(loop.limits)  # the same limits, a new object
+        world.inject.add("drop")
+        loop.run(SC.f_ref, cycles=2)
+        world.inject.discard("drop")
+        loop.run(SC.f_ref, cycles=50)
+        runs.append(loop)
+    compiled_loop, general_loop = runs
+    assert compiled_loop.report.compiled_cycles > 200 and compiled_loop.report.ft_missing == 2
+    ha, hb = compiled_loop._history(), general_loop._history()
+    assert [str(s) for s in ha["ft"][-52:-50]] == ["missing", "missing"]
+    for name in ha.dtype.names:
+        if name != "compute":
+            assert np.array_equal(ha[name], hb[name], equal_nan=ha.dtype[name].base.kind == "f"), name
