@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from types import TracebackType
 from typing import Self
 
@@ -101,6 +101,8 @@ class _Device:
 MAX_DELAY = 4
 #: commands remembered for matching a device's report to what was sent (a few periods of delay are plenty)
 SENT_KEPT = 16
+#: the commands to start acting whose delays the prediction's horizon is the smallest of (CommandTiming.horizon)
+DELAY_WINDOW = 8
 
 
 class CommandTiming:
@@ -111,12 +113,19 @@ class CommandTiming:
     device's tag for it —, :meth:`report` for each tick the device tells of. A command is due ``nominal`` ticks after
     the state it answers; one that is not acting by then (an older one still is) missed its tick: counted in
     ``late``, and ``streak`` counts such commands in a row. ``delay`` is the measured delay of the latest command to
-    start acting (ticks from its state to its first period): the loop predicts that far.
+    start acting (ticks from its state to its first period); ``horizon``, the one the loop predicts over, is the
+    smallest of the last :data:`DELAY_WINDOW` such delays: the delay the device keeps when a command is on time.
+    A late command is no sign that the next one will be late: predicting each over the delay of the latest (one
+    period or two, as lateness comes and goes) made the horizon jump and the loop go unstable with a third of the
+    commands late at random (a velocity-limit trip in the free approach), while a delay that stays — every command
+    late — is the horizon after :data:`DELAY_WINDOW` commands (tests/integration/test_late_commands.py).
     """
 
     def __init__(self, nominal: int) -> None:
         self.nominal = nominal
         self.delay = nominal  #: [periods] measured: of the latest command to start acting
+        self.horizon = nominal  #: [periods] the loop predicts over: the smallest of the latest delays
+        self._delays: deque[int] = deque(maxlen=DELAY_WINDOW)
         self.late = 0  #: commands that missed their tick
         self.streak = 0  #: of which in a row, up to the latest due
         self.tick = -1  #: the latest tick reported
@@ -148,6 +157,8 @@ class CommandTiming:
             self._newest = write
             if 0 < tick - got[1] <= MAX_DELAY:
                 self.delay = tick - got[1]  # a command starts acting: its delay
+                self._delays.append(self.delay)
+                self.horizon = min(self._delays)
         self.acting = write
         # the newest command due by this tick: a cycle the loop skipped (no command answering its state) leaves
         # the one before it due, which is no late command
@@ -217,13 +228,13 @@ class Robot(_Device, ABC):
     def actuation(self) -> tuple[int, int]:
         """(d, w): the periods from the latest state read to the one at which the next write acts, and the write
         whose torque acts over the period from that state on (0: none, the holding torque; writes w, w + 1, …
-        then act in turn). Where the device says it (``timing``), measured; else ``actuation_delay`` and the write
-        that many writes back."""
+        then act in turn). Where the device says it (``timing``), measured (d its ``horizon``); else
+        ``actuation_delay`` and the write that many writes back."""
         timing = self.timing
         if timing is None:
             d = self.actuation_delay
             return d, self.writes - d + 1
-        d = timing.delay
+        d = timing.horizon
         if timing.current:
             return d, timing.acting
         return d, self.writes - d + 1  # told of an earlier period only: the writes are taken to act as measured

@@ -103,6 +103,22 @@ def test_a_steady_two_period_delay_is_measured_and_predicted_over() -> None:
     assert metrics.contact_losses == 0
 
 
+@pytest.mark.parametrize(("share", "seed"), [(0.3, 0), (0.5, 1), (0.7, 1)])
+def test_commands_late_at_random_leave_the_loop_stable(share: float, seed: int, undisturbed: ForceMetrics) -> None:
+    """A share of the commands late at random from cycle 20 on, the streak fault off. The loop predicts over the
+    smallest delay of the latest commands (CommandTiming.horizon); predicting each over the latest command's delay
+    made the horizon jump between one period and two, and went unstable: a velocity-limit trip at cycle 68 with 30 %
+    late (seed 0), at cycle 52 with 70 % (seed 1)."""
+    rng = np.random.default_rng(seed)
+    late = frozenset(int(k) for k in np.flatnonzero(rng.random(600) < share) if k > 20)
+    metrics, session, _ = _run(late, late_streak=10**6)
+    assert not session.loop.report.faults
+    assert _late(session) > 0.5 * share * 580
+    assert metrics.overshoot_pct == pytest.approx(undisturbed.overshoot_pct, abs=30)
+    assert metrics.final_force_n == pytest.approx(SC.force, abs=0.5)
+    assert metrics.contact_losses == 0
+
+
 def test_a_streak_of_late_commands_is_a_fault_of_its_own() -> None:
     _, session, _ = _run(frozenset(range(30, 200)))
     faults = session.loop.report.faults

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from nldamp.clock import LockstepClock
-from nldamp.hal.base import CommandTiming
+from nldamp.hal.base import DELAY_WINDOW, CommandTiming
 from nldamp.hal.sim import SimRobot
 from nldamp.sim.plant import Plant
 from nldamp.sim.scenario import Scenario
@@ -41,6 +41,22 @@ def test_commands_late_in_a_row_measure_two_periods_and_count_the_streak() -> No
     t.report(3, 101)
     t.report(4, 102)  # write 2 acts from tick 4: two periods after its state; write 3 is due and not acting
     assert (t.delay, t.acting, t.late, t.streak) == (2, 2, 2, 2)
+
+
+def test_the_horizon_is_the_smallest_delay_of_the_latest_commands() -> None:
+    """One command two periods late among commands on time leaves the horizon at one period (the next command is
+    no more likely late); every command two periods late makes it two, after DELAY_WINDOW of them."""
+    t = _timing((1, 1))
+    t.report(2, 101)  # write 1 on time
+    t.sent(2, 2, 102)
+    t.report(3, 101)
+    t.report(4, 102)  # write 2 acts from tick 4: two periods
+    assert (t.delay, t.horizon) == (2, 1)
+    for k in range(3, 3 + DELAY_WINDOW):  # write k answers tick k, acts from tick k + 2
+        t.sent(k, k, 100 + k)
+        t.report(k + 2, 100 + k)
+        assert t.horizon == (2 if k >= 2 + DELAY_WINDOW - 1 else 1), k
+    assert t.delay == 2
 
 
 def test_nothing_is_learnt_from_an_unknown_report_or_a_tick_told_already() -> None:
