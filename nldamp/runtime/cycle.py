@@ -123,14 +123,12 @@ def _take(a: Vec, at: int, k: int) -> tuple[Vec, int]:
 
 
 @jit
-def _planar_cycle(q: Vec, qd: Vec, values: Vec, consts: Vec, idx: NDArray[np.int64], bias: Vec, x: Vec, P: Mat,
-                  run: NDArray[np.int64], p_r: Vec, v_r: Vec, f_ref: Vec, f_target: Vec, delay: int, acting: int,
-                  last: int, alphas: Mat, alpha_write: NDArray[np.int64], out: Vec) -> int:
-    """See :class:`PlanarCycle`: 0 with every state advanced and the outputs written, else the code of what is
-    unusual and nothing changed. The steps and their order are the general path's (ControlLoop._one_cycle)."""
-    n, m = q.shape[0], idx.shape[0]
-    if values.shape[0] != 6:
-        return BAD_INPUT
+def _unpack(consts: Vec, n: int, m: int) -> tuple[Vec, Vec, float, tuple[Mat, Vec, float, Vec, Vec], bool, float, Vec,
+                                                Vec, float, float, float, Vec, Mat, Vec, float, float]:
+    """:class:`PlanarCycle`'s packed parameters (:func:`_pack`'s order) for ``n`` joints and ``m`` task axes: the arm's
+    masses, lengths and g; the chain's mounting and tool as :func:`_task_raw` takes them; the filter (Kalman or not,
+    its period, q, r, gate); the limits (|F|, |τ|, τ per joint); the controller's gains and scalars; the loop's period
+    and the ramp's rate."""
     masses, at = _take(consts, 0, n)
     lengths, at = _take(consts, at, n)
     g = consts[at]
@@ -146,12 +144,26 @@ def _planar_cycle(q: Vec, qd: Vec, values: Vec, consts: Vec, idx: NDArray[np.int
     tau_max, at = _take(consts, at + 3, n)
     gains, at = _take(consts, at, 7 * m)
     scalars, at = _take(consts, at, 4)
-    T, ramp_rate = consts[at], consts[at + 1]
+    return (masses, lengths, g, (R_ts.reshape((3, 3)), p_ts, tool_mass, com, g_tool), kalman, T_f, q_f, r_f, gate,
+            max_force, max_moment, tau_max, gains.reshape((7, m)), scalars, consts[at], consts[at + 1])
+
+
+@jit
+def _planar_cycle(q: Vec, qd: Vec, values: Vec, consts: Vec, idx: NDArray[np.int64], bias: Vec, x: Vec, P: Mat,
+                  run: NDArray[np.int64], p_r: Vec, v_r: Vec, f_ref: Vec, f_target: Vec, delay: int, acting: int,
+                  last: int, alphas: Mat, alpha_write: NDArray[np.int64], out: Vec) -> int:
+    """See :class:`PlanarCycle`: 0 with every state advanced and the outputs written, else the code of what is
+    unusual and nothing changed. The steps and their order are the general path's (ControlLoop._one_cycle)."""
+    n, m = q.shape[0], idx.shape[0]
+    if values.shape[0] != 6:
+        return BAD_INPUT
+    (masses, lengths, g, tool, kalman, T_f, q_f, r_f, gate, max_force, max_moment, tau_max, gains, scalars, T,
+     ramp_rate) = _unpack(consts, n, m)
     # the model at the measured state and the tool pose (PlanarTask.evaluate), the sample to the task wrench and
     # the filter's step on copies of its state (WrenchChain.process)
     pose, J, jdqd, M, C, G = planar_terms(q, qd, masses, lengths, g)
     R, _ = _planar_tool_pose(pose[0], pose[1], pose[2])
-    raw = _task_raw(values, bias, R, (R_ts.reshape((3, 3)), p_ts, tool_mass, com, g_tool), idx)
+    raw = _task_raw(values, bias, R, tool, idx)
     x_next, P_next = x.copy(), P.copy()
     d2, ok = np.empty(m), np.empty(m, dtype=np.bool_)
     if kalman:
@@ -180,8 +192,8 @@ def _planar_cycle(q: Vec, qd: Vec, values: Vec, consts: Vec, idx: NDArray[np.int
     f_meas, f_rate = x_next[:m], x_next[m:]
     if scalars[3] != 0.0 and not np.isfinite(f_rate).all():
         return BAD_INPUT  # the improved law on a sensor without a rate: the general path's backward difference
-    bad, tau, alpha, damped, fl = _control_kernel(p_r, v_r, f_r, f_meas, f_rate, gains.reshape((7, m)), scalars,
-                                                  pose, J, jdqd, M, C, G, qd)
+    bad, tau, alpha, damped, fl = _control_kernel(p_r, v_r, f_r, f_meas, f_rate, gains, scalars, pose, J, jdqd, M,
+                                                  C, G, qd)
     if bad:
         return BAD_INPUT
     not_finite, saturated = _torque_outside(tau, tau_max)
