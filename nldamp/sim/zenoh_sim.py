@@ -347,9 +347,12 @@ class ZenohSim:
                 self.on_tick_thread()
             self._ticks()
         except Exception:
+            if self._stop.is_set():
+                return  # closed under a late tick (the join timed out): its publisher is gone, and its token
             log.exception("the simulator's ticks failed: withdrawing its liveliness token")
-            self._token.undeclare()  # type: ignore[no-untyped-call]
-            self._token_gone = True
+            if not self._token_gone:
+                self._token_gone = True
+                self._token.undeclare()  # type: ignore[no-untyped-call]
 
     def _ticks(self) -> None:
         arm = self.world.plant.arm
@@ -418,10 +421,12 @@ class ZenohSim:
             self._holder = 0
 
     def close(self) -> None:
+        if self._thread is not None:
+            self._stop.set()  # first: a tick that fails on what is undeclared below is then no failure of the ticks
         if not self._token_gone:
+            self._token_gone = True
             self._token.undeclare()  # type: ignore[no-untyped-call]
         if self._thread is not None:
-            self._stop.set()
             self._thread.join(timeout=2.0)
             self._torque_sub.undeclare()  # type: ignore[no-untyped-call]
             self._state_pub.undeclare()  # type: ignore[no-untyped-call]
