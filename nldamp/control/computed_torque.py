@@ -71,9 +71,10 @@ def _svd_rows(J: Mat) -> tuple[Mat, Vec, Mat]:
 def _sr_solve(J: Mat, b: Vec, threshold: float, lambda_max: float) -> tuple[Vec, bool]:
     if J.shape[0] <= J.shape[1]:
         U, s, Vt = _svd_rows(J)
-    else:
+        s_min = s[-1]
+    else:  # more rows than joints: never full rank, always damped
         U, s, Vt = np.linalg.svd(np.ascontiguousarray(J), full_matrices=False)
-    s_min = s[-1] if J.shape[0] <= J.shape[1] else 0.0
+        s_min = 0.0
     if s_min >= threshold:
         return Vt.T @ ((U.T @ b) / s), False
     lam2 = lambda_max**2 * (1.0 - (s_min / threshold) ** 2)

@@ -251,8 +251,8 @@ class WrenchKalman:
     def begin(self) -> tuple[Vec, Mat, NDArray[np.int64]]:
         """Start a step of an initialised filter: the arrays :func:`_kalman_cycle` updates in place (x, P, the
         rejection runs); its constants are :attr:`kernel_constants`. Then :meth:`finish` with its results."""
-        self._k += 1
-        return self._x, self._P, self._run
+        self.advanced()
+        return self.arrays()
 
     def arrays(self) -> tuple[Vec, Mat, NDArray[np.int64]]:
         """The state a compiled step outside the filter updates in place (x, P, the rejection runs), for a step in
@@ -417,6 +417,10 @@ class LowPass:
         return FilterStep(self._y.copy(), self._rate.copy(), True, nan, False)
 
 
+#: the pass-through's covariance and rejection runs: none (PassThrough.arrays)
+_NO_P, _NO_RUN = np.zeros((0, 0)), np.zeros(0, dtype=np.int64)
+
+
 class PassThrough:
     """No filtering: value = the measurement (for ideal-sensor runs that must match the plain
     simulator sample for sample). rate: the backward difference if ``period`` [s] is given, else
@@ -442,10 +446,13 @@ class PassThrough:
     def period(self) -> float | None:
         return self._period
 
-    def arrays(self) -> Vec:
-        """The state (value, rate) a compiled step outside the filter updates in place (the loop's usual cycle,
-        nldamp/runtime/cycle.py)."""
-        return self._x
+    def arrays(self) -> tuple[Vec, Mat, NDArray[np.int64]]:
+        """As :meth:`WrenchKalman.arrays`: the state (value, rate) a compiled step outside the filter updates in
+        place (the loop's usual cycle, nldamp/runtime/cycle.py), and no covariance, no rejection runs."""
+        return self._x, _NO_P, _NO_RUN
+
+    def advanced(self) -> None:
+        """As :meth:`WrenchKalman.advanced`: nothing to count."""
 
     def step(self, z: ArrayLike) -> FilterStep:
         n = self._dim

@@ -62,7 +62,6 @@ class PlanarCycle:
                              mount.rotation, mount.offset, tool.mass, tool.com, tool.gravity,
                              kalman, T_f, q_f, r_f, gate, limits.max_force, limits.max_moment, limits.tau_max,
                              *controller.kernel_constants, period, ramp_rate)
-        self._no_P, self._no_run = np.zeros((0, 0)), np.zeros(0, dtype=np.int64)  #: the pass-through's
         self._idx = np.array(chain.params.components, dtype=np.int64)
         self._out = np.zeros(6 * m + 2 * n + 1)
         views = np.split(self._out[:-1], np.cumsum([m, m, m, m, n, n, m]))
@@ -101,12 +100,11 @@ class PlanarCycle:
         code of why the general path must take the cycle (nothing changed)."""
         ctrl, filt = self.controller, self.filter
         p_r, v_r = ctrl.kernel_state()
-        x, P, run = filt.arrays() if isinstance(filt, WrenchKalman) else (filt.arrays(), self._no_P, self._no_run)
+        x, P, run = filt.arrays()
         code = _planar_cycle(q, qd, values, self._consts, self._idx, self.chain.kernel_bias(), x, P, run, p_r,
                              v_r, f_ref, f_target, delay, acting, last, alphas, alpha_write, self._out)
         if code == 0:
-            if isinstance(filt, WrenchKalman):
-                filt.advanced()
+            filt.advanced()
             ctrl.advanced(self.value)
         return code
 

@@ -300,13 +300,11 @@ class ZenohSim:
         try:
             step = decode_step(sample.payload.to_bytes())
             n = self.world.n_joints
-            # one comparison finds both a torque beyond the arm's and one that is not finite (NaN compares false)
-            if step.op is not Op.STEP or step.tau.shape != (n,) or not (np.abs(step.tau) <= self.tau_max).all():
-                if step.op is Op.STEP and step.tau.shape == (n,) and np.isfinite(step.tau).all():
-                    raise ZenohError(f"torque {step.tau.tolist()} N m is beyond this arm's "
-                                     f"±{self.tau_max.tolist()} N m")
+            if step.op is not Op.STEP or step.tau.shape != (n,) or not np.all(np.isfinite(step.tau)):
                 raise ZenohError(f"a torque command is op STEP with {n} finite torques, got op "
                                  f"{step.op.name} with {step.tau.tolist()}")
+            if np.any(np.abs(step.tau) > self.tau_max):
+                raise ZenohError(f"torque {step.tau.tolist()} N m is beyond this arm's ±{self.tau_max.tolist()} N m")
         except ZenohError as exc:
             with self._lock:
                 self.stats.dropped += 1
